@@ -1,0 +1,9 @@
+"""visiodometry: dual ground-camera odometry fused with wheel encoders (top layer).
+
+Images to shift vectors (:mod:`visiodometry.shifts`), shift pairs to motion steps
+(:mod:`visiodometry.motion`), and the application: the pipeline and the command line.
+"""
+
+from visiodometry._version import __version__
+
+__all__ = ["__version__"]

@@ -1,0 +1,76 @@
+"""The ``visiodometry`` command line.
+
+One subcommand per verb. A verb's module is imported only when that verb is used, so
+``visiodometry --help`` starts instantly. Each verb module provides
+``add_arguments(parser)`` and ``run(args) -> int``.
+
+Expected problems (a missing file, a bad topic, an invalid field) are
+:class:`calibration.errors.VisiodometryError`: they print one line and exit with status 1.
+Anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from visiodometry._version import __version__
+
+# verb -> (module, one-line help, example)
+VERBS: dict[str, tuple[str, str, str]] = {
+    "demo": (
+        "visiodometry.demo",
+        "run the built-in demonstration on built-in data",
+        "visiodometry demo -o visiodometry-demo",
+    ),
+}
+
+
+def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; only ``verb``'s module is imported to add its options."""
+    parser = argparse.ArgumentParser(
+        prog="visiodometry",
+        description="Dual ground-camera visiodometry fused with wheel odometry: trajectory "
+        "smoothing, slip reports and joint kinematic-extrinsic calibration.",
+    )
+    parser.add_argument("--version", action="version", version=f"visiodometry {__version__}")
+    sub = parser.add_subparsers(dest="verb", metavar="COMMAND")
+    for name, (module, help_text, example) in VERBS.items():
+        p = sub.add_parser(
+            name,
+            help=help_text,
+            description=help_text,
+            epilog=f"example:\n  {example}",
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        p.set_defaults(_module=module)
+        if name == verb:
+            importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    verb = next((a for a in args_list if not a.startswith("-")), None)
+    parser = build_parser(verb if verb in VERBS else None)
+    args = parser.parse_args(args_list)
+    if args.verb is None:
+        parser.print_help()
+        return 2
+
+    from calibration.errors import VisiodometryError
+
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except VisiodometryError as err:
+        print(f"visiodometry {args.verb}: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"visiodometry {args.verb}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
