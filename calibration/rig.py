@@ -146,6 +146,44 @@ class Camera:
         """Image shift in pixels of a V-frame displacement ``(..., 2)``."""
         return np.asarray(np.asarray(shift_m, dtype=float) @ self.ground_to_pixel.T)
 
+    def shift_for_motion(self, vis_motion: npt.ArrayLike) -> Array:
+        """The image shift (pixels) this camera sees when V moves by ``vis_motion``.
+
+        ``vis_motion`` is ``(..., 3)``: the pose of V at frame k+1 in V at frame k. Phase
+        correlation is symmetric in its two frames, so under rotation it measures the
+        displacement of the ground point that lies at the scene origin *midway* between
+        the frames: at ``O - m/2`` in frame k and ``O + m/2`` in frame k+1 (both in V), with
+        ``O - m/2 = R (O + m/2) + t``. Solved for ``m``::
+
+            m = -2 (I + R^T)^-1 (O - R^T (O - t))
+
+        Without rotation this is ``-R^T t`` for every camera, the classic shift; with
+        rotation it differs from the displacement at the image centre by about
+        ``theta * |m| / 2``. See :func:`midpoint_points` for the inverse use.
+        """
+        motion = np.asarray(vis_motion, dtype=float)
+        th = motion[..., 2]
+        c, s = np.cos(th), np.sin(th)
+        o = self.origin_m
+        dx, dy = o[0] - motion[..., 0], o[1] - motion[..., 1]
+        # w = O - R^T (O - t)
+        wx = o[0] - (c * dx + s * dy)
+        wy = o[1] - (-s * dx + c * dy)
+        # (I + R^T) = [[1 + c, s], [-s, 1 + c]], inverse = [[1 + c, -s], [s, 1 + c]] / det
+        det = (1.0 + c) ** 2 + s**2
+        mx = -2.0 * ((1.0 + c) * wx - s * wy) / det
+        my = -2.0 * (s * wx + (1.0 + c) * wy) / det
+        return self.metric_to_shift(np.stack([mx, my], axis=-1))
+
+    def midpoint_points(self, shift_px: npt.ArrayLike) -> tuple[Array, Array]:
+        """The V-frame points ``(O - m/2, O + m/2)`` of a measured shift, ``m = A s``.
+
+        The first is the point's position in frame k, the second in frame k+1; a V-frame
+        motion ``(R, t)`` satisfies ``first = R @ second + t`` for every camera.
+        """
+        m = self.shift_to_metric(shift_px)
+        return self.origin_m - 0.5 * m, self.origin_m + 0.5 * m
+
 
 @dataclass(frozen=True)
 class Wheels:

@@ -179,3 +179,27 @@ def test_save_does_not_destroy_on_failure(tmp_path: Path, monkeypatch: pytest.Mo
         rigmod.save_rig(default_rig(), path)
     assert path.read_text() == before
     assert dump_rig(default_rig()) == before
+
+
+def test_shift_for_motion_midpoint_model() -> None:
+    rng = np.random.default_rng(5)
+    cam = Camera.from_parameters(
+        "c", scale_m_per_px=1e-4, aspect=PAL_ASPECT, yaw_rad=0.7, origin_m=(0.02, -0.45)
+    )
+    for _ in range(50):
+        motion = np.array([*rng.normal(scale=0.004, size=2), rng.uniform(-0.03, 0.03)])
+        s = cam.shift_for_motion(motion)
+        a, b = cam.midpoint_points(s)
+        R = np.array(
+            [[np.cos(motion[2]), -np.sin(motion[2])], [np.sin(motion[2]), np.cos(motion[2])]]
+        )
+        np.testing.assert_allclose(a, R @ b + motion[:2], atol=1e-15)
+        np.testing.assert_allclose((a + b) / 2, cam.origin_m, atol=1e-15)
+
+
+def test_shift_for_pure_translation_is_content_moving_backwards() -> None:
+    cam = Camera.from_parameters("c", scale_m_per_px=1e-4, origin_m=(0.0, -0.48))
+    # V moves 1 mm forward (+x): ground content moves 10 px towards -u in the image
+    np.testing.assert_allclose(cam.shift_for_motion([1e-3, 0.0, 0.0]), [-10.0, 0.0], atol=1e-12)
+    # V moves 1 mm left (+y): content moves towards -y on the ground, +v (down) in the image
+    np.testing.assert_allclose(cam.shift_for_motion([0.0, 1e-3, 0.0]), [0.0, 10.0], atol=1e-12)
