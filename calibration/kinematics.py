@@ -100,3 +100,19 @@ def ticks_to_angle(ticks: npt.ArrayLike, ticks_per_rev: float, counter_bits: int
     if cum.size == 0:
         return np.zeros(0)
     return np.asarray((cum - cum[0]) * (2.0 * np.pi / ticks_per_rev), dtype=float)
+
+
+def slip_ratio(ds_encoder_m: npt.ArrayLike, ds_ground_m: npt.ArrayLike) -> Array:
+    """Longitudinal slip ratio of a wheel, the one definition every layer uses.
+
+    ``(ds_encoder - ds_ground) / max(|ds_encoder|, |ds_ground|)``: the usual tyre slip
+    (traction: ``(omega r - v) / (omega r)``; braking: ``(omega r - v) / v``) made symmetric.
+    Positive when the wheel spins (rolls more than the ground moved under it), negative when
+    it slides or is dragged (rolls less); within ``[-1, 1]`` unless the two have opposite
+    signs. Zero where neither moved.
+    """
+    enc = np.asarray(ds_encoder_m, dtype=float)
+    gnd = np.asarray(ds_ground_m, dtype=float)
+    scale = np.maximum(np.abs(enc), np.abs(gnd))
+    safe = np.where(scale > 0, scale, 1.0)
+    return np.asarray(np.where(scale > 0, (enc - gnd) / safe, 0.0), dtype=float)

@@ -82,3 +82,17 @@ def test_ticks_to_angle() -> None:
 def test_unwrap_counter_rejects_2d() -> None:
     with pytest.raises(InputError, match="1-D"):
         kinematics.unwrap_counter(np.zeros((2, 2)), 16)
+
+
+def test_slip_ratio_signs_and_inverse() -> None:
+    # spinning: the encoder rolls 10 cm while the ground moves 9 cm -> +10 %
+    assert kinematics.slip_ratio(0.10, 0.09) == pytest.approx(0.10)
+    # sliding: the ground moves 10 cm while the encoder shows 9 cm -> -10 %
+    assert kinematics.slip_ratio(0.09, 0.10) == pytest.approx(-0.10)
+    assert kinematics.slip_ratio(0.0, 0.0) == 0.0
+    # spin in place: all of the rolling is slip
+    assert kinematics.slip_ratio(0.05, 0.0) == pytest.approx(1.0)
+    s = np.linspace(-0.9, 0.9, 19)
+    enc = np.where(s > 0, 1.0, 1.0 + s)
+    gnd = np.where(s > 0, 1.0 - s, 1.0)
+    np.testing.assert_allclose(kinematics.slip_ratio(enc, gnd), s, atol=1e-15)
