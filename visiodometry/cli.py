@@ -47,7 +47,10 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
         )
         p.set_defaults(_module=module)
         if name == verb:
+            from visiodometry.config import add_config_option
+
             importlib.import_module(module).add_arguments(p)
+            add_config_option(p)
     return parser
 
 
@@ -61,8 +64,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
     from calibration.errors import VisiodometryError
+    from visiodometry.config import resolve
 
     try:
+        args._settings = resolve(args)
         return int(importlib.import_module(args._module).run(args) or 0)
     except VisiodometryError as err:
         print(f"visiodometry {args.verb}: error: {err}", file=sys.stderr)

@@ -1,0 +1,52 @@
+"""Layered configuration: defaults < config file < flags, and one-line errors."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+import yaml
+
+from calibration.errors import ConfigError
+from visiodometry.config import add_config_option, dump_settings, resolve
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser()
+    p.add_argument("recording")
+    p.add_argument("--max-speed", type=float, default=0.5)
+    p.add_argument("--camera-topics", default=None)
+    p.add_argument("--quiet", action="store_true")
+    add_config_option(p)
+    p.set_defaults(verb="smooth")
+    return p
+
+
+def test_defaults_then_file_then_flags(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("max-speed: 0.8\nsmooth:\n  quiet: true\n")
+    args = parser().parse_args(["rec.bag", "--config", str(cfg)])
+    settings = resolve(args)
+    assert args.max_speed == 0.8 and args.quiet is True and args.camera_topics is None
+    args = parser().parse_args(["rec.bag", "--config", str(cfg), "--max-speed", "0.3"])
+    resolve(args)
+    assert args.max_speed == 0.3
+    # the written configuration loads back to the same settings
+    out = tmp_path / "resolved.yaml"
+    out.write_text(dump_settings("smooth", settings))
+    again = parser().parse_args(["rec.bag", "--config", str(out)])
+    assert resolve(again) == settings
+    assert yaml.safe_load(out.read_text())["smooth"]["recording"] == "rec.bag"
+
+
+def test_unknown_or_mistyped_keys_are_one_line_errors(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("max-sped: 0.8\n")
+    with pytest.raises(ConfigError, match=r"c.yaml: max-sped: unknown option for 'smooth'"):
+        resolve(parser().parse_args(["r", "--config", str(cfg)]))
+    cfg.write_text("max-speed: fast\n")
+    with pytest.raises(ConfigError, match=r"max-speed: expected a number"):
+        resolve(parser().parse_args(["r", "--config", str(cfg)]))
+    with pytest.raises(ConfigError, match="configuration file not found"):
+        resolve(parser().parse_args(["r", "--config", str(tmp_path / "none.yaml")]))
