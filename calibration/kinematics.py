@@ -108,11 +108,12 @@ def slip_ratio(ds_encoder_m: npt.ArrayLike, ds_ground_m: npt.ArrayLike) -> Array
     ``(ds_encoder - ds_ground) / max(|ds_encoder|, |ds_ground|)``: the usual tyre slip
     (traction: ``(omega r - v) / (omega r)``; braking: ``(omega r - v) / v``) made symmetric.
     Positive when the wheel spins (rolls more than the ground moved under it), negative when
-    it slides or is dragged (rolls less); within ``[-1, 1]`` unless the two have opposite
-    signs. Zero where neither moved.
+    it slides or is dragged (rolls less), in either direction of travel: the denominator is
+    the larger of the two *signed* distances, so ``slip_ratio(-e, -g) == slip_ratio(e, g)``.
+    Within ``[-1, 1]`` unless the two have opposite signs. Zero where neither moved.
     """
     enc = np.asarray(ds_encoder_m, dtype=float)
     gnd = np.asarray(ds_ground_m, dtype=float)
-    scale = np.maximum(np.abs(enc), np.abs(gnd))
-    safe = np.where(scale > 0, scale, 1.0)
-    return np.asarray(np.where(scale > 0, (enc - gnd) / safe, 0.0), dtype=float)
+    ref = np.where(np.abs(enc) >= np.abs(gnd), enc, gnd)
+    safe = np.where(ref != 0, ref, 1.0)
+    return np.asarray(np.where(ref != 0, (enc - gnd) / safe, 0.0), dtype=float)

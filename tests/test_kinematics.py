@@ -96,3 +96,15 @@ def test_slip_ratio_signs_and_inverse() -> None:
     enc = np.where(s > 0, 1.0, 1.0 + s)
     gnd = np.where(s > 0, 1.0 - s, 1.0)
     np.testing.assert_allclose(kinematics.slip_ratio(enc, gnd), s, atol=1e-15)
+
+
+def test_slip_ratio_keeps_its_sign_when_driving_backwards() -> None:
+    # reversing 10 cm on the encoder while the ground moves 9 cm back is still spinning
+    assert kinematics.slip_ratio(-0.10, -0.09) == pytest.approx(0.10)
+    assert kinematics.slip_ratio(-0.09, -0.10) == pytest.approx(-0.10)
+    assert kinematics.slip_ratio(-0.05, 0.0) == pytest.approx(1.0)
+    rng = np.random.default_rng(3)
+    enc, gnd = rng.normal(size=50), rng.normal(size=50)
+    np.testing.assert_allclose(
+        kinematics.slip_ratio(-enc, -gnd), kinematics.slip_ratio(enc, gnd), atol=1e-15
+    )

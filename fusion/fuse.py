@@ -1,0 +1,429 @@
+"""Streaming fusion: wheel odometry, slip detection and the smoother, wired together.
+
+Per exteroceptive step: the wheel odometry between its stamps (:mod:`fusion.wheels`), the
+slip measurements and detector (:mod:`fusion.slip`), then the smoother (:mod:`fusion.smoother`)
+gets the exteroceptive factor (when valid) and the wheel factor. A wheel factor whose wheel
+the detector finds slipping is down-weighted: the slipping wheel's distance variance (or the
+skid allowance, for lateral skid) is multiplied by ``slip_variance_scale``, so the factor
+keeps the other wheel's information and stops pulling the estimate with the slipping one.
+When a channel switches on, the wheel factors of the steps it covers retroactively are
+replaced at once; the steps after it enter the graph already down-weighted.
+
+Bad input (skipped and counted in ``problems``, or with ``strict=True`` an
+:class:`calibration.errors.InputError` naming the step):
+
+* a step that does not end after it starts, or that starts before the previous one ended
+  (non-monotonic stamps): skipped;
+* a valid step whose motion or covariance has NaN/inf entries, or whose covariance is not
+  symmetric positive definite: used as an invalid step (wheels only);
+* a step without wheel data (no encoder readings around its stamps): exteroceptive factor
+  only, no slip test;
+* a gap between steps (the next starts after the previous ended): bridged by a wheel-only
+  step;
+* a step with neither a usable exteroceptive motion nor wheel data breaks the chain: always
+  an error naming the step.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from calibration.errors import InputError
+from calibration.rig import Wheels
+from fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
+from fusion.smoother import Smoother, Trajectory
+from fusion.steps import InputProblems, MotionSteps, covariances_ok, motion_problem
+from fusion.wheels import WheelNoise, WheelOdometry, WheelSteps, wheel_motion_covariance
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass
+class FusionResult:
+    """What a fused run produced.
+
+    ``trajectory``: fused poses with covariances (pose ``k`` at ``stamps_ns[k]``);
+    ``intervals``: slip intervals; ``steps``: the per-step slip table (columns of
+    :meth:`fusion.slip.SlipDetector.step_table` plus ``input_index``, the index of the input
+    step, -1 for bridging steps); ``wheel_motion`` and ``ext_motion`` ``(n, 3)`` per-step
+    motions (NaN where missing) for wheel-only and exteroceptive-only comparisons;
+    ``problems``: skipped or degraded input; ``replaced_factors``: wheel factors
+    down-weighted after the fact.
+    """
+
+    trajectory: Trajectory
+    intervals: list[SlipInterval]
+    steps: dict[str, npt.NDArray[Any]]
+    wheel_motion: Array
+    ext_motion: Array
+    problems: InputProblems
+    replaced_factors: int = 0
+    downweighted_steps: int = 0
+    config: dict[str, Any] = field(default_factory=dict)
+
+
+class _Rows:
+    """Growable per-step rows of several named columns."""
+
+    def __init__(self) -> None:
+        self.cols: dict[str, list[npt.NDArray[Any]]] = {}
+
+    def add(self, **cols: npt.NDArray[Any]) -> None:
+        for k, v in cols.items():
+            self.cols.setdefault(k, []).append(v)
+
+    def get(self, key: str, shape: tuple[int, ...], dtype: Any = float) -> npt.NDArray[Any]:
+        parts = self.cols.get(key)
+        if not parts:
+            return np.zeros((0, *shape), dtype=dtype)
+        return np.concatenate(parts)
+
+
+class Fuser:
+    """Wheel odometry + exteroceptive steps -> fused trajectory and slip intervals.
+
+    Parameters
+    ----------
+    wheels
+        Wheel radii, wheelbase, encoder resolution.
+    noise
+        Wheel noise model (:class:`fusion.wheels.WheelNoise`).
+    slip
+        Slip detector options (:class:`fusion.slip.SlipConfig`).
+    mode, lag_s, factorization, wheel_kernel
+        Smoother options (:class:`fusion.smoother.Smoother`).
+    reweight
+        Down-weight wheel factors of slipping wheels (default True).
+    slip_variance_scale
+        Variance multiplier for a slipping wheel (or the skid allowance).
+    strict
+        Raise on bad input instead of skipping and counting.
+    start_pose, start_cov
+        Prior on the first pose (default: the origin, almost exactly).
+    progress
+        Show a progress bar (stderr) for large blocks of steps.
+    """
+
+    def __init__(
+        self,
+        wheels: Wheels,
+        *,
+        noise: WheelNoise | None = None,
+        slip: SlipConfig | None = None,
+        mode: str = "fixed_lag",
+        lag_s: float = 3.0,
+        factorization: str = "QR",
+        wheel_kernel: tuple[str, float] | None = None,
+        reweight: bool = True,
+        slip_variance_scale: float = 1e4,
+        strict: bool = False,
+        start_pose: npt.ArrayLike = (0.0, 0.0, 0.0),
+        start_cov: npt.ArrayLike | None = None,
+        progress: bool = False,
+    ) -> None:
+        self.wheels = wheels
+        self.odometry = WheelOdometry(wheels, noise=noise)
+        self.detector = SlipDetector(config=slip)
+        longest = max(self.detector.config.scales_s)
+        if mode == "fixed_lag" and lag_s <= 2.0 * longest:
+            raise InputError(
+                f"fuser: lag_s ({lag_s} s) must exceed twice the longest slip window "
+                f"({longest} s) so that slipping wheel factors can be replaced"
+            )
+        self.smoother = Smoother(
+            mode=mode, lag_s=lag_s, factorization=factorization, wheel_kernel=wheel_kernel
+        )
+        self.reweight = reweight
+        self.slip_variance_scale = float(slip_variance_scale)
+        self.strict = strict
+        self.progress = progress
+        self._start_pose = np.asarray(start_pose, dtype=float)
+        self._start_cov = None if start_cov is None else np.asarray(start_cov, dtype=float)
+        self.problems = InputProblems()
+        self._rows = _Rows()
+        self._n_input = 0
+        self._last_end: int | None = None
+        # Recent wheel steps (for re-building down-weighted factors): step -> data.
+        self._wheel_data: dict[int, tuple[Array, Array, float, Array]] = {}
+        self._inflated: dict[int, set[int]] = {}
+        self.downweighted_steps = 0
+        self._config = {
+            "mode": mode,
+            "lag_s": lag_s,
+            "factorization": factorization,
+            "reweight": reweight,
+            "slip_variance_scale": slip_variance_scale,
+            "wheel_kernel": wheel_kernel,
+        }
+
+    # ------------------------------------------------------------------ input
+
+    def add_wheel_samples(
+        self, stamps_ns: npt.ArrayLike, left_rad: npt.ArrayLike, right_rad: npt.ArrayLike
+    ) -> None:
+        """Encoder readings as unwrapped wheel angles (add them before the steps they cover)."""
+        self.odometry.add_samples(stamps_ns, left_rad, right_rad)
+
+    def add_wheel_ticks(
+        self, stamps_ns: npt.ArrayLike, left_ticks: npt.ArrayLike, right_ticks: npt.ArrayLike
+    ) -> None:
+        """Encoder readings as raw (wrapping) counter values."""
+        self.odometry.add_ticks(stamps_ns, left_ticks, right_ticks)
+
+    def add_step(
+        self,
+        stamp_ns_start: int,
+        stamp_ns_end: int,
+        motion: npt.ArrayLike,
+        cov: npt.ArrayLike,
+        valid: bool = True,
+    ) -> None:
+        """One exteroceptive step (conventions in :mod:`fusion.steps`)."""
+        m = np.asarray(motion, dtype=float).reshape(1, -1)
+        c = np.asarray(cov, dtype=float).reshape(1, *np.shape(cov))
+        if m.shape != (1, 3) or c.shape != (1, 3, 3):
+            raise InputError(
+                f"step {self._n_input}: motion must have 3 entries and cov be 3x3, got "
+                f"{np.shape(motion)} and {np.shape(cov)}"
+            )
+        self.add_steps(
+            MotionSteps(
+                np.array([stamp_ns_start], dtype=np.int64),
+                np.array([stamp_ns_end], dtype=np.int64),
+                m,
+                c,
+                np.array([valid]),
+            )
+        )
+
+    def _bad(self, reason: str, message: str) -> None:
+        if self.strict:
+            raise InputError(message)
+        self.problems.note(reason, message)
+
+    def _screen(self, steps: MotionSteps) -> MotionSteps:
+        """Accepted steps (bridging gaps, skipping disordered ones); records input indices."""
+        s_out: list[int] = []
+        e_out: list[int] = []
+        m_out: list[Array] = []
+        c_out: list[Array] = []
+        v_out: list[bool] = []
+        idx_out: list[int] = []
+        nan3 = np.full(3, np.nan)
+        eye = np.eye(3)
+        last = self._last_end
+        fine = np.isfinite(steps.motion).all(axis=1) & covariances_ok(steps.cov)
+        for i in range(len(steps)):
+            k = self._n_input + i
+            a, b = int(steps.stamp_ns_start[i]), int(steps.stamp_ns_end[i])
+            if b <= a:
+                self._bad(
+                    "step stamps not increasing",
+                    f"step {k}: ends at {b} ns, not after its start at {a} ns; step skipped",
+                )
+                continue
+            if last is not None and a < last:
+                self._bad(
+                    "step stamps not monotonic",
+                    f"step {k}: starts at {a} ns, before the previous step ended at {last} ns; "
+                    "step skipped",
+                )
+                continue
+            if last is not None and a > last:
+                self.problems.note(
+                    "gap bridged by wheels",
+                    f"step {k}: starts {(a - last) * 1e-9:.3f} s after the previous step ended; "
+                    "gap bridged by wheel odometry",
+                )
+                s_out.append(last)
+                e_out.append(a)
+                m_out.append(nan3)
+                c_out.append(eye)
+                v_out.append(False)
+                idx_out.append(-1)
+            valid = bool(steps.valid[i])
+            if valid and not fine[i]:
+                problem = motion_problem(steps.motion[i], steps.cov[i])
+                if problem is not None:
+                    self._bad(
+                        "invalid motion or covariance",
+                        f"step {k}: {problem}; used as an invalid step (wheels only)",
+                    )
+                    valid = False
+            s_out.append(a)
+            e_out.append(b)
+            m_out.append(steps.motion[i])
+            c_out.append(steps.cov[i])
+            v_out.append(valid)
+            idx_out.append(k)
+            last = b
+        self._n_input += len(steps)
+        self._last_end = last
+        self._block_index = np.array(idx_out, dtype=np.int64)
+        return MotionSteps(
+            np.array(s_out, dtype=np.int64),
+            np.array(e_out, dtype=np.int64),
+            np.array(m_out, dtype=float).reshape(-1, 3),
+            np.array(c_out, dtype=float).reshape(-1, 3, 3),
+            np.array(v_out, dtype=bool),
+        )
+
+    def add_steps(self, steps: MotionSteps) -> None:
+        """A block of exteroceptive steps, in time order (vectorised where possible)."""
+        block = self._screen(steps)
+        n = len(block)
+        if n == 0:
+            return
+        wheel = self.odometry.steps(block.stamp_ns_start, block.stamp_ns_end)
+        base = self.detector.n_steps
+        for jj in np.flatnonzero(~wheel.has_data):
+            j = int(jj)
+            k = int(self._block_index[j])
+            if not block.valid[j]:
+                raise InputError(
+                    f"step {k if k >= 0 else 'bridging ' + str(base + j)}: neither a valid "
+                    "exteroceptive motion nor wheel data "
+                    f"({int(block.stamp_ns_start[j])}-{int(block.stamp_ns_end[j])} ns); the "
+                    "pose chain cannot continue"
+                )
+            self._bad(
+                "no wheel data",
+                f"step {k}: no wheel readings around {int(block.stamp_ns_start[j])}-"
+                f"{int(block.stamp_ns_end[j])} ns; exteroceptive factor only",
+            )
+        meas = measure(block, wheel, self.wheels.wheelbase_m)
+        decisions = self.detector.add(meas)
+        if self.smoother.n_poses == 0:
+            self.smoother.start(int(block.stamp_ns_start[0]), self._start_pose, self._start_cov)
+        iterator: Iterable[int] = range(n)
+        if self.progress and n > 2000:
+            from tqdm import tqdm
+
+            iterator = tqdm(iterator, total=n, desc="fusion", unit="step", file=sys.stderr)
+        wvar = wheel.var_m2
+        for j in iterator:
+            step, triggers, on = decisions[j]
+            self._insert(step, j, block, wheel, wvar, on)
+            if self.reweight:
+                for trig in triggers:
+                    for s in range(trig.first, trig.last):
+                        self._inflate(s, trig.channel)
+        self._rows.add(
+            input_index=self._block_index,
+            wheel_motion=wheel.motion,
+            ext_motion=np.where(block.valid[:, None], block.motion, np.nan),
+        )
+        self._prune_wheel_data()
+
+    def _wheel_cov(self, step: int) -> tuple[Array, Array]:
+        ds, var, lat, _ = self._wheel_data[step]
+        var = var.copy()
+        scale = self.slip_variance_scale
+        for c in self._inflated.get(step, ()):
+            if c < 2:
+                var[c] *= scale
+            else:
+                lat = lat * scale
+        m, c_ = wheel_motion_covariance(
+            ds[None], var[None], np.array([lat]), self.wheels.wheelbase_m
+        )
+        return m[0], c_[0]
+
+    def _insert(
+        self,
+        step: int,
+        j: int,
+        block: MotionSteps,
+        wheel: WheelSteps,
+        wvar: Array,
+        on: tuple[bool, ...],
+    ) -> None:
+        wm = wc = None
+        if wheel.has_data[j]:
+            self._wheel_data[step] = (
+                wheel.ds_m[j].copy(),
+                wvar[j].copy(),
+                float(wheel.lateral_var_m2[j]),
+                wheel.motion[j],
+            )
+            channels = {c for c in range(3) if on[c]} if self.reweight else set()
+            if channels:
+                self._inflated[step] = channels
+                self.downweighted_steps += 1
+                wm, wc = self._wheel_cov(step)
+            else:
+                wm, wc = wheel.motion[j], wheel.cov[j]
+        em = ec = None
+        if block.valid[j]:
+            em, ec = block.motion[j], block.cov[j]
+        self.smoother.add_step(
+            int(block.stamp_ns_end[j]),
+            ext_motion=em,
+            ext_cov=ec,
+            wheel_motion=wm,
+            wheel_cov=wc,
+            validated=True,
+        )
+
+    def _inflate(self, step: int, channel: int) -> None:
+        if step not in self._wheel_data:
+            return
+        chans = self._inflated.setdefault(step, set())
+        if channel in chans:
+            return
+        if not chans:
+            self.downweighted_steps += 1
+        chans.add(channel)
+        m, c = self._wheel_cov(step)
+        self.smoother.replace_wheel_factor(step, m, c)
+
+    def _prune_wheel_data(self) -> None:
+        keep_from = self.detector.n_steps - 4096
+        if len(self._wheel_data) > 8192:
+            for s in [s for s in self._wheel_data if s < keep_from]:
+                self._wheel_data.pop(s, None)
+                self._inflated.pop(s, None)
+
+    # ------------------------------------------------------------------ output
+
+    def result(self) -> FusionResult:
+        """Close open slip intervals and collect the results."""
+        self.detector.finish()
+        intervals = self.detector.intervals()
+        table = self.detector.step_table(intervals)
+        table["input_index"] = self._rows.get("input_index", (), np.int64)
+        problems = self.odometry.problems.merged(self.problems)
+        return FusionResult(
+            trajectory=self.smoother.trajectory(),
+            intervals=intervals,
+            steps=table,
+            wheel_motion=self._rows.get("wheel_motion", (3,)),
+            ext_motion=self._rows.get("ext_motion", (3,)),
+            problems=problems,
+            replaced_factors=self.smoother.replaced,
+            downweighted_steps=self.downweighted_steps,
+            config=dict(self._config),
+        )
+
+
+def fuse_run(
+    wheels: Wheels,
+    steps: MotionSteps,
+    *,
+    stamps_ns: npt.ArrayLike,
+    left_rad: npt.ArrayLike,
+    right_rad: npt.ArrayLike,
+    **options: Any,
+) -> FusionResult:
+    """Batch convenience: all wheel readings and steps at once (options as :class:`Fuser`)."""
+    fuser = Fuser(wheels, **options)
+    fuser.add_wheel_samples(stamps_ns, left_rad, right_rad)
+    fuser.add_steps(steps)
+    return fuser.result()

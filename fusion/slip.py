@@ -1,0 +1,743 @@
+"""Slip detection: disagreement between the wheels and an exteroceptive odometry source.
+
+Definitions (per step, DESIGN.md "Wheels, slip, fusion"):
+
+* The exteroceptive motion ``M`` implies the arc length travelled by each wheel's contact
+  point and a sideways skid, ``(g_left, g_right, skid) = contact_distances(M)``
+  (:func:`calibration.kinematics.contact_distances`, the exact inverse of the arc model).
+* Slip of wheel ``w`` is ``s_w = ds_w - g_w``: encoder distance minus ground distance,
+  positive when the wheel spins, negative when it slides or is dragged. Wheels cannot
+  measure sideways motion, so ``skid`` itself is the lateral slip (the contact points lie on
+  the axle, so they skid alike: lateral skid belongs to both wheels).
+* The step's disagreement is the Mahalanobis distance ``d2 = e^T C^-1 e`` of
+  ``e = (s_left, s_right, -skid)`` under ``C = C_wheels + J C_ext J^T`` (``J`` the Jacobian of
+  the contact distances in the step's local coordinates, by central differences of the
+  foundation's own function), against a chi-square bound with 3 degrees of freedom
+  (:func:`fusion.stats.chi2_sf`).
+
+Encoder quantisation makes single steps noisy (one tick, about 1.2 mm, is 10% of a 40 ms
+step at 0.3 m/s), but the error of a *sum* of steps is only that of the window's two
+endpoint readings. So each channel (left, right, lateral) is tested over sliding windows of
+several lengths (``SlipConfig.scales_s``): ``z^2 = (sum s)^2 / var`` with
+``var = q(start) + q(end) + sum(rolling + exteroceptive variance)``. Small sustained slip
+accumulates in the long windows, large slip shows in the short ones at once.
+
+Hysteresis turns the test into intervals: a channel switches on when the largest ``z^2``
+over the scales exceeds the chi-square bound at ``alpha_on`` (1 dof) and off after
+``hold_s`` below the bound at ``alpha_off``. The interval's ends are then refined to the
+sub-interval that maximises the likelihood ratio of a mean shift, ``(sum s)^2 / sum var``
+(a scan statistic), so that the long windows do not smear the ends. Same-kind intervals of
+the two wheels that overlap are merged into one interval on both wheels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from calibration import kinematics, se2
+from calibration.errors import InputError
+from fusion.stats import chi2_isf, chi2_sf
+from fusion.steps import MotionSteps, covariances_ok
+from fusion.wheels import WheelSteps
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+CHANNELS = ("left", "right", "lateral")
+
+
+@dataclass(frozen=True)
+class SlipConfig:
+    """Options of the slip detector (module docstring).
+
+    Attributes
+    ----------
+    scales_s
+        Window lengths in seconds (each window holds the steps that end within it).
+    alpha_on, alpha_off
+        Tail probabilities of the switch-on and switch-off bounds (chi-square, 1 dof).
+    alpha_step
+        Tail probability below which a single step is flagged as disagreeing (3 dof).
+    hold_s
+        Time below the switch-off bound before an interval closes.
+    merge_gap_s
+        Intervals of one channel closer than this are merged.
+    peak_window_s
+        Window over which the peak slip ratio is measured.
+    scale_memory_m
+        Travel over which the per-wheel encoder scale is re-estimated from slip-free steps
+        (absorbs small wheel radius errors); ``0`` disables it.
+    """
+
+    scales_s: tuple[float, ...] = (0.04, 0.12, 0.2, 0.4, 1.0)
+    alpha_on: float = 1e-6
+    alpha_off: float = 1e-2
+    alpha_step: float = 1e-3
+    hold_s: float = 0.12
+    merge_gap_s: float = 0.2
+    peak_window_s: float = 0.2
+    scale_memory_m: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not self.scales_s or any(not (s > 0 and math.isfinite(s)) for s in self.scales_s):
+            raise InputError("slip config: scales_s must be positive durations in seconds")
+        for name in ("alpha_on", "alpha_off", "alpha_step"):
+            a = getattr(self, name)
+            if not 0 < a < 1:
+                raise InputError(f"slip config: {name} must lie in (0, 1), got {a!r}")
+        if self.alpha_off < self.alpha_on:
+            raise InputError("slip config: alpha_off must be >= alpha_on (hysteresis)")
+
+
+@dataclass(frozen=True, eq=False)
+class SlipMeasurements:
+    """Per-step slip quantities (arrays with a leading step axis; NaN where not usable).
+
+    ``slip_m`` ``(n, 2)``: encoder minus ground distance (left, right); ``ground_m`` and
+    ``encoder_m`` ``(n, 2)``; ``skid_m`` ``(n,)`` sideways skid; ``path_m`` ``(n,)`` distance
+    travelled by the robot origin; ``var_m2`` ``(n, 3)``: per-step variance of each channel
+    that adds up over a window (rolling noise, skid allowance and the exteroceptive part);
+    ``quant_start_m2``, ``quant_end_m2`` ``(n, 2)``: endpoint quantisation variances;
+    ``d2`` and ``p_value`` ``(n,)``: the joint 3-dof test; ``usable`` ``(n,)``.
+    """
+
+    stamp_ns_start: IntArray
+    stamp_ns_end: IntArray
+    encoder_m: Array
+    ground_m: Array
+    slip_m: Array
+    skid_m: Array
+    path_m: Array
+    var_m2: Array
+    quant_start_m2: Array
+    quant_end_m2: Array
+    d2: Array
+    p_value: Array
+    usable: BoolArray
+
+    def __len__(self) -> int:
+        return int(self.usable.shape[0])
+
+
+def contact_jacobian(motion: Array, wheelbase_m: float, *, h: float = 1e-6) -> Array:
+    """``(n, 3, 3)`` Jacobian of ``(g_left, g_right, skid)`` in local coordinates of ``motion``.
+
+    Central differences of :func:`calibration.kinematics.contact_distances` along
+    ``motion * Exp(+-h e_i)``: the foundation's definition, differentiated, not re-derived.
+    """
+    n = motion.shape[0]
+    J = np.empty((n, 3, 3))
+    for i in range(3):
+        d = np.zeros((n, 3))
+        d[:, i] = h
+        plus = kinematics.contact_distances(se2.compose(motion, se2.expmap(d)), wheelbase_m)
+        minus = kinematics.contact_distances(se2.compose(motion, se2.expmap(-d)), wheelbase_m)
+        for r in range(3):
+            J[:, r, i] = (plus[r] - minus[r]) / (2.0 * h)
+    return J
+
+
+def measure(ext: MotionSteps, wheel: WheelSteps, wheelbase_m: float) -> SlipMeasurements:
+    """Per-step slip, skid, their variances and the joint Mahalanobis test (vectorised).
+
+    A step is usable when it is valid, its motion and covariance are finite and the
+    covariance positive definite, and the wheels have data for it.
+    """
+    n = len(ext)
+    if len(wheel) != n:
+        raise InputError(f"slip: {n} exteroceptive steps but {len(wheel)} wheel steps")
+    ok = ext.valid & wheel.has_data & np.all(np.isfinite(ext.motion), axis=1)
+    ok &= covariances_ok(ext.cov)
+    nan2 = np.full((n, 2), np.nan)
+    ground, slip, enc = nan2.copy(), nan2.copy(), nan2.copy()
+    skid, path = np.full(n, np.nan), np.full(n, np.nan)
+    var = np.full((n, 3), np.nan)
+    qs, qe = nan2.copy(), nan2.copy()
+    d2 = np.full(n, np.nan)
+    idx = np.flatnonzero(ok)
+    if idx.size:
+        m = ext.motion[idx]
+        gl, gr, lat = kinematics.contact_distances(m, wheelbase_m)
+        J = contact_jacobian(m, wheelbase_m)
+        C_ext = np.einsum("nij,njk,nlk->nil", J, ext.cov[idx], J)
+        ground[idx] = np.stack([gl, gr], axis=1)
+        enc[idx] = wheel.ds_m[idx]
+        slip[idx] = enc[idx] - ground[idx]
+        skid[idx] = lat
+        path[idx] = np.abs(se2.logmap(m)[:, 0])
+        qs[idx], qe[idx] = wheel.quant_var_start_m2[idx], wheel.quant_var_end_m2[idx]
+        acc = np.empty((idx.size, 3))
+        acc[:, :2] = wheel.dist_var_m2[idx] + np.stack([C_ext[:, 0, 0], C_ext[:, 1, 1]], axis=1)
+        acc[:, 2] = wheel.lateral_var_m2[idx] + C_ext[:, 2, 2]
+        var[idx] = acc
+        C = C_ext.copy()
+        wv = wheel.var_m2[idx]
+        C[:, 0, 0] += wv[:, 0]
+        C[:, 1, 1] += wv[:, 1]
+        C[:, 2, 2] += wheel.lateral_var_m2[idx]
+        e = np.stack([slip[idx, 0], slip[idx, 1], -lat], axis=1)
+        d2[idx] = np.einsum("ni,ni->n", e, np.linalg.solve(C, e[:, :, None])[:, :, 0])
+    p = np.array([chi2_sf(float(x), 3) if math.isfinite(x) else math.nan for x in d2])
+    return SlipMeasurements(
+        ext.stamp_ns_start,
+        ext.stamp_ns_end,
+        enc,
+        ground,
+        slip,
+        skid,
+        path,
+        var,
+        qs,
+        qe,
+        d2,
+        p,
+        ok,
+    )
+
+
+@dataclass(frozen=True)
+class SlipInterval:
+    """One detected slip interval.
+
+    Attributes
+    ----------
+    start_ns, end_ns
+        Start of its first step and end of its last step.
+    wheels
+        ``("left",)``, ``("right",)`` or ``("left", "right")``.
+    kind
+        ``spin`` (wheel rolled more than the ground moved), ``slide`` (less) or ``lateral``.
+    peak_ratio, mean_ratio
+        Slip ratio (:func:`calibration.kinematics.slip_ratio`) at its largest over
+        ``peak_window_s`` and over the whole interval (averaged over the wheels); for
+        ``lateral``, skid per metre travelled.
+    displacement_lost_m
+        Distance the odometry lost: ``|sum(ds - g)|`` (mean over the wheels) or ``|sum skid|``.
+    lost_by_wheel_m
+        The same per wheel.
+    detected_ns
+        End stamp of the step at which the detector first switched on (causal latency).
+    first_step, last_step
+        Step indices of the interval (inclusive).
+    peak_z2
+        Largest windowed test statistic inside the interval.
+    """
+
+    start_ns: int
+    end_ns: int
+    wheels: tuple[str, ...]
+    kind: str
+    peak_ratio: float
+    mean_ratio: float
+    displacement_lost_m: float
+    lost_by_wheel_m: tuple[float, ...]
+    detected_ns: int
+    first_step: int
+    last_step: int
+    peak_z2: float
+
+    @property
+    def duration_s(self) -> float:
+        """Length in seconds."""
+        return (self.end_ns - self.start_ns) * 1e-9
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values for JSON."""
+        return {
+            "start_ns": self.start_ns,
+            "end_ns": self.end_ns,
+            "duration_s": self.duration_s,
+            "wheels": list(self.wheels),
+            "kind": self.kind,
+            "peak_ratio": self.peak_ratio,
+            "mean_ratio": self.mean_ratio,
+            "displacement_lost_m": self.displacement_lost_m,
+            "lost_by_wheel_m": dict(zip(self.wheels, self.lost_by_wheel_m)),
+            "detected_ns": self.detected_ns,
+            "first_step": self.first_step,
+            "last_step": self.last_step,
+            "peak_z2": self.peak_z2,
+        }
+
+
+@dataclass
+class _Raw:
+    """A channel interval before refinement."""
+
+    channel: int
+    first: int
+    last: int
+    detected: int
+    peak: float
+
+
+@dataclass
+class Trigger:
+    """A channel switching on: steps ``first..last`` are slipping on ``channel``."""
+
+    channel: int
+    first: int
+    last: int
+
+
+class _Store:
+    """Growable per-step arrays (amortised O(1) append, contiguous for vector work)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.cap = 0
+        self.arrays: dict[str, npt.NDArray[Any]] = {}
+
+    def extend(self, **cols: npt.NDArray[Any]) -> None:
+        m = next(iter(cols.values())).shape[0]
+        if self.n + m > self.cap:
+            cap = max(1024, 2 * (self.n + m))
+            for k, v in cols.items():
+                old = self.arrays.get(k)
+                new = np.empty((cap, *v.shape[1:]), dtype=v.dtype)
+                if old is not None:
+                    new[: self.n] = old[: self.n]
+                self.arrays[k] = new
+            self.cap = cap
+        for k, v in cols.items():
+            self.arrays[k][self.n : self.n + m] = v
+        self.n += m
+
+    def __getitem__(self, key: str) -> npt.NDArray[Any]:
+        return self.arrays[key][: self.n]
+
+
+class SlipDetector:
+    """Streaming slip detector with windowed accumulation and hysteresis.
+
+    Feed it per-step measurements in order (:meth:`add`, any block size); it returns the
+    channels that switched on (:class:`Trigger`), so a smoother can down-weight the affected
+    wheel factors at once, and keeps everything needed for the final intervals
+    (:meth:`intervals`) and the per-step table (:meth:`step_table`).
+    """
+
+    def __init__(self, *, config: SlipConfig | None = None) -> None:
+        self.config = config if config is not None else SlipConfig()
+        self.z2_on = chi2_isf(self.config.alpha_on, 1)
+        self.z2_off = chi2_isf(self.config.alpha_off, 1)
+        self._store = _Store()
+        # Running sums over the current run of usable steps, one list entry per step.
+        self._cum_s: list[tuple[float, float, float]] = []
+        self._cum_v: list[tuple[float, float, float]] = []
+        self._run_start: int = 0
+        self._on = [False, False, False]
+        self._below = [0, 0, 0]
+        self._open: list[_Raw | None] = [None, None, None]
+        self._raw: list[_Raw] = []
+        self._scale_ns = [round(s * 1e9) for s in self.config.scales_s]
+        self._hold_ns = round(self.config.hold_s * 1e9)
+        self._below_since: list[int | None] = [None, None, None]
+        # Encoder scale per wheel, with a prior worth one metre of travel at scale 1.
+        self._scale = [1.0, 1.0]
+        self._sg = [1.0, 1.0]
+        self._se = [1.0, 1.0]
+        self._adapt_next = 0
+
+    @property
+    def n_steps(self) -> int:
+        """Steps seen so far."""
+        return self._store.n
+
+    def channels_on(self) -> tuple[bool, bool, bool]:
+        """Whether each channel (left, right, lateral) is switched on now."""
+        return (self._on[0], self._on[1], self._on[2])
+
+    def add(self, meas: SlipMeasurements) -> list[tuple[int, list[Trigger], tuple[bool, ...]]]:
+        """Process steps in order; per step its index, new triggers and channels on after it."""
+        base = self._store.n
+        z2 = np.full((len(meas), 3), np.nan)
+        self._store.extend(
+            start=meas.stamp_ns_start,
+            end=meas.stamp_ns_end,
+            enc=meas.encoder_m,
+            ground=meas.ground_m,
+            slip=meas.slip_m,
+            skid=meas.skid_m,
+            path=meas.path_m,
+            var=meas.var_m2,
+            qs=meas.quant_start_m2,
+            qe=meas.quant_end_m2,
+            d2=meas.d2,
+            p=meas.p_value,
+            usable=meas.usable,
+            z2=z2,
+        )
+        out: list[tuple[int, list[Trigger], tuple[bool, ...]]] = []
+        st = self._store
+        starts, ends = st["start"], st["end"]
+        slip, skid, var = st["slip"], st["skid"], st["var"]
+        qs, qe, usable, z2all = st["qs"], st["qe"], st["usable"], st["z2"]
+        enc, ground = st["enc"], st["ground"]
+        for k in range(base, base + len(meas)):
+            triggers: list[Trigger] = []
+            stat = [math.nan, math.nan, math.nan]
+            best_w = [1, 1, 1]
+            if not usable[k]:
+                self._cum_s.clear()
+                self._cum_v.clear()
+                self._run_start = k + 1
+            else:
+                s0, s1, s2 = self._cum_s[-1] if self._cum_s else (0.0, 0.0, 0.0)
+                v0, v1, v2 = self._cum_v[-1] if self._cum_v else (0.0, 0.0, 0.0)
+                # Encoder scale adapted to the recent slip-free driving (a small wheel radius
+                # error would otherwise look like sustained slip over the long windows).
+                slip[k, 0] = self._scale[0] * enc[k, 0] - ground[k, 0]
+                slip[k, 1] = self._scale[1] * enc[k, 1] - ground[k, 1]
+                self._cum_s.append((s0 + slip[k, 0], s1 + slip[k, 1], s2 + skid[k]))
+                self._cum_v.append((v0 + var[k, 0], v1 + var[k, 1], v2 + var[k, 2]))
+                # Drop sums older than the longest window (one spare entry as the base).
+                n_run = k - self._run_start + 1
+                max_keep = int(max(self._scale_ns) / max(1, ends[k] - starts[k])) + 64
+                if len(self._cum_s) > 2 * max_keep:
+                    drop = len(self._cum_s) - max_keep
+                    del self._cum_s[:drop]
+                    del self._cum_v[:drop]
+                offset = k - len(self._cum_s) + 1  # step index of _cum_s[0]
+                end_k = int(ends[k])
+                for scale in self._scale_ns:
+                    a = int(
+                        np.searchsorted(
+                            starts[max(self._run_start, offset) : k + 1], end_k - scale - 1
+                        )
+                    )
+                    a += max(self._run_start, offset)
+                    a = min(a, k)
+                    w = k - a + 1
+                    if w > n_run:
+                        continue
+                    cs_hi, cv_hi = self._cum_s[k - offset], self._cum_v[k - offset]
+                    if a - 1 - offset >= 0 and a > self._run_start:
+                        cs_lo, cv_lo = self._cum_s[a - 1 - offset], self._cum_v[a - 1 - offset]
+                    else:
+                        cs_lo, cv_lo = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+                    for c in range(3):
+                        num = cs_hi[c] - cs_lo[c]
+                        den = cv_hi[c] - cv_lo[c]
+                        if c < 2:
+                            den += qs[a, c] + qe[k, c]
+                        z = num * num / den if den > 0 else 0.0
+                        if not (z <= stat[c]):  # also replaces NaN
+                            stat[c] = z
+                            best_w[c] = w
+                z2all[k] = stat
+            for c in range(3):
+                sc = stat[c]
+                if not self._on[c]:
+                    if sc == sc and sc > self.z2_on:
+                        self._on[c] = True
+                        self._below_since[c] = None
+                        first = k - best_w[c] + 1
+                        self._open[c] = _Raw(c, first, k, k, sc)
+                        triggers.append(Trigger(c, first, k))
+                else:
+                    raw = assert_raw(self._open[c])
+                    if sc == sc and sc > self.z2_off:
+                        raw.last = k
+                        raw.peak = max(raw.peak, sc)
+                        self._below_since[c] = None
+                    else:
+                        since = self._below_since[c]
+                        if since is None:
+                            self._below_since[c] = int(starts[k])
+                        elif int(ends[k]) - since >= self._hold_ns:
+                            self._close(c)
+            self._adapt_scale(k)
+            out.append((k, triggers, (self._on[0], self._on[1], self._on[2])))
+        return out
+
+    def _adapt_scale(self, k: int) -> None:
+        """Fold step ``k - delay`` into the per-wheel encoder scale if it was slip-free.
+
+        Ratio ``c_w = sum |g| / sum(sign(g) e)`` with exponential forgetting over
+        ``scale_memory_m`` of travel (the signs come from the precise ground distance, so
+        encoder quantisation telescopes instead of biasing the ratio as least squares
+        ``sum(g e) / sum(e^2)`` would), from steps old enough that every window containing
+        them has been tested, outside any interval (open or closed) of that wheel.
+        """
+        if self.config.scale_memory_m <= 0:
+            return
+        st = self._store
+        delay_ns = max(self._scale_ns) + self._hold_ns
+        while self._adapt_next <= k and st["end"][k] - st["end"][self._adapt_next] > delay_ns:
+            j = self._adapt_next
+            self._adapt_next += 1
+            if not st["usable"][j]:
+                continue
+            for w in (0, 1):
+                if self._in_interval(w, j):
+                    continue
+                e, g = float(st["enc"][j, w]), float(st["ground"][j, w])
+                sign = 1.0 if g >= 0 else -1.0
+                forget = math.exp(-abs(g) / self.config.scale_memory_m)
+                self._sg[w] = forget * self._sg[w] + abs(g)
+                self._se[w] = forget * self._se[w] + sign * e
+                if self._se[w] > 0:
+                    self._scale[w] = self._sg[w] / self._se[w]
+
+    def _in_interval(self, channel: int, step: int) -> bool:
+        raw = self._open[channel]
+        if raw is not None and step >= raw.first:
+            return True
+        for r in reversed(self._raw):
+            if r.channel == channel and r.first <= step <= r.last:
+                return True
+            if r.last < step - 10_000:
+                break
+        return False
+
+    def _close(self, c: int) -> None:
+        raw = self._open[c]
+        if raw is not None:
+            self._raw.append(raw)
+        self._open[c] = None
+        self._on[c] = False
+        self._below_since[c] = None
+
+    def finish(self) -> None:
+        """Close intervals still open at the end of the run."""
+        for c in range(3):
+            if self._on[c]:
+                self._close(c)
+
+    # ------------------------------------------------------------------ intervals
+
+    def _refine(self, raw: _Raw, lo_limit: int) -> tuple[int, int]:
+        """Sub-interval maximising ``(sum s)^2 / sum var`` near the raw ends."""
+        st = self._store
+        c = raw.channel
+        margin = max(
+            8,
+            int(max(self._scale_ns) / max(1, int(st["end"][raw.last] - st["start"][raw.last]))) + 4,
+        )
+        lo = max(lo_limit, raw.first - margin)
+        hi = raw.last
+        idx = np.arange(lo, hi + 1)
+        usable = st["usable"][idx]
+        if c < 2:
+            s = np.where(usable, st["slip"][idx, c], 0.0)
+            v = np.where(usable, st["var"][idx, c] + st["qs"][idx, c] + st["qe"][idx, c], 0.0)
+        else:
+            s = np.where(usable, st["skid"][idx], 0.0)
+            v = np.where(usable, st["var"][idx, 2], 0.0)
+        S = np.concatenate([[0.0], np.cumsum(s)])
+        V = np.concatenate([[0.0], np.cumsum(v)])
+        L = idx.size
+        span = margin + 8
+        a_cand = np.arange(0, min(L, (raw.first - lo) + span))
+        b_cand = np.arange(max(0, L - span - 1), L)
+        num = S[b_cand[None, :] + 1] - S[a_cand[:, None]]
+        den = V[b_cand[None, :] + 1] - V[a_cand[:, None]]
+        valid = (b_cand[None, :] >= a_cand[:, None]) & (den > 0)
+        stat = np.where(valid, num * num / np.where(den > 0, den, 1.0), -1.0)
+        total = S[-1] - S[0]
+        stat = np.where(np.sign(num) == np.sign(total), stat, -1.0)
+        i, j = np.unravel_index(int(np.argmax(stat)), stat.shape)
+        if stat[i, j] <= 0:
+            return raw.first, raw.last
+        return int(lo + a_cand[i]), int(lo + b_cand[j])
+
+    def _describe(
+        self, channel: int, first: int, last: int, detected: int, peak: float
+    ) -> SlipInterval:
+        st = self._store
+        sl = slice(first, last + 1)
+        usable = st["usable"][sl]
+        starts, ends = st["start"], st["end"]
+        pw = round(self.config.peak_window_s * 1e9)
+        if channel < 2:
+            enc = np.where(usable, st["enc"][sl, channel], 0.0)
+            gnd = np.where(usable, st["ground"][sl, channel], 0.0)
+            total = float(np.sum(enc - gnd))
+            mean = float(kinematics.slip_ratio(enc.sum(), gnd.sum()))
+            kind = "spin" if mean > 0 else "slide"
+            peak_ratio = _peak(enc, gnd, starts[sl], ends[sl], pw, lateral=False)
+            wheels: tuple[str, ...] = (CHANNELS[channel],)
+            lost: tuple[float, ...] = (abs(total),)
+        else:
+            sk = np.where(usable, st["skid"][sl], 0.0)
+            pa = np.where(usable, st["path"][sl], 0.0)
+            total = float(sk.sum())
+            kind = "lateral"
+            mean = total / float(pa.sum()) if pa.sum() > 0 else 0.0
+            peak_ratio = _peak(sk, pa, starts[sl], ends[sl], pw, lateral=True)
+            wheels = ("left", "right")
+            lost = (abs(total), abs(total))
+        return SlipInterval(
+            start_ns=int(starts[first]),
+            end_ns=int(ends[last]),
+            wheels=wheels,
+            kind=kind,
+            peak_ratio=peak_ratio,
+            mean_ratio=mean,
+            displacement_lost_m=float(np.mean(lost)),
+            lost_by_wheel_m=lost,
+            detected_ns=int(ends[detected]),
+            first_step=first,
+            last_step=last,
+            peak_z2=peak,
+        )
+
+    def intervals(self) -> list[SlipInterval]:
+        """The slip intervals found so far (closed ones; call :meth:`finish` first at the end)."""
+        per_channel: list[list[tuple[int, int, int, float]]] = [[], [], []]
+        for raw in sorted(self._raw, key=lambda r: (r.channel, r.first)):
+            prev = per_channel[raw.channel]
+            lo_limit = prev[-1][1] + 1 if prev else 0
+            a, b = self._refine(raw, lo_limit)
+            a = max(a, lo_limit)
+            gap = self.config.merge_gap_s * 1e9
+            if prev and self._store["start"][a] - self._store["end"][prev[-1][1]] <= gap:
+                pa, _, pd, pp = prev[-1]
+                prev[-1] = (pa, max(b, prev[-1][1]), pd, max(pp, raw.peak))
+            else:
+                prev.append((a, b, raw.detected, raw.peak))
+        found = [self._describe(c, a, b, d, p) for c in range(3) for (a, b, d, p) in per_channel[c]]
+        return _merge_wheels(found, self)
+
+    # ------------------------------------------------------------------ per-step table
+
+    def step_table(
+        self, intervals: list[SlipInterval] | None = None
+    ) -> dict[str, npt.NDArray[Any]]:
+        """Per-step columns for ``steps.csv`` (flags from ``intervals``, default the final ones)."""
+        st = self._store
+        n = st.n
+        ivs = self.intervals() if intervals is None else intervals
+        flags = {name: np.zeros(n, dtype=np.int8) for name in ("slip_left", "slip_right", "skid")}
+        for iv in ivs:
+            sl = slice(iv.first_step, iv.last_step + 1)
+            if iv.kind == "lateral":
+                flags["skid"][sl] = 1
+            else:
+                for wname in iv.wheels:
+                    flags[f"slip_{wname}"][sl] = 1
+        enc, gnd = st["enc"], st["ground"]
+        ratio = kinematics.slip_ratio(np.nan_to_num(enc), np.nan_to_num(gnd))
+        ratio = np.where(st["usable"][:, None], ratio, np.nan)
+        z2 = st["z2"]
+        return {
+            "stamp_ns_start": st["start"].copy(),
+            "stamp_ns_end": st["end"].copy(),
+            "d2": st["d2"].copy(),
+            "p_value": st["p"].copy(),
+            "slip_left_m": st["slip"][:, 0].copy(),
+            "slip_right_m": st["slip"][:, 1].copy(),
+            "skid_m": st["skid"].copy(),
+            "ratio_left": ratio[:, 0],
+            "ratio_right": ratio[:, 1],
+            "z2_left": z2[:, 0].copy(),
+            "z2_right": z2[:, 1].copy(),
+            "z2_lateral": z2[:, 2].copy(),
+            "disagree": (np.nan_to_num(st["p"], nan=1.0) < self.config.alpha_step).astype(np.int8),
+            **flags,
+            "usable": st["usable"].astype(np.int8),
+        }
+
+
+def assert_raw(raw: _Raw | None) -> _Raw:
+    """The open interval of a channel that is on (internal invariant)."""
+    if raw is None:  # pragma: no cover - an internal invariant, not an input problem
+        raise RuntimeError("slip detector: channel on without an open interval")
+    return raw
+
+
+def _peak(
+    num: Array, den: Array, starts: IntArray, ends: IntArray, window_ns: int, *, lateral: bool
+) -> float:
+    """Largest-magnitude ratio over windows of ``window_ns`` inside an interval (signed)."""
+    N = np.concatenate([[0.0], np.cumsum(num)])
+    D = np.concatenate([[0.0], np.cumsum(den)])
+    j = np.arange(starts.size)
+    a = np.searchsorted(starts, ends - window_ns, side="left")
+    a = np.minimum(a, j)
+    full = ends - starts[a] >= 0.8 * window_ns
+    if not full.any():
+        full = j == j[-1]
+        a = np.zeros_like(j)
+    n_ = N[j + 1] - N[a]
+    d_ = D[j + 1] - D[a]
+    if lateral:
+        r = np.where(d_ > 0, n_ / np.where(d_ > 0, d_, 1.0), 0.0)
+    else:
+        r = kinematics.slip_ratio(n_, d_)
+    r = np.where(full, r, 0.0)
+    return float(r[int(np.argmax(np.abs(r)))])
+
+
+def _merge_wheels(found: list[SlipInterval], det: SlipDetector) -> list[SlipInterval]:
+    """Merge overlapping same-kind intervals of the two wheels into one on both wheels."""
+    left = [iv for iv in found if iv.wheels == ("left",)]
+    right = [iv for iv in found if iv.wheels == ("right",)]
+    rest = [iv for iv in found if len(iv.wheels) == 2]
+    used_r: set[int] = set()
+    merged: list[SlipInterval] = []
+    for li in left:
+        partner = None
+        for k, ri in enumerate(right):
+            if k in used_r or ri.kind != li.kind:
+                continue
+            overlap = min(li.last_step, ri.last_step) - max(li.first_step, ri.first_step) + 1
+            shorter = min(li.last_step - li.first_step, ri.last_step - ri.first_step) + 1
+            if overlap >= 0.5 * shorter:
+                partner = k
+                break
+        if partner is None:
+            merged.append(li)
+            continue
+        ri = right[partner]
+        used_r.add(partner)
+        first, last = min(li.first_step, ri.first_step), max(li.last_step, ri.last_step)
+        a = det._describe(0, first, last, min(li.first_step, ri.first_step), 0.0)
+        b = det._describe(1, first, last, 0, 0.0)
+        merged.append(
+            SlipInterval(
+                start_ns=a.start_ns,
+                end_ns=a.end_ns,
+                wheels=("left", "right"),
+                kind=li.kind,
+                peak_ratio=a.peak_ratio if abs(a.peak_ratio) >= abs(b.peak_ratio) else b.peak_ratio,
+                mean_ratio=0.5 * (a.mean_ratio + b.mean_ratio),
+                displacement_lost_m=0.5 * (a.displacement_lost_m + b.displacement_lost_m),
+                lost_by_wheel_m=(a.displacement_lost_m, b.displacement_lost_m),
+                detected_ns=min(li.detected_ns, ri.detected_ns),
+                first_step=first,
+                last_step=last,
+                peak_z2=max(li.peak_z2, ri.peak_z2),
+            )
+        )
+    merged.extend(ri for k, ri in enumerate(right) if k not in used_r)
+    merged.extend(rest)
+    return sorted(merged, key=lambda iv: (iv.start_ns, iv.wheels))
+
+
+@dataclass
+class SlipResult:
+    """Output of :func:`detect_slip`: intervals, the per-step table and the detector."""
+
+    intervals: list[SlipInterval]
+    table: dict[str, npt.NDArray[Any]]
+    measurements: SlipMeasurements
+    detector: SlipDetector = field(repr=False)
+
+
+def detect_slip(
+    ext: MotionSteps, wheel: WheelSteps, wheelbase_m: float, *, config: SlipConfig | None = None
+) -> SlipResult:
+    """Batch slip detection over a whole run (same results as streaming :class:`SlipDetector`)."""
+    meas = measure(ext, wheel, wheelbase_m)
+    det = SlipDetector(config=config)
+    det.add(meas)
+    det.finish()
+    ivs = det.intervals()
+    return SlipResult(ivs, det.step_table(ivs), meas, det)

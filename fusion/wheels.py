@@ -1,0 +1,405 @@
+"""Wheel odometry with its noise model, on the exteroceptive source's stamps.
+
+Encoders and the exteroceptive source sample at different instants and rates, so the
+(already unwrapped) wheel angles are interpolated linearly to each step's start and end
+stamp. Per wheel ``w`` and step, the rolled distance is ``ds_w = r_w * dphi_w`` and the
+robot motion is the exact arc (:func:`calibration.kinematics.arc_motion`).
+
+Noise model (per wheel, per step from stamp ``a`` to stamp ``b``)::
+
+    var_w = q_w(a) + q_w(b) + k_dist * |ds_w|
+
+* ``q_w(t)``: quantisation of the interpolated angle. Each encoder reading is off by a
+  uniform rounding error of one tick ``d_w`` (metres per tick, variance ``d_w^2 / 12``);
+  the value at ``t``, interpolated with weight ``lam`` between two readings, has variance
+  ``((1 - lam)^2 + lam^2) * d_w^2 / 12``.
+* ``k_dist * |ds_w|``: random rolling error that grows with distance (Borenstein and Feng
+  1996; Siegwart and Nourbakhsh §5.2.4), ``k_dist`` in m^2 per m.
+
+Wheels measure no sideways motion, so the factor also carries a skid allowance on the
+sideways component: ``var_lat = k_lat * (|ds_left| + |ds_right|) / 2 + var_lat_floor``.
+The motion covariance is ``J diag(var_left, var_right) J^T``
+(:func:`calibration.kinematics.arc_motion_jacobian`), expressed in GTSAM's local coordinates
+of the measured motion (rotate the translation rows by ``R(dtheta)^T``), plus ``var_lat`` on
+the local sideways axis.
+
+Adjacent steps share an endpoint, so their quantisation errors are anti-correlated: summed
+over many steps the true error stays within a tick, while independent factors let it grow.
+The factor graph therefore over-states the long-run quantisation drift of the wheels (a
+conservative choice); slip detection over a window (:mod:`fusion.slip`) uses the exact
+variance of the window's endpoints instead.
+
+Defaults are for a Pioneer-like robot (195 mm wheels, 500 ticks per revolution: about
+1.2 mm per tick; :func:`calibration.rig.default_rig`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from calibration import kinematics
+from calibration.errors import InputError
+from calibration.rig import Wheels
+from fusion.steps import InputProblems
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+WHEEL_NAMES = ("left", "right")
+
+
+@dataclass(frozen=True)
+class WheelNoise:
+    """Parameters of the wheel noise model (module docstring).
+
+    Attributes
+    ----------
+    distance_var_m2_per_m
+        ``k_dist``: variance per metre rolled, per wheel. Default ``2.5e-7`` (0.5 mm after
+        1 m, 0.12 mm over a 6 cm window).
+    lateral_var_m2_per_m
+        ``k_lat``: sideways skid allowance per metre travelled. Default ``2.5e-7``.
+    lateral_var_floor_m2
+        Sideways variance per step even at rest. Default ``(20 um)^2``.
+    tick_m
+        Metres per encoder tick ``(left, right)``; ``None`` takes
+        :attr:`calibration.rig.Wheels.metres_per_tick`; ``(0, 0)`` for angle sources
+        without quantisation.
+    max_gap_s
+        A step whose stamps fall between two encoder readings further apart than this (or
+        outside the readings) has no wheel data.
+    """
+
+    distance_var_m2_per_m: float = 2.5e-7
+    lateral_var_m2_per_m: float = 2.5e-7
+    lateral_var_floor_m2: float = (2.0e-5) ** 2
+    tick_m: tuple[float, float] | None = None
+    max_gap_s: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("distance_var_m2_per_m", "lateral_var_m2_per_m", "lateral_var_floor_m2"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise InputError(f"wheel noise: {name} must be a finite number >= 0, got {v!r}")
+        if self.lateral_var_floor_m2 <= 0:
+            raise InputError("wheel noise: lateral_var_floor_m2 must be > 0 (wheels see no skid)")
+        if not (math.isfinite(self.max_gap_s) and self.max_gap_s > 0):
+            raise InputError(f"wheel noise: max_gap_s must be > 0, got {self.max_gap_s!r}")
+
+    def ticks(self, wheels: Wheels) -> tuple[float, float]:
+        """Metres per tick, left and right."""
+        return self.tick_m if self.tick_m is not None else wheels.metres_per_tick
+
+
+@dataclass(frozen=True, eq=False)
+class WheelSamples:
+    """Encoder readings: int64 stamps and unwrapped wheel angles (rad), strictly increasing."""
+
+    stamps_ns: IntArray
+    left_rad: Array
+    right_rad: Array
+
+    @classmethod
+    def from_ticks(
+        cls,
+        stamps_ns: npt.ArrayLike,
+        left_ticks: npt.ArrayLike,
+        right_ticks: npt.ArrayLike,
+        *,
+        wheels: Wheels,
+    ) -> WheelSamples:
+        """Wheel angles from raw (possibly wrapping) counter readings.
+
+        Uses :func:`calibration.kinematics.ticks_to_angle` with the rig's ticks per
+        revolution and counter width; angles start at 0.
+        """
+        return cls(
+            np.asarray(stamps_ns, dtype=np.int64),
+            kinematics.ticks_to_angle(left_ticks, wheels.ticks_per_rev, wheels.counter_bits),
+            kinematics.ticks_to_angle(right_ticks, wheels.ticks_per_rev, wheels.counter_bits),
+        )
+
+    def __len__(self) -> int:
+        return int(self.stamps_ns.shape[0])
+
+
+def clean_samples(
+    stamps_ns: npt.ArrayLike,
+    left_rad: npt.ArrayLike,
+    right_rad: npt.ArrayLike,
+    *,
+    after_ns: int | None = None,
+    problems: InputProblems | None = None,
+    first_index: int = 0,
+) -> WheelSamples:
+    """Validate encoder readings; drop (and count) NaN and out-of-order ones.
+
+    Shapes must agree (else :class:`InputError`). A reading with a NaN or infinite angle, or
+    whose stamp is not later than the previous kept one (or than ``after_ns``), is dropped
+    and counted in ``problems`` with its index.
+    """
+    t = np.asarray(stamps_ns)
+    if t.ndim != 1 or not (t.dtype.kind in "iu" or t.size == 0):
+        raise InputError("wheel samples: stamps_ns must be a 1-D integer array (nanoseconds)")
+    t = t.astype(np.int64)
+    left = np.asarray(left_rad, dtype=float)
+    right = np.asarray(right_rad, dtype=float)
+    if left.shape != t.shape or right.shape != t.shape:
+        raise InputError(
+            f"wheel samples: stamps_ns {t.shape}, left_rad {left.shape} and right_rad "
+            f"{right.shape} must have the same length"
+        )
+    finite = np.isfinite(left) & np.isfinite(right)
+    # A finite reading is kept if it is later than every finite reading before it (the
+    # running maximum of finite stamps is the latest kept stamp) and than ``after_ns``.
+    lowest = np.iinfo(np.int64).min
+    running = np.maximum.accumulate(np.where(finite, t, lowest)) if t.size else t
+    before = np.concatenate([[lowest], running[:-1]]) if t.size else t
+    if after_ns is not None:
+        before = np.maximum(before, after_ns)
+    ordered = t > before
+    keep = finite & ordered
+    if problems is not None and not keep.all():
+        for i in np.flatnonzero(~finite):
+            problems.note(
+                "wheel sample not finite",
+                f"wheel sample {first_index + int(i)} (stamp {int(t[i])} ns): NaN or infinite "
+                "wheel angle, sample skipped",
+            )
+        for i in np.flatnonzero(finite & ~ordered):
+            problems.note(
+                "wheel sample out of order",
+                f"wheel sample {first_index + int(i)} (stamp {int(t[i])} ns): stamp not after "
+                "the previous sample's, sample skipped",
+            )
+    return WheelSamples(t[keep], left[keep], right[keep])
+
+
+@dataclass(frozen=True, eq=False)
+class WheelSteps:
+    """Wheel odometry over ``n`` steps (arrays with a leading step axis).
+
+    ``ds_m`` is ``(n, 2)`` rolled distance (left, right); ``quant_var_start_m2`` and
+    ``quant_var_end_m2`` the quantisation variances of the two endpoint readings,
+    ``dist_var_m2`` the distance-proportional variance (all ``(n, 2)``); ``lateral_var_m2``
+    ``(n,)`` the skid allowance; ``motion`` ``(n, 3)`` and ``cov`` ``(n, 3, 3)`` the exact-arc
+    motion and its covariance in local coordinates; ``has_data`` ``(n,)`` whether encoder
+    readings cover the step (elsewhere the other fields are NaN).
+    """
+
+    ds_m: Array
+    quant_var_start_m2: Array
+    quant_var_end_m2: Array
+    dist_var_m2: Array
+    lateral_var_m2: Array
+    motion: Array
+    cov: Array
+    has_data: BoolArray
+
+    @property
+    def var_m2(self) -> Array:
+        """``(n, 2)`` total per-wheel distance variance of each step."""
+        return self.quant_var_start_m2 + self.quant_var_end_m2 + self.dist_var_m2
+
+    def __len__(self) -> int:
+        return int(self.has_data.shape[0])
+
+
+def wheel_motion_covariance(
+    ds_m: Array, var_m2: Array, lateral_var_m2: Array, wheelbase_m: float
+) -> tuple[Array, Array]:
+    """Exact-arc motion ``(n, 3)`` and its covariance ``(n, 3, 3)`` in local coordinates.
+
+    ``ds_m`` and ``var_m2`` are ``(n, 2)`` (left, right), ``lateral_var_m2`` ``(n,)``
+    (module docstring gives the model). Used for the wheel factors and, with inflated
+    variances, for down-weighted ones.
+    """
+    dl, dr = ds_m[:, 0], ds_m[:, 1]
+    motion = kinematics.arc_motion(dl, dr, wheelbase_m)
+    J = kinematics.arc_motion_jacobian(dl, dr, wheelbase_m)  # (n, 3, 2)
+    cov_xyt = np.einsum("nij,nj,nkj->nik", J, var_m2, J)
+    c, s = np.cos(motion[:, 2]), np.sin(motion[:, 2])
+    M = np.zeros((len(dl), 3, 3))
+    # local coordinates: delta_xy = R(dtheta)^T d(x, y), delta_theta = d(theta)
+    M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1], M[:, 2, 2] = c, s, -s, c, 1.0
+    cov = np.einsum("nij,njk,nlk->nil", M, cov_xyt, M)
+    cov[:, 1, 1] += lateral_var_m2
+    return motion, 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
+
+
+class WheelOdometry:
+    """Wheel angles interpolated to exteroceptive stamps, with the noise model.
+
+    Readings may be added in chunks as a recording streams (:meth:`add_samples`,
+    :meth:`add_ticks`); :meth:`forget_before` drops readings no longer needed, so memory
+    stays bounded on long runs.
+
+    Parameters
+    ----------
+    wheels
+        Radii, wheelbase and encoder resolution (:class:`calibration.rig.Wheels`).
+    noise
+        The noise model's parameters.
+    """
+
+    def __init__(self, wheels: Wheels, *, noise: WheelNoise | None = None) -> None:
+        self.wheels = wheels
+        self.noise = noise if noise is not None else WheelNoise()
+        self.problems = InputProblems()
+        self._t = np.zeros(0, dtype=np.int64)
+        self._left = np.zeros(0)
+        self._right = np.zeros(0)
+        self._n_seen = 0
+        self._last_ticks: tuple[int, int] | None = None
+        self._tick_angle = (0.0, 0.0)
+
+    @property
+    def samples(self) -> WheelSamples:
+        """The readings currently held."""
+        return WheelSamples(self._t, self._left, self._right)
+
+    def add_samples(
+        self, stamps_ns: npt.ArrayLike, left_rad: npt.ArrayLike, right_rad: npt.ArrayLike
+    ) -> None:
+        """Append unwrapped wheel angles (rad); bad readings are skipped and counted."""
+        after = int(self._t[-1]) if self._t.size else None
+        s = clean_samples(
+            stamps_ns,
+            left_rad,
+            right_rad,
+            after_ns=after,
+            problems=self.problems,
+            first_index=self._n_seen,
+        )
+        self._n_seen += int(np.asarray(stamps_ns).shape[0])
+        self._t = np.concatenate([self._t, s.stamps_ns])
+        self._left = np.concatenate([self._left, s.left_rad])
+        self._right = np.concatenate([self._right, s.right_rad])
+
+    def add_ticks(
+        self, stamps_ns: npt.ArrayLike, left_ticks: npt.ArrayLike, right_ticks: npt.ArrayLike
+    ) -> None:
+        """Append raw counter readings; wrap-around is undone across chunks.
+
+        Angles continue from the previous chunk (:func:`calibration.kinematics.unwrap_counter`
+        on the previous reading followed by the new ones).
+        """
+        lt = np.asarray(left_ticks, dtype=np.int64).reshape(-1)
+        rt = np.asarray(right_ticks, dtype=np.int64).reshape(-1)
+        if lt.shape != rt.shape:
+            raise InputError("wheel ticks: left and right must have the same length")
+        if lt.size == 0:
+            return
+        k = 2.0 * math.pi / self.wheels.ticks_per_rev
+        bits = self.wheels.counter_bits
+        if self._last_ticks is None:
+            lc = kinematics.unwrap_counter(lt, bits)
+            rc = kinematics.unwrap_counter(rt, bits)
+            left = (lc - lc[0]) * k
+            right = (rc - rc[0]) * k
+        else:
+            pl, pr = self._last_ticks
+            lc = kinematics.unwrap_counter(np.concatenate([[pl], lt]), bits)
+            rc = kinematics.unwrap_counter(np.concatenate([[pr], rt]), bits)
+            left = self._tick_angle[0] + (lc[1:] - lc[0]) * k
+            right = self._tick_angle[1] + (rc[1:] - rc[0]) * k
+        self._last_ticks = (int(lt[-1]), int(rt[-1]))
+        self._tick_angle = (float(left[-1]), float(right[-1]))
+        self.add_samples(stamps_ns, left, right)
+
+    def forget_before(self, stamp_ns: int) -> None:
+        """Drop readings no longer needed for stamps at or after ``stamp_ns``."""
+        i = int(np.searchsorted(self._t, stamp_ns, side="right")) - 1
+        if i > 0:
+            self._t = self._t[i:]
+            self._left = self._left[i:]
+            self._right = self._right[i:]
+
+    def angles_at(self, stamps_ns: npt.ArrayLike) -> tuple[Array, Array, BoolArray]:
+        """Interpolated angles ``(n, 2)``, quantisation variances ``(n, 2)`` (m^2), coverage.
+
+        ``covered[i]`` is False where ``stamps_ns[i]`` lies outside the readings or in a gap
+        longer than ``noise.max_gap_s``.
+        """
+        s = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        n = s.shape[0]
+        ang = np.full((n, 2), np.nan)
+        qv = np.full((n, 2), np.nan)
+        t = self._t
+        if t.size == 0:
+            return ang, qv, np.zeros(n, dtype=bool)
+        i = np.clip(np.searchsorted(t, s, side="right") - 1, 0, max(t.size - 2, 0))
+        j = np.minimum(i + 1, t.size - 1)
+        span = (t[j] - t[i]).astype(float)
+        exact = s == t[i]
+        exact_end = s == t[j]
+        inside = (s >= t[0]) & (s <= t[-1])
+        gap_ok = span <= self.noise.max_gap_s * 1e9
+        covered = inside & (gap_ok | exact | exact_end)
+        lam = np.where(span > 0, (s - t[i]).astype(float) / np.where(span > 0, span, 1.0), 0.0)
+        lam = np.clip(lam, 0.0, 1.0)
+        for w, a in enumerate((self._left, self._right)):
+            ang[:, w] = a[i] + lam * (a[j] - a[i])
+        tick_l, tick_r = self.noise.ticks(self.wheels)
+        weight = (1.0 - lam) ** 2 + lam**2
+        qv[:, 0] = weight * tick_l**2 / 12.0
+        qv[:, 1] = weight * tick_r**2 / 12.0
+        ang[~covered] = np.nan
+        qv[~covered] = np.nan
+        return ang, qv, covered
+
+    def steps(self, stamp_ns_start: npt.ArrayLike, stamp_ns_end: npt.ArrayLike) -> WheelSteps:
+        """Wheel odometry between each pair of stamps (vectorised over steps)."""
+        a = np.asarray(stamp_ns_start, dtype=np.int64).reshape(-1)
+        b = np.asarray(stamp_ns_end, dtype=np.int64).reshape(-1)
+        if a.shape != b.shape:
+            raise InputError("wheel steps: start and end stamps must have the same length")
+        ang_a, qa, ca = self.angles_at(a)
+        ang_b, qb, cb = self.angles_at(b)
+        has = ca & cb
+        r = np.array([self.wheels.radius_left_m, self.wheels.radius_right_m])
+        ds = (ang_b - ang_a) * r
+        dist_var = self.noise.distance_var_m2_per_m * np.abs(ds)
+        lat_var = (
+            self.noise.lateral_var_m2_per_m * 0.5 * (np.abs(ds[:, 0]) + np.abs(ds[:, 1]))
+            + self.noise.lateral_var_floor_m2
+        )
+        motion = np.full((a.shape[0], 3), np.nan)
+        cov = np.full((a.shape[0], 3, 3), np.nan)
+        if has.any():
+            m, c = wheel_motion_covariance(
+                ds[has], (qa + qb + dist_var)[has], lat_var[has], self.wheels.wheelbase_m
+            )
+            motion[has], cov[has] = m, c
+        return WheelSteps(ds, qa, qb, dist_var, lat_var, motion, cov, has)
+
+
+def wheel_steps(
+    samples: WheelSamples,
+    stamp_ns_start: npt.ArrayLike,
+    stamp_ns_end: npt.ArrayLike,
+    wheels: Wheels,
+    *,
+    noise: WheelNoise | None = None,
+) -> WheelSteps:
+    """Batch form of :class:`WheelOdometry`: wheel steps from all readings at once."""
+    odo = WheelOdometry(wheels, noise=noise)
+    odo.add_samples(samples.stamps_ns, samples.left_rad, samples.right_rad)
+    return odo.steps(stamp_ns_start, stamp_ns_end)
+
+
+__all__ = [
+    "WHEEL_NAMES",
+    "WheelNoise",
+    "WheelOdometry",
+    "WheelSamples",
+    "WheelSteps",
+    "clean_samples",
+    "wheel_motion_covariance",
+    "wheel_steps",
+]
