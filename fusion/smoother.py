@@ -139,7 +139,7 @@ class Smoother:
         lag_s: float = 3.0,
         factorization: str = "QR",
         wheel_kernel: tuple[str, float] | None = None,
-        relinearize_threshold: float = 0.01,
+        relinearize_threshold: float = 1e-4,
     ) -> None:
         if mode not in MODES:
             raise InputError(f"smoother: mode must be one of {MODES}, got {mode!r}")
@@ -386,7 +386,7 @@ class Smoother:
             return Trajectory(
                 self._stamps.view().copy(), self._poses.view().copy(), self._covs.view().copy()
             )
-        est = self._isam.calculateEstimate()
+        est = self._isam.calculateBestEstimate()
         graph = self._active_graph()
         marg = self._marginals(graph, est)
         poses = np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(X(i)) for i in range(n))])
@@ -443,7 +443,16 @@ class Smoother:
     def refine(self, iterations: int = 3) -> None:
         """Extra iSAM2 updates without new factors (relinearise after absolute factors)."""
         for _ in range(int(iterations)):
-            self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
+            if self._isam is not None:
+                # relinearise every variable past the threshold now, whatever relinearizeSkip
+                up = gtsam.ISAM2UpdateParams()
+                up.force_relinearize = True
+                try:
+                    self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), up)
+                except RuntimeError as err:
+                    raise SmootherError(f"iSAM2 refinement failed: {err}") from err
+            else:
+                self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
         if self.mode == "full":
             for i in range(self._n_poses):
                 self._poses.set(i, self.estimate(i))
@@ -471,7 +480,7 @@ class Smoother:
         return isam
 
     def solve_batch(
-        self, *, max_iterations: int = 100, relative_tolerance: float = 1e-10
+        self, *, max_iterations: int = 100, relative_tolerance: float = 1e-14
     ) -> BatchSolution:
         """Levenberg-Marquardt on the same graph, from the same initial values, with marginals.
 
@@ -482,7 +491,7 @@ class Smoother:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(int(max_iterations))
         params.setRelativeErrorTol(relative_tolerance)
-        params.setAbsoluteErrorTol(1e-12)
+        params.setAbsoluteErrorTol(0.0)
         params.setLinearSolverType(
             "MULTIFRONTAL_QR" if self.factorization == "QR" else "MULTIFRONTAL_CHOLESKY"
         )

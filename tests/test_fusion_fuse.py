@@ -1,0 +1,202 @@
+"""End to end: fused trajectories with and without slip, down-weighting, NEES, bad input."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from calibration import se2
+from calibration.errors import InputError
+from fusion.fuse import Fuser, FusionResult, fuse_run
+from fusion.metrics import ate_rmse, nees
+from fusion.steps import MotionSteps
+from fusion.synthetic import LabelledRun, generate_run
+
+
+def _fuse(run: LabelledRun, **kw: Any) -> FusionResult:
+    s = run.samples
+    return fuse_run(
+        run.wheels,
+        run.steps,
+        stamps_ns=s.stamps_ns,
+        left_rad=s.left_rad,
+        right_rad=s.right_rad,
+        **kw,
+    )
+
+
+def _wheel_only(res: FusionResult) -> np.ndarray:
+    return se2.accumulate(np.zeros(3), np.nan_to_num(res.wheel_motion))
+
+
+def test_slip_barely_moves_the_fused_trajectory() -> None:
+    # issue 4 §3: with slip injected the fused error stays within 1.5x of the slip-free
+    # twin's (same plan and noise), while wheel odometry is far worse. The fused error comes
+    # mostly from the 1 % of steps the exteroceptive source misses, which the wheels bridge
+    # with their quantisation error, so it is averaged over 12 runs (pooled ratio measured
+    # 0.87-1.30 over four such groups of seeds).
+    fused_slip, fused_free, wheel_slip = [], [], []
+    for seed in range(12):
+        run = generate_run(duration_s=60, seed=seed)
+        free = generate_run(duration_s=60, seed=seed, slip=False)
+        a, b = _fuse(run), _fuse(free)
+        fused_slip.append(ate_rmse(a.trajectory.poses, run.truth_poses))
+        fused_free.append(ate_rmse(b.trajectory.poses, free.truth_poses))
+        wheel_slip.append(ate_rmse(_wheel_only(a), run.truth_poses))
+    assert np.mean(fused_slip) <= 1.5 * np.mean(fused_free), (fused_slip, fused_free)
+    assert np.mean(wheel_slip) >= 10 * np.mean(fused_slip), (wheel_slip, fused_slip)
+
+
+def test_down_weighting_slipping_wheels_matters() -> None:
+    # With a weaker exteroceptive source (100x visiodometry's noise: ~0.3 mm, 1.5 mrad per
+    # step, as good as the wheels) slipping wheel factors pull the estimate unless the
+    # detector down-weights them.
+    kw = dict(
+        duration_s=120,
+        ext_noise_scale=100.0,
+        invalid_fraction=0.0,
+        events_per_minute=6,
+        ratio_range=(0.2, 0.5),
+    )
+    with_rw, without, free_err = [], [], []
+    for seed in range(2):
+        run = generate_run(seed=seed, **kw)  # type: ignore[arg-type]
+        free = generate_run(seed=seed, slip=False, **kw)  # type: ignore[arg-type]
+        r = _fuse(run)
+        assert r.downweighted_steps > 0
+        with_rw.append(ate_rmse(r.trajectory.poses, run.truth_poses))
+        without.append(ate_rmse(_fuse(run, reweight=False).trajectory.poses, run.truth_poses))
+        free_err.append(ate_rmse(_fuse(free).trajectory.poses, free.truth_poses))
+    assert np.mean(without) >= 2.5 * np.mean(with_rw), (without, with_rw)
+    assert np.mean(with_rw) <= 1.5 * np.mean(free_err), (with_rw, free_err)
+
+
+def test_fused_covariances_are_honest() -> None:
+    # NEES of the last pose over 30 independent slip-free runs: mean 3 for honest
+    # covariances; the standard error of the mean is about 0.45 here
+    values = []
+    for seed in range(30):
+        run = generate_run(duration_s=20, seed=200 + seed, slip=False)
+        res = _fuse(run)
+        values.append(nees(res.trajectory.poses, run.truth_poses, res.trajectory.covariances)[-1])
+    assert 1.8 <= float(np.mean(values)) <= 4.5, values
+
+
+def test_ticks_and_angles_give_the_same_result() -> None:
+    run = generate_run(duration_s=20, seed=4)
+    a = _fuse(run)
+    f = Fuser(run.wheels)
+    n = run.left_ticks.size
+    for i in range(0, n, 333):  # streamed in chunks, ticks with wrap-around
+        f.add_wheel_ticks(
+            run.encoder_stamps_ns[i : i + 333],
+            run.left_ticks[i : i + 333],
+            run.right_ticks[i : i + 333],
+        )
+    for i in range(0, len(run.steps), 97):
+        f.add_steps(run.steps.slice(i, i + 97))
+    b = f.result()
+    np.testing.assert_allclose(b.trajectory.poses, a.trajectory.poses, atol=1e-9)
+    assert len(b.intervals) == len(a.intervals) > 0
+    for x, y in zip(a.intervals, b.intervals):
+        assert (x.first_step, x.last_step, x.wheels, x.kind) == (
+            y.first_step,
+            y.last_step,
+            y.wheels,
+            y.kind,
+        )
+        assert x.mean_ratio == pytest.approx(y.mean_ratio, abs=1e-9)
+
+
+def _steps_with(run: LabelledRun, **changes: Any) -> MotionSteps:
+    st = run.steps
+    arrays = {
+        "stamp_ns_start": st.stamp_ns_start.copy(),
+        "stamp_ns_end": st.stamp_ns_end.copy(),
+        "motion": st.motion.copy(),
+        "cov": st.cov.copy(),
+        "valid": st.valid.copy(),
+    }
+    for k, fn in changes.items():
+        fn(arrays[k])
+    return MotionSteps(**arrays)
+
+
+def test_bad_steps_are_skipped_or_degraded_and_counted() -> None:
+    run = generate_run(duration_s=20, seed=6, invalid_fraction=0.0)
+
+    def corrupt_motion(m: np.ndarray) -> None:
+        m[10, 0] = np.nan
+        m[11, 2] = np.inf
+
+    def corrupt_cov(c: np.ndarray) -> None:
+        c[20] = np.diag([1.0, -1.0, 1.0])
+        c[21, 0, 1] = 1.0  # not symmetric
+        c[22, 2, 2] = np.nan
+
+    def backwards(s: np.ndarray) -> None:
+        s[30] = s[29] - 5
+
+    steps = _steps_with(run, motion=corrupt_motion, cov=corrupt_cov, stamp_ns_end=backwards)
+    f = Fuser(run.wheels)
+    f.add_wheel_samples(run.samples.stamps_ns, run.samples.left_rad, run.samples.right_rad)
+    f.add_steps(steps)
+    res = f.result()
+    c = res.problems.counts
+    assert c["invalid motion or covariance"] == 5
+    assert c["step stamps not increasing"] == 1
+    # step 31 then starts after 29's end: 30 skipped, its interval bridged by the wheels
+    assert c["gap bridged by wheels"] == 1
+    assert any(m.startswith("step 10: motion has NaN") for m in res.problems.examples)
+    assert len(res.trajectory) == len(run.steps) + 1
+    assert ate_rmse(res.trajectory.poses, run.truth_poses) < 0.01
+    with pytest.raises(InputError, match="step 10: motion has NaN or infinite entries"):
+        strict = Fuser(run.wheels, strict=True)
+        strict.add_wheel_samples(run.samples.stamps_ns, run.samples.left_rad, run.samples.right_rad)
+        strict.add_steps(steps)
+
+
+def test_non_monotonic_stamps() -> None:
+    run = generate_run(duration_s=10, seed=6)
+    st = run.steps
+    f = Fuser(run.wheels)
+    f.add_wheel_samples(run.samples.stamps_ns, run.samples.left_rad, run.samples.right_rad)
+    f.add_steps(st.slice(0, 50))
+    f.add_steps(st.slice(40, 45))  # repeats: start before the previous end
+    f.add_steps(st.slice(50, len(st)))
+    res = f.result()
+    assert res.problems.counts["step stamps not monotonic"] == 5
+    assert len(res.trajectory) == len(st) + 1
+    strict = Fuser(run.wheels, strict=True)
+    strict.add_wheel_samples(run.samples.stamps_ns, run.samples.left_rad, run.samples.right_rad)
+    strict.add_steps(st.slice(0, 50))
+    with pytest.raises(InputError, match=r"step 50: starts at .* before the previous step ended"):
+        strict.add_steps(st.slice(40, 45))
+
+
+def test_steps_without_wheel_data() -> None:
+    run = generate_run(duration_s=10, seed=6, invalid_fraction=0.0)
+    s = run.samples
+    keep = s.stamps_ns < run.steps.stamp_ns_end[-20]  # the encoders stop early
+    f = Fuser(run.wheels)
+    f.add_wheel_samples(s.stamps_ns[keep], s.left_rad[keep], s.right_rad[keep])
+    f.add_steps(run.steps)
+    res = f.result()
+    assert 19 <= res.problems.counts["no wheel data"] <= 21
+    assert len(res.trajectory) == len(run.steps) + 1
+    # a step with neither wheel data nor a valid motion breaks the chain: an error naming it
+    bad = _steps_with(run, valid=lambda v: v.__setitem__(len(v) - 3, False))
+    f = Fuser(run.wheels)
+    f.add_wheel_samples(s.stamps_ns[keep], s.left_rad[keep], s.right_rad[keep])
+    with pytest.raises(InputError, match=f"step {len(run.steps) - 3}: neither a valid"):
+        f.add_steps(bad)
+
+
+def test_fuser_options_are_checked() -> None:
+    run = generate_run(duration_s=5, seed=1)
+    with pytest.raises(InputError, match="lag_s"):
+        Fuser(run.wheels, lag_s=1.0)
+    with pytest.raises(InputError, match="3 entries"):
+        Fuser(run.wheels).add_step(0, 1, [0, 0], np.eye(3))

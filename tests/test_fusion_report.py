@@ -1,0 +1,106 @@
+"""The slip report folder: files, contents, extra sections, atomic replacement."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import pytest
+
+from fusion.fuse import FusionResult, fuse_run
+from fusion.report import ReportSection, SlipReport, figure_png, write_slip_report
+from fusion.synthetic import generate_run
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@lru_cache(maxsize=1)
+def _result() -> FusionResult:
+    run = generate_run(duration_s=40, seed=1)
+    s = run.samples
+    return fuse_run(
+        run.wheels, run.steps, stamps_ns=s.stamps_ns, left_rad=s.left_rad, right_rad=s.right_rad
+    )
+
+
+def test_report_folder(tmp_path: Path) -> None:
+    res = _result()
+    assert res.intervals
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1])
+    extra = ReportSection(
+        "Trajectory comparison <b>",
+        paragraphs=["fused vs wheels & vis"],
+        tables=[("errors", ["method", "ATE (mm)"], [["fused", 1.25], ["wheels", 80.0]])],
+        figures=[("comparison", figure_png(fig))],
+    )
+    out = write_slip_report(res, tmp_path / "slip", sections=[extra], config={"run": "test"})
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [
+        "report.html",
+        "slip.json",
+        "slip_ratio.png",
+        "steps.csv",
+        "trajectory_slip.png",
+    ]
+    data = json.loads((out / "slip.json").read_text())
+    assert data["format"] == "visiodometry-slip/1"
+    assert len(data["intervals"]) == len(res.intervals)
+    assert data["config"]["run"] == "test" and data["config"]["mode"] == "fixed_lag"
+    assert set(data["summary"]) == {"left", "right", "lateral"}
+    iv = data["intervals"][0]
+    assert {
+        "start_ns",
+        "end_ns",
+        "wheels",
+        "kind",
+        "peak_ratio",
+        "mean_ratio",
+        "displacement_lost_m",
+    } <= set(iv)
+    with open(out / "steps.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == len(res.steps["d2"])
+    assert {
+        "t_s",
+        "d2",
+        "p_value",
+        "slip_left_m",
+        "slip_right_m",
+        "skid_m",
+        "slip_left",
+        "skid",
+    } <= set(rows[0])
+    flagged = sum(int(r["slip_left"]) + int(r["slip_right"]) + int(r["skid"]) for r in rows)
+    assert flagged > 0
+    for name in ("slip_ratio.png", "trajectory_slip.png"):
+        assert (out / name).read_bytes().startswith(PNG)
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 3  # two built-in plots + the extra one
+    assert "Trajectory comparison &lt;b&gt;" in page and "fused vs wheels &amp; vis" in page
+    assert 'src="http' not in page  # self-contained
+    first = page.split("data:image/png;base64,")[1].split('"')[0]
+    assert base64.b64decode(first).startswith(PNG)
+
+
+def test_report_is_replaced_atomically(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    res = _result()
+    out = write_slip_report(res, tmp_path / "slip")
+    before = (out / "slip.json").read_text()
+
+    def broken(self: SlipReport) -> str:
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(SlipReport, "steps_csv", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        write_slip_report(res, tmp_path / "slip")
+    assert (out / "slip.json").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["slip"]
