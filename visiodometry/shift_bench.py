@@ -21,6 +21,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -31,7 +32,7 @@ from visiodometry.shifts import ShiftTracker, estimate_shift, paper_integer_shif
 Array = npt.NDArray[np.float64]
 
 #: Disturbance sets: each draws shifts up to 20 px and noise of 0.5-1.5 grey levels, plus:
-CONDITIONS: dict[str, dict[str, float]] = {
+CONDITIONS: dict[str, dict[str, Any]] = {
     "shift": {"max_rotation_deg": 0.0, "max_blur_px": 0.0, "lighting": 0.0},
     "rotation": {"max_blur_px": 0.0, "lighting": 0.0},  # rotation up to 1 degree
     "blur": {"max_rotation_deg": 0.0, "lighting": 0.0},  # motion blur up to 5 px
@@ -108,7 +109,8 @@ def evaluate(
             res.errors["paper"].append(float(np.hypot(*(paper_integer_shift(a, b) - truth_c))))
             if use_sk:
                 # skimage returns the shift that registers b onto a: minus the content motion.
-                sk = -np.asarray(phase_cross_correlation(a, b, upsample_factor=100)[0])[::-1]
+                sk_out = phase_cross_correlation(a, b, upsample_factor=100)  # type: ignore[no-untyped-call]
+                sk = -np.asarray(sk_out[0])[::-1]
                 res.errors["skimage"].append(float(np.hypot(*(sk - truth_c))))
             else:
                 res.errors["skimage"].append(math.nan)

@@ -173,6 +173,8 @@ class _Geometry:
     xu: Array  # (mw,) band-grid sample offsets from the image centre, pixels
     xv: Array  # (mh,)
     inflation: float
+    mirror_rows: npt.NDArray[np.intp]  # row index of -v for each band row
+    fast_dft: bool  # even sizes: unpack the band from cv2's real (CCS) transform
     candidates: dict[float, tuple[npt.NDArray[np.intp], ...]] = field(default_factory=dict)
 
     def grid_shift(self, iu: int, iv: int) -> Array:
@@ -190,7 +192,13 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
     fv = np.fft.fftfreq(h)[rows]
     r2 = fv[:, None] ** 2 + fu[None, :] ** 2
     weight = np.exp(-0.5 * r2 / weight_sigma**2)
-    weight[0, 0] = 0.0  # the mean carries no shift
+    # The mean carries no shift, and the window spreads what is left of it over its own
+    # half-width of bins around DC (1 for Hann, 2 for Blackman): leave those out.
+    reach = {"hann": 1, "blackman": 2, "none": 0}[window]
+    near_dc = (np.abs(np.round(fv * h))[:, None] <= reach) & (
+        np.abs(np.round(fu * w))[None, :] <= reach
+    )
+    weight[near_dc] = 0.0
     # Nyquist frequencies have no sign information, and a frequency whose mirror -f is not
     # in the band has no Hermitian partner: leave both out, so that sums over the band are
     # exactly twice the real part of sums over its half-plane (used by _newton).
@@ -215,6 +223,8 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
         xu=np.asarray(np.arange(mw) * (w / mw) - (w - 1) / 2.0, dtype=np.float64),
         xv=np.asarray(np.arange(mh) * (h / mh) - (h - 1) / 2.0, dtype=np.float64),
         inflation=_window_inflation(win),
+        mirror_rows=np.asarray((-rows) % h, dtype=np.intp),
+        fast_dft=(h % 2 == 0 and w % 2 == 0 and len(cols) // 2 < w // 2),
     )
 
 
@@ -385,33 +395,74 @@ def _crop(F: CArray, geom: _Geometry) -> CArray:
     return out
 
 
+def _band_spectrum(g: npt.NDArray[np.float32], geom: _Geometry) -> CArray:
+    """The band of the 2-D spectrum of the real image ``g`` (FFT order).
+
+    cv2's real transform (packed CCS layout) is much faster than the complex one; the band
+    is unpacked from it: columns ``u = 1 .. w/2 - 1`` hold ``(Re, Im)`` pairs for every row,
+    column 0 holds the packed spectrum of the image's mean column, and negative ``u``
+    follow from Hermitian symmetry ``F(v, -u) = conj(F(-v, u))``.
+    """
+    import cv2
+
+    h = geom.h
+    mh, mw = len(geom.rows), len(geom.cols)
+    U = mw // 2
+    ccs = cv2.dft(g)
+    pos = np.empty((h, U + 1), dtype=np.complex64)
+    pos[:, 1:] = np.ascontiguousarray(ccs[:, 1 : 2 * U + 1]).view(np.complex64)
+    c0 = ccs[:, 0]
+    col = np.empty(h, dtype=np.complex64)
+    col[0] = c0[0]
+    k = h // 2
+    col[1:k] = c0[1 : 2 * k - 1 : 2] + 1j * c0[2 : 2 * k : 2]
+    col[k] = c0[h - 1]
+    col[k + 1 :] = np.conj(col[1:k][::-1])
+    pos[:, 0] = col
+    th = mw - U
+    out = np.empty((mh, mw), dtype=np.complex64)
+    out[:, :th] = pos[geom.rows, :th]
+    out[:, th:] = np.conj(pos[geom.mirror_rows, U:0:-1])
+    return out
+
+
 def _spectrum(img: npt.NDArray[np.float32], geom: _Geometry) -> _Spectrum:
     """Window, transform and whiten one frame, and measure where its information lies."""
     import cv2
 
-    win = geom.window
-    mean = float(cv2.sumElems(cv2.multiply(img, win))[0]) / geom.window_sum
-    g = (img - np.float32(mean)) * win
+    # The plain mean is enough: what the window leaks of the remaining mean lands within
+    # its own half-width of DC, where the weighting is zero.
+    g = (img - np.float32(cv2.mean(img)[0])) * geom.window
     energy = float(cv2.norm(g, cv2.NORM_L2SQR))
-    F = cv2.dft(g, flags=cv2.DFT_COMPLEX_OUTPUT).view(np.complex64)[..., 0]
-    F = _crop(F, geom)
+    if geom.fast_dft:
+        F = _band_spectrum(g, geom)
+    else:
+        F = _crop(cv2.dft(g, flags=cv2.DFT_COMPLEX_OUTPUT).view(np.complex64)[..., 0], geom)
     # Phase normalisation of the cross-power spectrum is separable: whiten each frame once.
-    X = F * (geom.sqrt_weight / np.maximum(np.abs(F), np.float32(1e-30)))
+    mag = np.abs(F)
+    np.maximum(mag, np.float32(1e-30), out=mag)
+    np.divide(geom.sqrt_weight, mag, out=mag)
+    X = F * mag
     # Gradient of the whitened frame, d/du in the real part and d/dv in the imaginary part
     # (both spectra are Hermitian): its outer product is the local shift information.
     G = cv2.idft(np.ascontiguousarray(X * geom.grad).view(np.float32).reshape(*X.shape, 2))
-    gu, gv = G[..., 0], G[..., 1]
-    iuu, iuv, ivv = gu * gu, gu * gv, gv * gv
-    su_uu, su_uv, su_vv = iuu.sum(axis=0), iuv.sum(axis=0), ivv.sum(axis=0)
+    c = np.asarray(G, dtype=np.float32).view(np.complex64)[..., 0]  # gu + i gv
+    p = np.empty((3, *c.shape), dtype=np.float32)
+    np.square(c.real, out=p[0])
+    np.square(c.imag, out=p[1])
+    np.multiply(c.real, c.imag, out=p[2])
+    cols = p.sum(axis=1)  # (3, mw): over v
+    rows = p.sum(axis=2)  # (3, mh): over u
+    suu, svv, suv = (float(x) for x in cols.sum(axis=1))
     info = np.array(
         [
-            float(su_uu.sum()),
-            float(su_uv.sum()),
-            float(su_vv.sum()),
-            float(iuu.sum(axis=1) @ geom.xv),
-            float(su_uv @ geom.xu),
-            float(iuv.sum(axis=1) @ geom.xv),
-            float(su_vv @ geom.xu),
+            suu,
+            suv,
+            svv,
+            float(rows[0] @ geom.xv),
+            float(cols[2] @ geom.xu),
+            float(rows[2] @ geom.xv),
+            float(cols[1] @ geom.xu),
         ]
     )
     return _Spectrum(X=X, energy=energy, shape=(img.shape[0], img.shape[1]), info=info)
@@ -425,12 +476,13 @@ def _info_point(info: Array) -> Array:
     ``J p = (sum I)^-1 sum I(x) J x``.
     """
     suu, suv, svv, suu_v, suv_u, suv_v, svv_u = info
-    M0 = np.array([[suu, suv], [suv, svv]])
-    M1 = np.array([-suu_v + suv_u, -suv_v + svv_u])
-    if not np.linalg.det(M0) > 0:
+    m1u, m1v = -suu_v + suv_u, -suv_v + svv_u
+    det = suu * svv - suv * suv
+    if not det > 0:
         return np.zeros(2)
-    g = np.linalg.solve(M0, M1)  # = J p
-    return np.array([g[1], -g[0]])
+    gu = (svv * m1u - suv * m1v) / det  # J p = M0^-1 M1
+    gv = (suu * m1v - suv * m1u) / det
+    return np.array([gv, -gu])
 
 
 def _invalid(reason: str, quality: float = 0.0) -> ShiftEstimate:
@@ -508,7 +560,9 @@ def _estimate(
         )
     if math.hypot(d[0], d[1]) > max_shift + 0.5:
         return result(False, f"shift beyond max_shift_px={max_shift:g}")
-    std = math.sqrt(max(float(np.linalg.eigvalsh(cov)[-1]), 0.0))
+    half_tr, c01 = 0.5 * (cov[0, 0] + cov[1, 1]), cov[0, 1]
+    ev_max = half_tr + math.sqrt(max((0.5 * (cov[0, 0] - cov[1, 1])) ** 2 + c01 * c01, 0.0))
+    std = math.sqrt(max(float(ev_max), 0.0))
     if not std <= opts.max_std_px:
         return result(
             False, f"uncertain shift (standard deviation {std:.2f} px > {opts.max_std_px:g} px)"
@@ -639,18 +693,33 @@ def _sandwich(Q: CArray, geom: _Geometry, d: Array, H: Array) -> Array:
     With residual phases ``r_f = arg P(f) + 2 pi f.d`` the estimate solves
     ``sum_f W(f) sin(r_f) 2 pi f = 0``; ``B`` is the covariance of that sum, estimated from
     the residuals themselves (each Hermitian pair is one independent frequency, and the
-    window's spectral leakage correlates neighbours: ``_window_inflation``).
+    window's spectral leakage correlates neighbours: ``_window_inflation``). Summed over
+    the half-plane ``fu >= 0``, whose columns ``fu > 0`` stand for their mirrors too.
     """
-    eu = np.exp((1j * d[0]) * geom.tfu).astype(np.complex64)
+    mw = len(geom.cols)
+    th = mw - mw // 2
+    tfu = geom.tfu[:th]
+    eu = np.exp((1j * d[0]) * tfu).astype(np.complex64)
     ev = np.exp((1j * d[1]) * geom.tfv).astype(np.complex64)
-    s = (Q * ev[:, None] * eu[None, :]).imag  # W sin r
+    s = (Q[:, :th] * np.outer(ev, eu)).imag  # W sin r
     s2 = s * s
-    buu = float(s2.sum(axis=0) @ geom.tfu**2)
+    s2[:, 1:] *= 2.0
+    col = s2.sum(axis=0)
+    buu = float(col @ tfu**2)
     bvv = float(s2.sum(axis=1) @ geom.tfv**2)
-    buv = float((s2 * geom.tfu32).sum(axis=1) @ geom.tfv)
-    B = 2.0 * geom.inflation * np.array([[buu, buv], [buv, bvv]])
-    Hinv = np.linalg.inv(H)
-    return np.asarray(Hinv @ B @ Hinv.T)
+    buv = float((s2 * geom.tfu32[:th]).sum(axis=1) @ geom.tfv)
+    # The full band counts each independent frequency twice (Hermitian pairs).
+    k = 2.0 * geom.inflation
+    b00, b01, b11 = k * buu, k * buv, k * bvv
+    det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
+    i00, i01, i11 = H[1, 1] / det, -H[0, 1] / det, H[0, 0] / det
+    # Hinv B Hinv for symmetric 2x2 matrices.
+    a00, a01 = i00 * b00 + i01 * b01, i00 * b01 + i01 * b11
+    a10, a11 = i01 * b00 + i11 * b01, i01 * b01 + i11 * b11
+    c00 = a00 * i00 + a01 * i01
+    c01 = a00 * i01 + a01 * i11
+    c11 = a10 * i01 + a11 * i11
+    return np.array([[c00, c01], [c01, c11]])
 
 
 def estimate_shift(frame_a: npt.ArrayLike, frame_b: npt.ArrayLike, **options: Any) -> ShiftEstimate:

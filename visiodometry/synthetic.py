@@ -317,7 +317,9 @@ def frame_sequence(
     """Frames of a camera translating by ``step_px`` per frame over the (reflected) ground.
 
     For streaming and speed tests: the content moves by ``step_px`` from each frame to the
-    next; the path wraps around inside the texture so any number of frames can be made.
+    next. The path starts in the middle of the texture and wraps around inside it so that
+    any number of frames can be made; at a wrap (after about ``100 / |step|`` frames for
+    the 512 px photographs) the content jumps.
     """
     ground = texture(texture_name)
     gh, gw = ground.shape
@@ -327,6 +329,6 @@ def frame_sequence(
     start = np.array([size_px[0] / 2.0 + 4.0, size_px[1] / 2.0 + 4.0])
     for k in range(n_frames):
         # Content moving by +step means the camera's view moves by -step over the ground.
-        pos = start + np.mod(-k * step, span)
+        pos = start + np.mod(span / 2.0 - k * step, span)
         img = render_frame(ground, centre_px=pos, angle_rad=0.0, size_px=size_px, oversample=2)
         yield _finish(img, noise_dn, rng)
