@@ -109,6 +109,11 @@ class Fuser:
         Prior on the first pose (default: the origin, almost exactly).
     progress
         Show a progress bar (stderr) for large blocks of steps.
+    block_steps
+        :meth:`add_step` collects this many steps before processing them together (the
+        vectorised wheel and slip computations cost about the same for 1 or 32 steps);
+        every query (:meth:`estimate`, :meth:`marginal_covariance`, :meth:`result`) first
+        processes what is pending, so answers are always current.
     """
 
     def __init__(
@@ -127,8 +132,13 @@ class Fuser:
         start_pose: npt.ArrayLike = (0.0, 0.0, 0.0),
         start_cov: npt.ArrayLike | None = None,
         progress: bool = False,
+        block_steps: int = 32,
     ) -> None:
+        if not block_steps >= 1:
+            raise InputError(f"fuser: block_steps must be >= 1, got {block_steps!r}")
         self.wheels = wheels
+        self.block_steps = int(block_steps)
+        self._pending: list[tuple[int, int, Array, Array, bool]] = []
         self.odometry = WheelOdometry(wheels, noise=noise)
         self.detector = SlipDetector(config=slip)
         longest = max(self.detector.config.scales_s)
@@ -186,22 +196,41 @@ class Fuser:
         valid: bool = True,
     ) -> None:
         """One exteroceptive step (conventions in :mod:`fusion.steps`)."""
-        m = np.asarray(motion, dtype=float).reshape(1, -1)
-        c = np.asarray(cov, dtype=float).reshape(1, *np.shape(cov))
-        if m.shape != (1, 3) or c.shape != (1, 3, 3):
+        m = np.asarray(motion, dtype=float)
+        c = np.asarray(cov, dtype=float)
+        if m.shape != (3,) or c.shape != (3, 3):
             raise InputError(
-                f"step {self._n_input}: motion must have 3 entries and cov be 3x3, got "
-                f"{np.shape(motion)} and {np.shape(cov)}"
+                f"step {self._n_input + len(self._pending)}: motion must have 3 entries and "
+                f"cov be 3x3, got {np.shape(motion)} and {np.shape(cov)}"
             )
-        self.add_steps(
+        self._pending.append((int(stamp_ns_start), int(stamp_ns_end), m, c, bool(valid)))
+        if len(self._pending) >= self.block_steps:
+            self.flush()
+
+    def flush(self) -> None:
+        """Process the steps collected by :meth:`add_step`."""
+        if not self._pending:
+            return
+        p, self._pending = self._pending, []
+        self._process(
             MotionSteps(
-                np.array([stamp_ns_start], dtype=np.int64),
-                np.array([stamp_ns_end], dtype=np.int64),
-                m,
-                c,
-                np.array([valid]),
+                np.array([x[0] for x in p], dtype=np.int64),
+                np.array([x[1] for x in p], dtype=np.int64),
+                np.array([x[2] for x in p]),
+                np.array([x[3] for x in p]),
+                np.array([x[4] for x in p], dtype=bool),
             )
         )
+
+    def estimate(self) -> Array:
+        """The newest pose's current estimate ``(x, y, theta)``."""
+        self.flush()
+        return self.smoother.estimate()
+
+    def marginal_covariance(self) -> Array:
+        """The newest pose's current marginal covariance (local coordinates)."""
+        self.flush()
+        return self.smoother.marginal_covariance()
 
     def _bad(self, reason: str, message: str) -> None:
         if self.strict:
@@ -277,6 +306,10 @@ class Fuser:
 
     def add_steps(self, steps: MotionSteps) -> None:
         """A block of exteroceptive steps, in time order (vectorised where possible)."""
+        self.flush()
+        self._process(steps)
+
+    def _process(self, steps: MotionSteps) -> None:
         block = self._screen(steps)
         n = len(block)
         if n == 0:
@@ -321,6 +354,9 @@ class Fuser:
             ext_motion=np.where(block.valid[:, None], block.motion, np.nan),
         )
         self._prune_wheel_data()
+        if self._last_end is not None:
+            # readings before the newest stamp are no longer needed: memory stays bounded
+            self.odometry.forget_before(self._last_end)
 
     def _wheel_cov(self, step: int) -> tuple[Array, Array]:
         ds, var, lat, _ = self._wheel_data[step]
@@ -395,6 +431,7 @@ class Fuser:
 
     def result(self) -> FusionResult:
         """Close open slip intervals and collect the results."""
+        self.flush()
         self.detector.finish()
         intervals = self.detector.intervals()
         table = self.detector.step_table(intervals)

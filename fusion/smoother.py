@@ -160,6 +160,10 @@ class Smoother:
         params = gtsam.ISAM2Params()
         params.setFactorization(factorization)
         params.setRelinearizeThreshold(relinearize_threshold)
+        if mode == "fixed_lag":
+            # reuse the slots of marginalised factors: without it iSAM2's factor list grows
+            # by two entries per step for ever, and so does the cost of some of its scans
+            params.findUnusedFactorSlots = True
         self._params = params
         if mode == "full":
             self._isam: Any = gtsam.ISAM2(params)
