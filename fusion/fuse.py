@@ -427,6 +427,20 @@ class Fuser:
                 self._wheel_data.pop(s, None)
                 self._inflated.pop(s, None)
 
+    # ------------------------------------------------------------------ absolute factors
+
+    def add_surveyed_end_pose(self, motion: npt.ArrayLike, cov: npt.ArrayLike) -> None:
+        """The surveyed start-to-end pose (paper §4.1); needs ``mode="full"``."""
+        self.flush()
+        self.smoother.add_surveyed_end_pose(motion, cov)
+        self.smoother.refine()
+
+    def add_return_to_start(self, cov: npt.ArrayLike) -> None:
+        """The run ended where it started; needs ``mode="full"``."""
+        self.flush()
+        self.smoother.add_return_to_start(cov)
+        self.smoother.refine()
+
     # ------------------------------------------------------------------ output
 
     def result(self) -> FusionResult:

@@ -230,9 +230,10 @@ class SlipScores:
     detections over all detections, ``recall`` detected events over eligible events
     (slip ratio magnitude >= ``min_ratio`` and lasting >= ``min_duration_s``),
     ``attribution`` the fraction of matched detections with the event's wheels and kind.
-    ``latency_*`` is detection time (``detected_ns``) minus onset; ``onset_error_*`` the
-    reported start minus onset. False alarms are unmatched detections, also per 10 minutes
-    of slip-free time.
+    ``latency_*`` is detection time (``detected_ns``) minus onset
+    (``latency_within_tolerance``: the fraction of matched events detected within
+    ``tolerance_s``); ``onset_error_*`` the reported start minus onset. False alarms are
+    unmatched detections, also per 10 minutes of slip-free time.
     """
 
     n_events: int
@@ -244,6 +245,7 @@ class SlipScores:
     attribution: float
     latency_max_s: float
     latency_p95_s: float
+    latency_within_tolerance: float
     onset_error_max_s: float
     false_alarms: int
     false_alarms_per_10min: float
@@ -305,6 +307,9 @@ def slip_scores(
         attribution=good / matched if matched else math.nan,
         latency_max_s=max(latency) if latency else math.nan,
         latency_p95_s=float(np.percentile(latency, 95)) if latency else math.nan,
+        latency_within_tolerance=(
+            float(np.mean(np.asarray(latency) <= tolerance_s)) if latency else math.nan
+        ),
         onset_error_max_s=max(abs(x) for x in onset) if onset else math.nan,
         false_alarms=false_alarms,
         false_alarms_per_10min=false_alarms / (slip_free_s / 600.0)

@@ -109,4 +109,5 @@ def test_slip_scores() -> None:
     assert s.precision == pytest.approx(2 / 3) and s.recall == pytest.approx(2 / 3)
     assert s.attribution == pytest.approx(0.5)
     assert s.latency_max_s == pytest.approx(0.3) and s.onset_error_max_s == pytest.approx(0.05)
+    assert s.latency_within_tolerance == pytest.approx(0.5)
     assert s.false_alarms_per_10min == pytest.approx(1.0)

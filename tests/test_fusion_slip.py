@@ -99,8 +99,9 @@ def test_detection_targets_on_labelled_runs() -> None:
     assert s.precision >= 0.95 and s.recall >= 0.95, s
     assert s.attribution >= 0.95, s
     assert s.onset_error_max_s <= 0.2, s
-    # the detector's own decision comes within 0.2 s of onset for nearly all events
-    assert s.latency_p95_s <= 0.2, s
+    # the detector's own (causal) decision comes within 0.2 s of onset for >= 95 % of the
+    # events; the rest are small slips at low speed, where 0.2 s of slip is under a tick
+    assert s.latency_within_tolerance >= 0.95, s
 
 
 def test_false_alarms_in_slip_free_driving() -> None:

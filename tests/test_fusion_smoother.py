@@ -141,3 +141,27 @@ def test_bad_input_to_the_smoother() -> None:
         Smoother(mode="sliding")
     with pytest.raises(InputError, match="factorization"):
         Smoother(factorization="LU")
+
+
+def test_return_to_start_closes_a_loop() -> None:
+    # a 1 m square driven with slightly wrong heading steps: the loop does not close until
+    # the return-to-start constraint is added; iSAM2 and LM then agree
+    legs = []
+    for _ in range(4):
+        legs += [[0.01, 0.0, 0.0]] * 100 + [[0.0, 0.0, np.pi / 2 / 10 * 1.01]] * 10
+    steps = np.array(legs)
+    cov = np.diag([1e-4, 1e-4, 1e-3]) ** 2
+    sm = Smoother(mode="full")
+    sm.start(0)
+    for k, m in enumerate(steps):
+        sm.add_step((k + 1) * 40_000_000, ext_motion=m, ext_cov=cov)
+    gap = np.hypot(*sm.estimate()[:2])
+    assert gap > 0.02
+    sm.add_return_to_start(np.diag([1e-4, 1e-4, 1e-4]) ** 2)
+    sm.refine(5)
+    end = sm.estimate()
+    assert np.hypot(*end[:2]) < 1e-3 and abs(se2.wrap_angle(end[2])) < 1e-3
+    batch = sm.solve_batch()
+    np.testing.assert_allclose(
+        sm.trajectory().poses[:, :2], batch.trajectory.poses[:, :2], atol=1e-8
+    )

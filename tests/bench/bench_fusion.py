@@ -140,6 +140,14 @@ def main() -> int:
     full.flush()
     full_rate = peer_n / (time.process_time() - t1)
     chol = cholesky_failure_pose()
+    # false alarms where there is nothing to find: 30 minutes of slip-free driving
+    calm = generate_run(duration_s=1800, seed=77, slip=False)
+    calm_fuser = Fuser(calm.wheels)
+    calm_fuser.add_wheel_samples(
+        calm.samples.stamps_ns, calm.samples.left_rad, calm.samples.right_rad
+    )
+    calm_fuser.add_steps(calm.steps)
+    calm_alarms = len(calm_fuser.result().intervals)
     # NEES where it is a fair test: the last pose of independent short runs (one long run
     # is a single, strongly correlated realisation of its random walk)
     finals = []
@@ -186,12 +194,14 @@ def main() -> int:
         "recall",
         "attribution",
         "latency_p95_s",
+        "latency_within_tolerance",
         "latency_max_s",
         "onset_error_max_s",
         "false_alarms",
         "false_alarms_per_10min",
     ):
         print(f"  {key:<24} {getattr(scores, key)}")
+    print(f"  {'false alarms, 30 min slip-free':<24} {calm_alarms}")
     print("trajectory (fused | wheels only)")
     for key in ("ate_rmse_m", "rpe_rmse_m_per_m", "drift_pct", "heading_error_pct"):
         print(f"  {key:<24} {getattr(metrics, key):.6g} | {getattr(wheel_metrics, key):.6g}")
