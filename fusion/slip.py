@@ -28,6 +28,12 @@ over the scales exceeds the chi-square bound at ``alpha_on`` (1 dof) and off aft
 sub-interval that maximises the likelihood ratio of a mean shift, ``(sum s)^2 / sum var``
 (a scan statistic), so that the long windows do not smear the ends. Same-kind intervals of
 the two wheels that overlap are merged into one interval on both wheels.
+
+Two slow adaptations, both from steps outside any interval and old enough that every window
+holding them has been tested: a per-wheel encoder scale over the last ``scale_memory_m`` of
+travel (a 0.3 % radius error would otherwise look like sustained slip in the 1 s windows),
+and a per-channel noise level, the mean ``z^2`` of the longest window, by which statistics
+are divided where it exceeds 1 (a robot noisier than its noise model).
 """
 
 from __future__ import annotations
@@ -73,6 +79,12 @@ class SlipConfig:
     scale_memory_m
         Travel over which the per-wheel encoder scale is re-estimated from slip-free steps
         (absorbs small wheel radius errors); ``0`` disables it.
+    noise_memory_steps
+        Steps over which each channel's noise level is re-estimated: the mean of the
+        longest window's ``z^2`` over slip-free stretches, which is 1 when the noise model
+        is right. Test statistics are divided by it where it exceeds 1, so a robot noisier
+        than its :class:`fusion.wheels.WheelNoise` does not raise false alarms; ``0``
+        disables it.
     """
 
     scales_s: tuple[float, ...] = (0.04, 0.12, 0.2, 0.4, 1.0)
@@ -83,6 +95,7 @@ class SlipConfig:
     merge_gap_s: float = 0.2
     peak_window_s: float = 0.2
     scale_memory_m: float = 20.0
+    noise_memory_steps: int = 5000
 
     def __post_init__(self) -> None:
         if not self.scales_s or any(not (s > 0 and math.isfinite(s)) for s in self.scales_s):
@@ -337,9 +350,13 @@ class SlipDetector:
         self._raw: list[_Raw] = []
         self._scale_ns = [round(s * 1e9) for s in self.config.scales_s]
         self._hold_ns = round(self.config.hold_s * 1e9)
+        self._longest_ns = max(self._scale_ns)
         self._below_since: list[int | None] = [None, None, None]
         # Encoder scale per wheel, with a prior worth one metre of travel at scale 1.
         self._scale = [1.0, 1.0]
+        # Noise level per channel relative to the model, from slip-free long windows.
+        self._noise = [1.0, 1.0, 1.0]
+        self._noise_mean = [1.0, 1.0, 1.0]
         self._sg = [1.0, 1.0]
         self._se = [1.0, 1.0]
         self._adapt_next = 0
@@ -372,6 +389,7 @@ class SlipDetector:
             p=meas.p_value,
             usable=meas.usable,
             z2=z2,
+            z2long=np.full((len(meas), 3), np.nan),
         )
         out: list[tuple[int, list[Trigger], tuple[bool, ...]]] = []
         st = self._store
@@ -379,6 +397,7 @@ class SlipDetector:
         slip, skid, var = st["slip"], st["skid"], st["var"]
         qs, qe, usable, z2all = st["qs"], st["qe"], st["usable"], st["z2"]
         enc, ground = st["enc"], st["ground"]
+        z2long = st["z2long"]
         for k in range(base, base + len(meas)):
             triggers: list[Trigger] = []
             stat = [math.nan, math.nan, math.nan]
@@ -405,6 +424,8 @@ class SlipDetector:
                     del self._cum_v[:drop]
                 offset = k - len(self._cum_s) + 1  # step index of _cum_s[0]
                 end_k = int(ends[k])
+                longest = self._longest_ns
+                full_long = int(0.9 * longest / max(1, int(ends[k] - starts[k])))
                 for scale in self._scale_ns:
                     a = int(
                         np.searchsorted(
@@ -427,6 +448,9 @@ class SlipDetector:
                         if c < 2:
                             den += qs[a, c] + qe[k, c]
                         z = num * num / den if den > 0 else 0.0
+                        if scale == longest and w >= full_long:
+                            z2long[k, c] = z
+                        z /= self._noise[c]
                         if not (z <= stat[c]):  # also replaces NaN
                             stat[c] = z
                             best_w[c] = w
@@ -457,7 +481,7 @@ class SlipDetector:
         return out
 
     def _adapt_scale(self, k: int) -> None:
-        """Fold step ``k - delay`` into the per-wheel encoder scale if it was slip-free.
+        """Fold step ``k - delay`` into the encoder scales and noise levels if slip-free.
 
         Ratio ``c_w = sum |g| / sum(sign(g) e)`` with exponential forgetting over
         ``scale_memory_m`` of travel (the signs come from the precise ground distance, so
@@ -465,7 +489,7 @@ class SlipDetector:
         ``sum(g e) / sum(e^2)`` would), from steps old enough that every window containing
         them has been tested, outside any interval (open or closed) of that wheel.
         """
-        if self.config.scale_memory_m <= 0:
+        if self.config.scale_memory_m <= 0 and self.config.noise_memory_steps <= 0:
             return
         st = self._store
         delay_ns = max(self._scale_ns) + self._hold_ns
@@ -474,8 +498,20 @@ class SlipDetector:
             self._adapt_next += 1
             if not st["usable"][j]:
                 continue
+            n_long = int(max(self._scale_ns) / max(1, int(st["end"][j] - st["start"][j]))) + 1
+            if self.config.noise_memory_steps > 0:
+                beta = 1.0 / self.config.noise_memory_steps
+                for c in (0, 1, 2):
+                    z = float(st["z2long"][j, c])
+                    if (
+                        z == z
+                        and not self._in_interval(c, j)
+                        and not self._in_interval(c, j - n_long)
+                    ):
+                        self._noise_mean[c] += beta * (z - self._noise_mean[c])
+                        self._noise[c] = max(1.0, self._noise_mean[c])
             for w in (0, 1):
-                if self._in_interval(w, j):
+                if self.config.scale_memory_m <= 0 or self._in_interval(w, j):
                     continue
                 e, g = float(st["enc"][j, w]), float(st["ground"][j, w])
                 sign = 1.0 if g >= 0 else -1.0

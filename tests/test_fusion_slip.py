@@ -3,6 +3,7 @@ runs, streaming against batch, bad input."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -81,12 +82,24 @@ def test_contact_jacobian_is_first_order_exact() -> None:
 
 
 def _pooled(seeds: range, seconds: float) -> SlipScores:
+    # runs share their start stamp: shift each onto its own stretch of time before pooling
     intervals, events = [], []
     slip_free = 0.0
-    for seed in seeds:
+    for i, seed in enumerate(seeds):
         run, res = _detect(seed, seconds, True)
-        intervals.extend(res.intervals)
-        events.extend(run.events)
+        dt = i * 10**13
+        intervals.extend(
+            replace(
+                iv,
+                start_ns=iv.start_ns + dt,
+                end_ns=iv.end_ns + dt,
+                detected_ns=iv.detected_ns + dt,
+            )
+            for iv in res.intervals
+        )
+        events.extend(
+            replace(e, start_ns=e.start_ns + dt, end_ns=e.end_ns + dt) for e in run.events
+        )
         slip_free += run.slip_free_duration_s
     return slip_scores(intervals, events, slip_free_s=slip_free)
 
@@ -196,3 +209,24 @@ def test_bad_input_to_the_detector() -> None:
         SlipConfig(alpha_on=0.1, alpha_off=0.01)
     with pytest.raises(InputError, match="scales_s"):
         SlipConfig(scales_s=())
+
+
+def test_noise_level_adapts_to_a_noisier_robot() -> None:
+    # the robot's rolling noise is twice (in sigma) what the model says, with 0.3 % radius
+    # errors: re-estimating the noise level keeps false alarms at about one per 10 minutes
+    from fusion.wheels import WheelNoise
+
+    run = generate_run(
+        duration_s=1200,
+        seed=99,
+        slip=False,
+        noise=WheelNoise(distance_var_m2_per_m=1e-6),
+        radius_error=3e-3,
+    )
+    wheel = _wheel_steps(run)
+    adaptive = detect_slip(run.steps, wheel, B)
+    fixed = detect_slip(run.steps, wheel, B, config=SlipConfig(noise_memory_steps=0))
+    assert len(adaptive.intervals) <= 2 < len(fixed.intervals), (
+        len(adaptive.intervals),
+        len(fixed.intervals),
+    )
