@@ -80,7 +80,7 @@ class SensorModel:
         )
 
 
-def blur_kernel(motion_px: Sequence[float]) -> npt.NDArray[np.float32] | None:
+def blur_kernel(motion_px: npt.ArrayLike) -> npt.NDArray[np.float32] | None:
     """A point-symmetric line kernel of length ``|motion_px|``; ``None`` below 0.05 px.
 
     Points spread evenly along the segment ``[-b/2, b/2]`` are splatted bilinearly; their
@@ -215,14 +215,20 @@ class CameraRenderer:
             and r1 <= wr + w.shape[0]
         ):
             return w, wc, wr
-        grow = self.ground.tile // 2
-        wc, wr = c0 - grow, r0 - grow
-        w = self.ground.region(wc, wr, c1 - c0 + 2 * grow, r1 - r0 + 2 * grow)
+        # Tile-aligned, with a quarter tile to spare: the view moves a few percent of a
+        # tile per frame, and no tile is made that the view does not come near.
+        T = self.ground.tile
+        spare = T // 4
+        wc = ((c0 - spare) // T) * T
+        wr = ((r0 - spare) // T) * T
+        we = -((-(c1 + spare)) // T) * T
+        he = -((-(r1 + spare)) // T) * T
+        w = self.ground.region(wc, wr, we - wc, he - wr)
         self._window, self._win_origin = w, (wc, wr)
         return w, wc, wr
 
     def ideal(
-        self, T_world_vis: npt.ArrayLike, *, motion_px: Sequence[float] = (0.0, 0.0)
+        self, T_world_vis: npt.ArrayLike, *, motion_px: npt.ArrayLike = (0.0, 0.0)
     ) -> FloatImage:
         """The noise-free image (ground brightness, float32) at pose ``T_world_vis``.
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -183,6 +184,10 @@ def _sources(kind: str, seed: int, texel_m: float) -> tuple[FloatImage, ...]:
 
 # --------------------------------------------------------------------------- the ground
 
+# Turned copies of the sources, shared by all textures of a process (one per camera).
+_TURNED: dict[tuple[str, int, float, int, int, int], FloatImage] = {}
+_TURNED_LOCK = threading.Lock()
+
 
 class GroundTexture:
     """The infinite ground of one kind, deterministic by ``seed``.
@@ -200,6 +205,9 @@ class GroundTexture:
         Tile size and the blend width between neighbouring patches.
     cache_tiles
         Number of tiles kept in memory (each ``tile_texels**2`` float32).
+
+    One texture serves one thread: the simulator gives each camera its own (they share
+    the read-only sources).
     """
 
     def __init__(
@@ -209,7 +217,7 @@ class GroundTexture:
         seed: int = 0,
         texel_m: float = 5.0e-5,
         tile_texels: int = 256,
-        overlap_texels: int = 64,
+        overlap_texels: int = 32,
         cache_tiles: int = 192,
     ) -> None:
         if not texel_m > 0:
@@ -227,7 +235,6 @@ class GroundTexture:
         self.overlap = int(overlap_texels)
         self._sources = make_sources(kind, seed=self.seed, texel_m=self.texel_m)
         self._means = [float(s.mean()) for s in self._sources]
-        self._turned: dict[tuple[int, int], FloatImage] = {}
         self.mean = float(np.mean(self._means))
         self._cache: OrderedDict[tuple[int, int], FloatImage] = OrderedDict()
         self._cache_size = int(cache_tiles)
@@ -268,9 +275,9 @@ class GroundTexture:
 
     def _oriented(self, src_i: int, turn: int) -> FloatImage:
         """Source ``src_i`` turned by ``turn`` steps of ``2 pi / n_angles``, cropped to the
-        largest axis-aligned square inside it (computed once, then kept)."""
-        key = (src_i, turn)
-        img = self._turned.get(key)
+        largest axis-aligned square inside it (computed once per process, then shared)."""
+        key = (self.kind, self.seed, self.texel_m, self.n_angles, src_i, turn)
+        img = _TURNED.get(key)
         if img is not None:
             return img
         src = self._sources[src_i]
@@ -293,7 +300,10 @@ class GroundTexture:
         )
         img -= np.float32(self._means[src_i])
         img.setflags(write=False)
-        self._turned[key] = img
+        with _TURNED_LOCK:
+            if len(_TURNED) > 128:
+                _TURNED.clear()
+            _TURNED[key] = img
         return img
 
     def patch_params(self, a: int, b: int) -> tuple[int, int, bool, int, int]:

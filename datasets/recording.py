@@ -1,0 +1,1248 @@
+"""Reading recordings: rosbag1, rosbag2 (sqlite3 or mcap) and the plain folder format.
+
+:func:`open_recording` detects the format from the path and returns a :class:`Recording`:
+the topics it uses (chosen explicitly or detected when unambiguous), the rig stored with
+it, its summary, lazily decoded camera frames, time-ordered synchronised frame sets with
+the wheel samples between them, all wheel samples as arrays, ground truth, slip labels and
+calibration inputs. Frames are decoded one at a time while iterating; nothing but the raw
+bytes of a few frames waiting for their partners is held in memory, so a one-hour run
+streams in constant memory.
+
+Time: every stream is timed by its messages' header stamps (for a camera, the time of the
+exposure), not by the bag's log time; the summary reports how the two differ. A stream
+whose header stamps are all zero falls back to log time, with a counted warning.
+
+Problems: a backward stamp in a camera or wheel stream, an unknown image encoding, an image
+size changing mid-stream, or a truncated or corrupt file raise :class:`DataError` naming
+the file, the topic and the message index and time. Where a run can go on, the problem is
+a counted warning in :attr:`Recording.warnings` and :meth:`Recording.summary`: a dropped
+frame (a gap in a camera stream), a frame without a partner in the other cameras, a
+duplicate stamp (the later message is skipped), a NaN wheel angle or a missing wheel joint
+(the sample is skipped).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import os
+from collections.abc import Collection, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from calibration.rig import Rig
+from datasets import folder as fmt_folder
+from datasets import messages as msgs
+from datasets.errors import DataError
+from datasets.marks import TapeMarks
+from datasets.metadata import RecordingMetadata
+from datasets.model import (
+    Frame,
+    FrameSet,
+    PoseSeries,
+    SlipLabel,
+    StampProblems,
+    TapeNote,
+    WarningCounter,
+    WheelSamples,
+    stamp_problems,
+)
+from datasets.survey import SurveyLengths
+from datasets.trajectory import format_stamp
+from datasets.writers import METADATA_TOPIC
+
+# Stream types of the folder format, so that role detection treats all formats alike.
+FOLDER_IMAGES = "folder/png"
+FOLDER_WHEELS = "folder/wheels"
+FOLDER_POSES = "folder/poses"
+
+_IMAGE_TYPES = (*msgs.IMAGE_TYPES, FOLDER_IMAGES)
+_WHEEL_TYPES = (*msgs.WHEEL_TYPES, FOLDER_WHEELS)
+_POSE_TYPES = (*msgs.POSE_TYPES, FOLDER_POSES)
+_IMAGE_SUFFIXES = {
+    "image_raw",
+    "image",
+    "image_rect",
+    "image_mono",
+    "image_color",
+    "compressed",
+    "raw",
+}
+_TRUTH_WORDS = ("ground_truth", "groundtruth", "truth", "mocap", "vicon", "optitrack", "gt")
+
+
+def _secs(stamp_ns: int) -> str:
+    return f"{stamp_ns * 1e-9:.3f} s"
+
+
+def camera_name_of(topic: str) -> str:
+    """Camera name of an image topic: ``/camera/left/image_raw`` -> ``left``."""
+    parts = [p for p in topic.split("/") if p]
+    while len(parts) > 1 and parts[-1] in _IMAGE_SUFFIXES:
+        parts.pop()
+    return parts[-1] if parts else topic
+
+
+@dataclass(frozen=True)
+class Stream:
+    """A topic (or folder stream) of a recording: name, message type, message count."""
+
+    topic: str
+    msgtype: str
+    count: int
+
+    def describe(self) -> str:
+        """``topic (type, N msgs)`` for error messages."""
+        return f"{self.topic} ({self.msgtype}, {self.count} msgs)"
+
+
+def _listing(streams: Sequence[Stream]) -> str:
+    return "; ".join(s.describe() for s in streams) if streams else "no topics"
+
+
+@dataclass(frozen=True)
+class TopicSummary:
+    """Per-topic line of :class:`RecordingSummary`.
+
+    ``stamps`` are the statistics of the stamps the toolkit uses (``stamp_source``:
+    ``header``, ``bag`` or ``file``); ``offset_ms`` is the median of bag time minus header
+    stamp and ``max_offset_ms`` its largest magnitude (0 where not applicable).
+    """
+
+    topic: str
+    msgtype: str
+    count: int
+    stamps: StampProblems
+    stamp_source: str
+    offset_ms: float = 0.0
+    max_offset_ms: float = 0.0
+    role: str = ""
+
+
+@dataclass(frozen=True)
+class RecordingSummary:
+    """What a recording holds and what the toolkit would use from it.
+
+    Printed by ``visiodometry inspect`` (``str(summary)``): topics with types, counts,
+    rates and stamp problems, the streams chosen for cameras, wheels and ground truth (or
+    why none could be chosen), frame sets, stored rigs, labels, and counted warnings.
+    """
+
+    path: str
+    format: str
+    start_ns: int
+    end_ns: int
+    topics: tuple[TopicSummary, ...]
+    cameras: dict[str, str]
+    camera_problem: str
+    wheel_topic: str | None
+    wheel_problem: str
+    ground_truth_topic: str | None
+    ground_truth_problem: str
+    frame_sets: int
+    sync_tolerance_ns: int
+    has_rig: bool
+    has_truth_rig: bool
+    labels: int
+    tape_marks: int
+    warnings: WarningCounter
+    problems: tuple[str, ...]
+
+    @property
+    def duration_s(self) -> float:
+        """Time from the first to the last stamp."""
+        return max(self.end_ns - self.start_ns, 0) * 1e-9
+
+    def format_text(self) -> str:
+        """The summary as text, like ``rosbag info`` plus what the toolkit would use."""
+        out = [
+            f"path:      {self.path}",
+            f"format:    {self.format}",
+            f"duration:  {self.duration_s:.3f} s (stamps {format_stamp(self.start_ns)} "
+            f"to {format_stamp(self.end_ns)} s)",
+            f"messages:  {sum(t.count for t in self.topics)}",
+            "topics:",
+        ]
+        width = max((len(t.topic) for t in self.topics), default=10)
+        twidth = max((len(t.msgtype) for t in self.topics), default=10)
+        for t in self.topics:
+            line = f"  {t.topic:<{width}}  {t.msgtype:<{twidth}}  {t.count:>7} msgs"
+            if t.stamps.rate_hz:
+                line += f"  {t.stamps.rate_hz:8.2f} Hz"
+            if t.stamp_source == "header" and t.max_offset_ms:
+                line += (
+                    f"  header stamps (bag time {t.offset_ms:+.1f} ms, "
+                    f"max {t.max_offset_ms:.1f} ms)"
+                )
+            elif t.stamp_source == "bag":
+                line += "  bag time"
+            if t.role:
+                line += f"  [{t.role}]"
+            out.append(line)
+        out.append("uses:")
+        if self.cameras:
+            cams = ", ".join(f"{k}={v}" for k, v in self.cameras.items())
+            out.append(
+                f"  cameras:      {cams} ({self.frame_sets} frame sets, "
+                f"sync tolerance {self.sync_tolerance_ns * 1e-6:.1f} ms)"
+            )
+        else:
+            out.append(f"  cameras:      none ({self.camera_problem})")
+        out.append(
+            f"  wheels:       {self.wheel_topic or 'none'}"
+            + (f" ({self.wheel_problem})" if self.wheel_problem else "")
+        )
+        out.append(
+            f"  ground truth: {self.ground_truth_topic or 'none'}"
+            + (f" ({self.ground_truth_problem})" if self.ground_truth_problem else "")
+        )
+        out.append(
+            f"  rig: {'stored' if self.has_rig else 'none'}; true rig: "
+            f"{'stored' if self.has_truth_rig else 'none'}; slip labels: {self.labels}; "
+            f"tape marks: {self.tape_marks}"
+        )
+        out.append("problems:" if self.problems else "problems: none")
+        out += [f"  {p}" for p in self.problems]
+        out.append("warnings:" if len(self.warnings) else "warnings: none")
+        out += [f"  {w}" for w in self.warnings.lines()]
+        return "\n".join(out)
+
+    def __str__(self) -> str:
+        return self.format_text()
+
+
+@dataclass
+class _Index:
+    """Everything one pass over the recording (without decoding images) learns."""
+
+    stamps: dict[str, npt.NDArray[np.int64]] = field(default_factory=dict)
+    sources: dict[str, str] = field(default_factory=dict)
+    offsets: dict[str, tuple[float, float]] = field(default_factory=dict)
+    wheels: WheelSamples | None = None
+    wheel_error: str = ""
+    ground_truth: PoseSeries | None = None
+    warnings: WarningCounter = field(default_factory=WarningCounter)
+
+
+@dataclass
+class _Plan:
+    """The synchronisation of the cameras: which frames form which set."""
+
+    set_stamps: npt.NDArray[np.int64]
+    members: list[dict[int, int]]  # per camera: stamp -> set position
+    member_stamps: npt.NDArray[np.int64]  # (n_sets, n_cameras)
+    period_ns: int
+    tolerance_ns: int
+
+
+class Recording:
+    """A recording opened by :func:`open_recording` (a context manager).
+
+    Attributes and methods others build on:
+
+    - :attr:`rig`, :attr:`truth_rig`: the rig stored with the recording (or ``None``) and
+      the simulator's true rig (evaluation only).
+    - :attr:`camera_names`: cameras in the rig's order (``DataError`` if ambiguous).
+    - :meth:`summary`: topics, types, counts, rates, duration, gaps, stamp problems,
+      counted warnings (one pass over the stamps, no image decoded).
+    - :meth:`frames`: one camera's ``(stamp_ns, frame)`` pairs, decoded lazily.
+    - ``iter(rec)`` / :meth:`frame_sets`: time-ordered synchronised :class:`FrameSet`.
+    - :attr:`wheels`: all wheel samples (:class:`WheelSamples`) or ``None``.
+    - :attr:`ground_truth`: :class:`PoseSeries` or ``None``; :meth:`poses` reads any pose
+      topic.
+    - :attr:`labels`, :attr:`tape_marks`, :attr:`tape_notes`, :attr:`survey`,
+      :attr:`metadata`.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        format: str,
+        *,
+        camera_topics: Sequence[str] | Mapping[str, str] | None,
+        wheel_topic: str | None,
+        ground_truth_topic: str | None,
+        wheel_joints: tuple[str, str] | None,
+        sync_tolerance_ns: int | None,
+        rig: Rig | None = None,
+    ) -> None:
+        self.path = path
+        self._rig_override = rig
+        self.format = format
+        self._req_cameras = camera_topics
+        self._req_wheels = wheel_topic
+        self._req_gt = ground_truth_topic
+        self._wheel_joints = wheel_joints
+        self._req_tolerance = sync_tolerance_ns
+        self._index: _Index | None = None
+        self._plan: _Plan | None = None
+        self.warnings = WarningCounter()
+        self.metadata = RecordingMetadata()
+        self._streams: list[Stream] = []
+        self._cameras: dict[str, str] = {}
+        self._camera_error = ""
+        self._wheel_topic: str | None = None
+        self._wheel_error = ""
+        self._gt_topic: str | None = None
+        self._gt_error = ""
+
+    # ------------------------------------------------------------------ set-up
+
+    def _resolve(self) -> None:
+        """Choose the streams for each role (after the subclass read streams and metadata)."""
+        if self._rig_override is not None:
+            self.metadata.rig = self._rig_override
+        streams = self._streams
+        by_topic = {s.topic: s for s in streams}
+        for requested, what in ((self._req_wheels, "wheel"), (self._req_gt, "ground-truth")):
+            if requested is not None and requested not in by_topic:
+                raise DataError(
+                    f"{self.path}: no {what} topic {requested!r}; topics: {_listing(streams)}"
+                )
+        images = [s for s in streams if s.msgtype in _IMAGE_TYPES]
+        self._cameras, self._camera_error = self._resolve_cameras(images, by_topic)
+        wheel_streams = [s for s in streams if s.msgtype in _WHEEL_TYPES]
+        if self._req_wheels is not None:
+            if by_topic[self._req_wheels].msgtype not in _WHEEL_TYPES:
+                raise DataError(
+                    f"{self.path}: wheel topic {by_topic[self._req_wheels].describe()} is not "
+                    f"sensor_msgs/JointState or visiodometry_msgs/WheelTicks"
+                )
+            self._wheel_topic = self._req_wheels
+        elif len(wheel_streams) == 1:
+            self._wheel_topic = wheel_streams[0].topic
+        elif len(wheel_streams) > 1:
+            self._wheel_error = (
+                f"{self.path}: several wheel topics, choose one with wheel_topic: "
+                f"{_listing(wheel_streams)}"
+            )
+        pose_streams = [s for s in streams if s.msgtype in _POSE_TYPES]
+        if self._req_gt is not None:
+            if by_topic[self._req_gt].msgtype not in _POSE_TYPES:
+                raise DataError(
+                    f"{self.path}: ground-truth topic {by_topic[self._req_gt].describe()} is not "
+                    "nav_msgs/Odometry or geometry_msgs/PoseStamped"
+                )
+            self._gt_topic = self._req_gt
+        else:
+            truth = [
+                s
+                for s in pose_streams
+                if any(w in s.topic.lower().replace("-", "_") for w in _TRUTH_WORDS)
+            ]
+            if len(truth) == 1:
+                self._gt_topic = truth[0].topic
+            elif len(truth) > 1:
+                self._gt_error = (
+                    f"{self.path}: several ground-truth topics, choose one with "
+                    f"ground_truth_topic: {_listing(truth)}"
+                )
+
+    def _resolve_cameras(
+        self, images: list[Stream], by_topic: dict[str, Stream]
+    ) -> tuple[dict[str, str], str]:
+        req = self._req_cameras
+        if req is not None:
+            pairs = (
+                list(req.items())
+                if isinstance(req, Mapping)
+                else [(camera_name_of(t), t) for t in req]
+            )
+            # folder recordings: a camera name stands for its stream cameras/<name>
+            pairs = [
+                (n, t if t in by_topic or f"cameras/{t}" not in by_topic else f"cameras/{t}")
+                for n, t in pairs
+            ]
+            for _, topic in pairs:
+                if topic not in by_topic:
+                    raise DataError(
+                        f"{self.path}: no camera topic {topic!r}; topics: {_listing(self._streams)}"
+                    )
+                if by_topic[topic].msgtype not in _IMAGE_TYPES:
+                    raise DataError(
+                        f"{self.path}: camera topic {by_topic[topic].describe()} "
+                        "is not an image topic"
+                    )
+            names = [n for n, _ in pairs]
+            if len(set(names)) != len(names):
+                raise DataError(
+                    f"{self.path}: camera topics {[t for _, t in pairs]} give the same camera name "
+                    "twice; pass a mapping {name: topic}"
+                )
+            return dict(pairs), ""
+        if not images:
+            return {}, f"{self.path}: no image topics; topics: {_listing(self._streams)}"
+        by_name: dict[str, list[Stream]] = {}
+        for s in images:
+            by_name.setdefault(camera_name_of(s.topic), []).append(s)
+        rig = self.metadata.rig
+        wanted = (
+            [c.name for c in rig.cameras]
+            if rig is not None
+            else (list(self.metadata.cameras) or sorted(by_name))
+        )
+        missing = [n for n in wanted if n not in by_name]
+        if missing:
+            return {}, (
+                f"{self.path}: no image topic for camera(s) {missing}; choose with camera_topics; "
+                f"image topics: {_listing(images)}"
+            )
+        ambiguous = [n for n in wanted if len(by_name[n]) > 1]
+        if ambiguous:
+            return {}, (
+                f"{self.path}: several image topics for camera {ambiguous[0]!r}, choose with "
+                f"camera_topics: {_listing(by_name[ambiguous[0]])}"
+            )
+        return {n: by_name[n][0].topic for n in wanted}, ""
+
+    # ------------------------------------------------------------------ subclass hooks
+
+    def _build_index(self) -> _Index:
+        raise NotImplementedError
+
+    def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:
+        """``(camera position, message index, stamp_ns, payload)`` in storage order."""
+        raise NotImplementedError
+
+    def _decode(self, camera: str, payload: Any, where: str) -> Frame:
+        raise NotImplementedError
+
+    def _read_poses(self, topic: str) -> PoseSeries:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the file handles."""
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ metadata
+
+    @property
+    def rig(self) -> Rig | None:
+        """The rig given to :func:`open_recording`, else the one stored with the recording
+        (the simulator stores the nominal rig), else ``None``."""
+        return self.metadata.rig
+
+    @property
+    def truth_rig(self) -> Rig | None:
+        """The simulator's true rig, for evaluation; ``None`` for real recordings."""
+        return self.metadata.truth_rig
+
+    @property
+    def labels(self) -> tuple[SlipLabel, ...]:
+        """Slip intervals injected by the simulator (empty for real recordings)."""
+        return self.metadata.labels
+
+    @property
+    def tape_marks(self) -> TapeMarks | None:
+        """True tape marks of a simulated tape recording."""
+        return self.metadata.tape_marks
+
+    @property
+    def tape_notes(self) -> tuple[TapeNote, ...]:
+        """Per-image noted tape readings of a tape recording."""
+        return self.metadata.tape_notes
+
+    @property
+    def survey(self) -> SurveyLengths | None:
+        """The end-pose survey lengths (paper §4.1), if stored."""
+        return self.metadata.survey
+
+    @property
+    def streams(self) -> tuple[Stream, ...]:
+        """All topics (or folder streams) with types and counts."""
+        return tuple(self._streams)
+
+    # ------------------------------------------------------------------ roles
+
+    @property
+    def camera_topics(self) -> dict[str, str]:
+        """Camera name -> topic; ``DataError`` if they could not be chosen."""
+        if not self._cameras:
+            raise DataError(self._camera_error or f"{self.path}: no cameras")
+        return dict(self._cameras)
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        """Camera names, in the rig's order (camera 1 defines the V frame)."""
+        return tuple(self.camera_topics)
+
+    @property
+    def wheel_topic(self) -> str | None:
+        """The wheel topic used (``None`` if the recording has none)."""
+        if self._wheel_error:
+            raise DataError(self._wheel_error)
+        return self._wheel_topic
+
+    @property
+    def ground_truth_topic(self) -> str | None:
+        """The ground-truth topic used (``None`` if none was found)."""
+        if self._gt_error:
+            raise DataError(self._gt_error)
+        return self._gt_topic
+
+    # ------------------------------------------------------------------ index
+
+    def _ensure_index(self) -> _Index:
+        if self._index is None:
+            self._index = self._build_index()
+            for kind, n in self._index.warnings.counts.items():
+                self.warnings.add(kind, self._index.warnings.examples[kind], n)
+        return self._index
+
+    @property
+    def wheels(self) -> WheelSamples | None:
+        """All wheel samples of the run, or ``None`` if the recording has no wheel topic."""
+        topic = self.wheel_topic
+        if topic is None:
+            return None
+        index = self._ensure_index()
+        if index.wheel_error:
+            raise DataError(index.wheel_error)
+        self._check_monotonic(topic, index)
+        return index.wheels
+
+    @property
+    def ground_truth(self) -> PoseSeries | None:
+        """Ground-truth poses of the robot in the world, or ``None``."""
+        if self.ground_truth_topic is None:
+            return None
+        return self._ensure_index().ground_truth
+
+    def poses(self, topic: str) -> PoseSeries:
+        """Planar poses of any Odometry/PoseStamped topic (for example wheel odometry)."""
+        by_topic = {s.topic: s for s in self._streams}
+        if topic not in by_topic or by_topic[topic].msgtype not in _POSE_TYPES:
+            poses = [s for s in self._streams if s.msgtype in _POSE_TYPES]
+            raise DataError(f"{self.path}: no pose topic {topic!r}; pose topics: {_listing(poses)}")
+        return self._read_poses(topic)
+
+    def _check_monotonic(self, topic: str, index: _Index) -> None:
+        t = index.stamps.get(topic)
+        if t is None or t.size < 2:
+            return
+        back = np.flatnonzero(np.diff(t) < 0)
+        if back.size:
+            i = int(back[0]) + 1
+            raise DataError(
+                f"{self.path}: {topic}: stamp goes backward at message {i} "
+                f"(t={_secs(int(t[i]))}, {(t[i - 1] - t[i]) * 1e-6:.3f} ms before message {i - 1})"
+            )
+
+    # ------------------------------------------------------------------ synchronisation
+
+    def _ensure_plan(self) -> _Plan:
+        if self._plan is not None:
+            return self._plan
+        index = self._ensure_index()
+        names = self.camera_names
+        topics = [self._cameras[n] for n in names]
+        valid: list[npt.NDArray[np.int64]] = []
+        for _name, topic in zip(names, topics):
+            self._check_monotonic(topic, index)
+            t = index.stamps[topic]
+            keep = np.concatenate([[True], np.diff(t) > 0]) if t.size else np.zeros(0, dtype=bool)
+            valid.append(t[keep])
+        ref = valid[0]
+        period = int(np.median(np.diff(ref))) if ref.size > 1 else 40_000_000
+        tol = int(self._req_tolerance) if self._req_tolerance is not None else max(period // 4, 1)
+        matched = np.ones(ref.size, dtype=bool)
+        partner: list[npt.NDArray[np.int64]] = [ref]
+        for ci in range(1, len(names)):
+            other = valid[ci]
+            idx = np.full(ref.size, -1, dtype=np.int64)
+            j = 0
+            for i, tr in enumerate(ref):
+                while j < other.size and other[j] < tr - tol:
+                    j += 1
+                if j < other.size and abs(int(other[j]) - int(tr)) <= tol:
+                    idx[i] = j
+                    j += 1
+            matched &= idx >= 0
+            partner.append(np.where(idx >= 0, other[np.maximum(idx, 0)], -1))
+        member_stamps = (
+            np.stack([p[matched] for p in partner], axis=1)
+            if ref.size
+            else np.zeros((0, len(names)), dtype=np.int64)
+        )
+        set_stamps = (
+            np.rint(member_stamps.mean(axis=1)).astype(np.int64)
+            if member_stamps.size
+            else np.zeros(0, dtype=np.int64)
+        )
+        members = [
+            {int(s): k for k, s in enumerate(member_stamps[:, ci])} for ci in range(len(names))
+        ]
+        for ci, (_name, topic) in enumerate(zip(names, topics)):
+            unmatched = int(valid[ci].size - member_stamps.shape[0])
+            if unmatched:
+                used = set(members[ci])
+                first = next(int(t) for t in valid[ci] if int(t) not in used)
+                self.warnings.add(
+                    "unmatched frames",
+                    f"{topic}: frame at t={_secs(first)} has no partner within {tol * 1e-6:.1f} ms",
+                    unmatched,
+                )
+            probs = stamp_problems(index.stamps[topic])
+            if probs.missing:
+                self.warnings.add(
+                    "dropped frames",
+                    f"{topic}: {probs.missing} frame(s) missing, longest gap "
+                    f"{probs.longest_gap_ns * 1e-6:.1f} ms at t={_secs(probs.longest_gap_at_ns)}",
+                    probs.missing,
+                )
+        self._plan = _Plan(set_stamps, members, member_stamps, period, tol)
+        return self._plan
+
+    def frame_sets(self) -> Iterator[FrameSet]:
+        """Time-ordered synchronised frame sets (one frame per camera) with wheel samples.
+
+        Frames of different cameras are matched by stamp within the sync tolerance (a
+        quarter of the first camera's frame period unless given); a frame without partners
+        is skipped and counted (``unmatched frames``), and :attr:`FrameSet.skipped` tells
+        the consumer how many frame periods a step spans. Frames are decoded as their set
+        is yielded.
+        """
+        plan = self._ensure_plan()
+        names = self.camera_names
+        wheels = self.wheels
+        n_sets = plan.set_stamps.size
+        buffer: dict[int, dict[int, tuple[int, Any]]] = {}
+        filled = [dict(m) for m in plan.members]
+        next_pos = 0
+        shapes: dict[int, tuple[tuple[int, ...], str]] = {}
+        prev_stamp: int | None = None
+        for ci, msg_i, stamp, payload in self._camera_payloads(names):
+            pos = filled[ci].pop(stamp, None)
+            if pos is None:
+                continue
+            buffer.setdefault(pos, {})[ci] = (msg_i, payload)
+            while next_pos in buffer and len(buffer[next_pos]) == len(names):
+                parts = buffer.pop(next_pos)
+                frames = []
+                for c in range(len(names)):
+                    mi, pl = parts[c]
+                    st = int(plan.member_stamps[next_pos, c])
+                    where = f"{self.path}: {self._cameras[names[c]]} message {mi} (t={_secs(st)})"
+                    frame = self._decode(names[c], pl, where)
+                    self._check_shape(shapes, c, frame, where)
+                    frames.append(frame)
+                stamp_ns = int(plan.set_stamps[next_pos])
+                skipped = 0
+                if prev_stamp is not None and plan.period_ns > 0:
+                    skipped = max(round((stamp_ns - prev_stamp) / plan.period_ns) - 1, 0)
+                yield FrameSet(
+                    index=next_pos,
+                    stamp_ns=stamp_ns,
+                    cameras=names,
+                    stamps_ns=tuple(int(v) for v in plan.member_stamps[next_pos]),
+                    frames=tuple(frames),
+                    wheels=None if wheels is None else wheels.between(prev_stamp, stamp_ns),
+                    skipped=skipped,
+                )
+                prev_stamp = stamp_ns
+                next_pos += 1
+        if next_pos < n_sets:
+            raise DataError(
+                f"{self.path}: frame set {next_pos} of {n_sets} "
+                f"(t={_secs(int(plan.set_stamps[next_pos]))}) "
+                "could not be read back: the file changed or its messages are out of order"
+            )
+
+    def __iter__(self) -> Iterator[FrameSet]:
+        return self.frame_sets()
+
+    @staticmethod
+    def _check_shape(
+        shapes: dict[int, tuple[tuple[int, ...], str]], camera: int, frame: Frame, where: str
+    ) -> None:
+        first = shapes.get(camera)
+        if first is None:
+            shapes[camera] = (frame.shape, where)
+        elif frame.shape != first[0]:
+            raise DataError(
+                f"{where}: image size changed from {first[0][1]}x{first[0][0]} to "
+                f"{frame.shape[1]}x{frame.shape[0]} mid-stream"
+            )
+
+    def frames(self, camera: str) -> Iterator[tuple[int, Frame]]:
+        """One camera's ``(stamp_ns, frame)`` in time order, decoded lazily.
+
+        Duplicate stamps are skipped (counted warning); a backward stamp is an error.
+        """
+        if camera not in self.camera_topics:
+            raise DataError(
+                f"{self.path}: no camera {camera!r}; cameras are {list(self.camera_names)}"
+            )
+        topic = self._cameras[camera]
+        last: int | None = None
+        shapes: dict[int, tuple[tuple[int, ...], str]] = {}
+        for _, msg_i, stamp, payload in self._camera_payloads([camera]):
+            where = f"{self.path}: {topic} message {msg_i} (t={_secs(stamp)})"
+            if last is not None and stamp < last:
+                raise DataError(f"{where}: stamp goes backward ({(last - stamp) * 1e-6:.3f} ms)")
+            if last is not None and stamp == last:
+                self.warnings.add(
+                    "duplicate stamps", f"{where}: same stamp as the previous frame; skipped"
+                )
+                continue
+            last = stamp
+            frame = self._decode(camera, payload, where)
+            self._check_shape(shapes, 0, frame, where)
+            yield stamp, frame
+
+    # ------------------------------------------------------------------ summary
+
+    def summary(self) -> RecordingSummary:
+        """The recording's topics and problems, and what the toolkit would use (cheap: one
+        pass over the messages' stamps, no image decoded)."""
+        index = self._ensure_index()
+        problems: list[str] = []
+        roles: dict[str, str] = {t: f"camera {n}" for n, t in self._cameras.items()}
+        if self._wheel_topic:
+            roles[self._wheel_topic] = "wheels"
+        if self._gt_topic:
+            roles[self._gt_topic] = "ground truth"
+        roles.setdefault(METADATA_TOPIC, "metadata")
+        topics = []
+        for s in self._streams:
+            t = index.stamps.get(s.topic, np.zeros(0, dtype=np.int64))
+            probs = stamp_problems(t)
+            if probs.duplicates:
+                problems.append(
+                    f"{s.topic}: {probs.duplicates} duplicate stamp(s), first at "
+                    f"{self._describe(s.topic, t, probs.first_duplicate)}"
+                )
+            if probs.backward:
+                problems.append(
+                    f"{s.topic}: {probs.backward} backward stamp(s), first at "
+                    f"{self._describe(s.topic, t, probs.first_backward)}"
+                )
+            if probs.gaps and s.topic in roles and roles[s.topic] != "metadata":
+                problems.append(
+                    f"{s.topic}: {probs.gaps} gap(s), {probs.missing} message(s) missing, longest "
+                    f"{probs.longest_gap_ns * 1e-6:.1f} ms at t={_secs(probs.longest_gap_at_ns)}"
+                )
+            off, mx = index.offsets.get(s.topic, (0.0, 0.0))
+            topics.append(
+                TopicSummary(
+                    s.topic,
+                    s.msgtype,
+                    s.count,
+                    probs,
+                    index.sources.get(s.topic, "bag"),
+                    off,
+                    mx,
+                    roles.get(s.topic, ""),
+                )
+            )
+        n_sets, tol = 0, 0
+        cam_problem = self._camera_error
+        if self._cameras:
+            try:
+                plan = self._ensure_plan()
+                n_sets, tol = int(plan.set_stamps.size), plan.tolerance_ns
+            except DataError as err:
+                cam_problem = str(err)
+                problems.append(str(err))
+        wheel_problem = self._wheel_error or index.wheel_error
+        all_t = [t for t in index.stamps.values() if t.size]
+        start = int(min(t.min() for t in all_t)) if all_t else 0
+        end = int(max(t.max() for t in all_t)) if all_t else 0
+        meta = self.metadata
+        return RecordingSummary(
+            path=str(self.path),
+            format=self.format,
+            start_ns=start,
+            end_ns=end,
+            topics=tuple(topics),
+            cameras=dict(self._cameras),
+            camera_problem=cam_problem,
+            wheel_topic=self._wheel_topic,
+            wheel_problem=wheel_problem,
+            ground_truth_topic=self._gt_topic,
+            ground_truth_problem=self._gt_error,
+            frame_sets=n_sets,
+            sync_tolerance_ns=tol,
+            has_rig=meta.rig is not None,
+            has_truth_rig=meta.truth_rig is not None,
+            labels=len(meta.labels),
+            tape_marks=0 if meta.tape_marks is None else len(meta.tape_marks),
+            warnings=self.warnings,
+            problems=tuple(problems),
+        )
+
+    @staticmethod
+    def _describe(topic: str, t: npt.NDArray[np.int64], what: str) -> str:
+        try:
+            i = int(what.split()[-1])
+            return f"{what} (t={_secs(int(t[i]))})"
+        except (ValueError, IndexError):
+            return what
+
+
+# =========================================================================== bags
+
+
+class BagRecording(Recording):
+    """A rosbag1 file or rosbag2 folder (sqlite3 or mcap), read through ``rosbags``."""
+
+    def __init__(self, path: Path, format: str, *, bag_paths: list[Path], **kw: Any) -> None:
+        super().__init__(path, format, **kw)
+        from rosbags.highlevel import AnyReader
+
+        self.ros1 = format == "rosbag1"
+        try:
+            self._reader = AnyReader(bag_paths, default_typestore=msgs.typestore(self.ros1))
+            self._reader.open()
+        except Exception as err:  # rosbags raises many types for damaged files
+            hint = {
+                "rosbag1": "; an interrupted recording can be repaired with `rosbag reindex`",
+                "rosbag2-mcap": "; an interrupted recording can be repaired with `mcap recover`",
+            }.get(format, "")
+            raise DataError(
+                f"{path}: cannot open {format} (truncated or corrupt?): {_why(err)}{hint}"
+            ) from err
+        self._open = True
+        self._conns: dict[str, list[Any]] = {}
+        counts: dict[str, int] = {}
+        types: dict[str, str] = {}
+        for c in self._reader.connections:
+            self._conns.setdefault(c.topic, []).append(c)
+            counts[c.topic] = counts.get(c.topic, 0) + int(c.msgcount)
+            types[c.topic] = c.msgtype
+        self._streams = [Stream(t, types[t], counts[t]) for t in sorted(counts)]
+        if METADATA_TOPIC in self._conns:
+            for _, _, raw in self._messages([METADATA_TOPIC], "reading metadata"):
+                text = self._deserialize(METADATA_TOPIC, raw, "metadata").data
+                self.metadata = RecordingMetadata.from_json(
+                    str(text), source=f"{path}: {METADATA_TOPIC}"
+                )
+        self._resolve()
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
+            self._reader.close()
+
+    def _messages(self, topics: Collection[str], doing: str) -> Iterator[tuple[str, int, bytes]]:
+        conns = [c for t in topics for c in self._conns.get(t, [])]
+        if not conns:
+            return
+        last = ("", 0)
+        try:
+            for conn, log_ns, raw in self._reader.messages(connections=conns):
+                last = (conn.topic, log_ns)
+                yield conn.topic, int(log_ns), raw
+        except Exception as err:
+            where = f" after {last[0]} at bag time {_secs(last[1])}" if last[0] else ""
+            raise DataError(
+                f"{self.path}: corrupt or truncated data while {doing}{where}: {_why(err)}"
+            ) from err
+
+    def _deserialize(self, topic: str, raw: bytes, where: str) -> Any:
+        msgtype = self._conns[topic][0].msgtype
+        try:
+            return self._reader.deserialize(raw, msgtype)
+        except Exception as err:
+            raise DataError(
+                f"{self.path}: {topic} {where}: cannot decode {msgtype}: {_why(err)}"
+            ) from err
+
+    def _build_index(self) -> _Index:
+        index = _Index()
+        store = self._reader.typestore
+        types = {s.topic: s.msgtype for s in self._streams}
+        headered = {t for t, ty in types.items() if msgs.has_header(store, ty)}
+        header_t: dict[str, list[int]] = {t: [] for t in types}
+        log_t: dict[str, list[int]] = {t: [] for t in types}
+        wheel_topic = self._wheel_topic
+        gt_topic = self._gt_topic
+        wheel = _WheelDecoder(
+            self, wheel_topic, types.get(wheel_topic or ""), self._wheel_joints, index
+        )
+        gt_t: list[int] = []
+        gt_p: list[tuple[float, float, float]] = []
+        for topic, log_ns, raw in self._messages(list(types), "indexing"):
+            i = len(log_t[topic])
+            log_t[topic].append(log_ns)
+            if topic in headered:
+                try:
+                    header_t[topic].append(msgs.raw_header_stamp_ns(raw, self.ros1))
+                except (ValueError, IndexError) as err:
+                    raise DataError(
+                        f"{self.path}: {topic} message {i} (bag time {_secs(log_ns)}): {err}"
+                    ) from err
+            if topic == wheel_topic:
+                wheel.add(i, log_ns, self._deserialize(topic, raw, f"message {i}"))
+            elif topic == gt_topic:
+                msg = self._deserialize(topic, raw, f"message {i}")
+                gt_t.append(msgs.stamp_of(msg) if topic in headered else log_ns)
+                gt_p.append(msgs.decode_pose(types[topic], msg))
+        for topic in types:
+            logs = np.array(log_t[topic], dtype=np.int64)
+            if topic in headered and header_t[topic] and not all(h == 0 for h in header_t[topic]):
+                hdr = np.array(header_t[topic], dtype=np.int64)
+                index.stamps[topic] = hdr
+                index.sources[topic] = "header"
+                off = (logs - hdr) * 1e-6
+                index.offsets[topic] = (float(np.median(off)), float(np.abs(off).max()))
+            else:
+                if topic in headered and header_t[topic]:
+                    index.warnings.add(
+                        "zero header stamps", f"{topic}: header stamps are zero; using bag time"
+                    )
+                index.stamps[topic] = logs
+                index.sources[topic] = "bag"
+        index.wheels = wheel.samples(index.sources.get(wheel_topic or "", "bag"))
+        if gt_topic is not None:
+            if gt_topic in index.sources and index.sources[gt_topic] == "bag":
+                gt_t = list(log_t[gt_topic])
+            index.ground_truth = PoseSeries(
+                np.array(gt_t, dtype=np.int64), np.array(gt_p).reshape(-1, 3), gt_topic
+            )
+        return index
+
+    def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:
+        topics = [self._cameras[c] for c in cameras]
+        pos = {t: i for i, t in enumerate(topics)}
+        index = self._index
+        use_header = {t: (index is None or index.sources.get(t) == "header") for t in topics}
+        types = {s.topic: s.msgtype for s in self._streams}
+        store = self._reader.typestore
+        for t in topics:
+            if use_header[t] and not msgs.has_header(store, types[t]):
+                use_header[t] = False
+        counter = dict.fromkeys(topics, 0)
+        for topic, log_ns, raw in self._messages(topics, "reading frames"):
+            i = counter[topic]
+            counter[topic] += 1
+            if use_header[topic]:
+                try:
+                    stamp = msgs.raw_header_stamp_ns(raw, self.ros1)
+                except (ValueError, IndexError) as err:
+                    raise DataError(f"{self.path}: {topic} message {i}: {err}") from err
+            else:
+                stamp = log_ns
+            yield pos[topic], i, stamp, raw
+
+    def _decode(self, camera: str, payload: Any, where: str) -> Frame:
+        topic = self._cameras[camera]
+        msgtype = self._conns[topic][0].msgtype
+        try:
+            msg = self._reader.deserialize(payload, msgtype)
+        except Exception as err:
+            raise DataError(f"{where}: cannot decode {msgtype}: {_why(err)}") from err
+        return msgs.decode_frame(msgtype, msg, where)
+
+    def _read_poses(self, topic: str) -> PoseSeries:
+        msgtype = self._conns[topic][0].msgtype
+        stamps, poses = [], []
+        header = msgs.has_header(self._reader.typestore, msgtype)
+        for i, (_, log_ns, raw) in enumerate(self._messages([topic], f"reading {topic}")):
+            msg = self._deserialize(topic, raw, f"message {i}")
+            stamps.append(msgs.stamp_of(msg) if header else log_ns)
+            poses.append(msgs.decode_pose(msgtype, msg))
+        if stamps and all(s == 0 for s in stamps):
+            stamps = [log for _, log, _ in self._messages([topic], f"reading {topic}")]
+        return PoseSeries(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3), topic)
+
+
+def _why(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) < 200 else text[:197] + "..."
+
+
+class _WheelDecoder:
+    """Collects wheel samples from JointState or WheelTicks messages, picking the joints."""
+
+    def __init__(
+        self,
+        rec: BagRecording,
+        topic: str | None,
+        msgtype: str | None,
+        joints: tuple[str, str] | None,
+        index: _Index,
+    ) -> None:
+        self.rec = rec
+        self.topic = topic or ""
+        self.ticks = msgtype == msgs.WHEEL_TICKS
+        self.joints = joints
+        self.index = index
+        self.names: tuple[str, str] | None = None
+        self.stamps: list[int] = []
+        self.logs: list[int] = []
+        self.left: list[float] = []
+        self.right: list[float] = []
+        self.error = ""
+
+    def _pick(self, names: list[str], values: int) -> tuple[str, str] | None:
+        if self.joints is not None:
+            missing = [j for j in self.joints if j not in names]
+            if missing:
+                self.error = (
+                    f"{self.rec.path}: {self.topic}: no wheel joint(s) {missing}; "
+                    f"joints are {names}"
+                )
+                return None
+            return self.joints
+        if not names and values == 2:
+            return ("0", "1")
+        lefts = [n for n in names if "left" in n.lower()]
+        rights = [n for n in names if "right" in n.lower()]
+        for side in (lefts, rights):
+            if len(side) > 1:
+                wheel = [n for n in side if "wheel" in n.lower()]
+                side[:] = wheel if len(wheel) == 1 else side
+        if len(lefts) == 1 and len(rights) == 1:
+            return lefts[0], rights[0]
+        self.error = (
+            f"{self.rec.path}: {self.topic}: cannot tell the left and right wheel joints "
+            f"apart among {names}; choose them with wheel_joints=(left, right)"
+        )
+        return None
+
+    def add(self, i: int, log_ns: int, msg: Any) -> None:
+        if self.error:
+            return
+        names = [str(n) for n in msg.name]
+        values = np.asarray(msg.ticks if self.ticks else msg.position)
+        if self.names is None:
+            self.names = self._pick(names, values.size)
+            if self.names is None:
+                return
+        where = f"{self.topic} message {i} (t={_secs(log_ns)})"
+        try:
+            if self.names == ("0", "1"):
+                li, ri = 0, 1
+            else:
+                li, ri = names.index(self.names[0]), names.index(self.names[1])
+            lv, rv = values[li], values[ri]
+        except (ValueError, IndexError):
+            self.index.warnings.add(
+                "missing wheel joint", f"{where}: joint {list(self.names)} missing; sample skipped"
+            )
+            return
+        if not self.ticks and not (math.isfinite(float(lv)) and math.isfinite(float(rv))):
+            self.index.warnings.add(
+                "NaN wheel angle", f"{where}: NaN joint position; sample skipped"
+            )
+            return
+        self.stamps.append(msgs.stamp_of(msg))
+        self.logs.append(log_ns)
+        self.left.append(lv)
+        self.right.append(rv)
+
+    def samples(self, source: str) -> WheelSamples | None:
+        self.index.wheel_error = self.error
+        if not self.topic or self.error:
+            return None
+        stamps = self.stamps if source == "header" else self.logs
+        names = self.names if self.names and self.names != ("0", "1") else ("left", "right")
+        if not stamps:
+            self.index.wheel_error = f"{self.rec.path}: {self.topic}: no usable wheel samples"
+            return None
+        return WheelSamples(
+            np.array(stamps, dtype=np.int64),
+            np.array(self.left),
+            np.array(self.right),
+            "ticks" if self.ticks else "rad",
+            self.topic,
+            names,
+        )
+
+
+# =========================================================================== folders
+
+
+class FolderRecording(Recording):
+    """A recording in the plain folder format (:mod:`datasets.folder`)."""
+
+    def __init__(self, path: Path, **kw: Any) -> None:
+        super().__init__(path, "folder", **kw)
+        self.metadata = fmt_folder.read_folder_metadata(path)
+        self._frame_index: dict[str, tuple[npt.NDArray[np.int64], list[Path]]] = {}
+        streams = []
+        for cam in self.metadata.cameras:
+            stamps, files = fmt_folder.read_frame_index(path, cam)
+            self._frame_index[cam] = (stamps, files)
+            streams.append(Stream(f"cameras/{cam}", FOLDER_IMAGES, len(files)))
+        if self.metadata.wheel_units is not None:
+            n = _count_rows(path / "wheels.csv")
+            streams.append(Stream("wheels.csv", FOLDER_WHEELS, n))
+        if (path / "ground_truth.csv").exists():
+            streams.append(
+                Stream("ground_truth.csv", FOLDER_POSES, _count_rows(path / "ground_truth.csv"))
+            )
+        self._streams = streams
+        self._resolve()
+
+    def _build_index(self) -> _Index:
+        index = _Index()
+        for cam, (stamps, _) in self._frame_index.items():
+            index.stamps[f"cameras/{cam}"] = stamps
+            index.sources[f"cameras/{cam}"] = "file"
+        if self._wheel_topic is not None:
+            names = self.metadata.wheel_names or ("left", "right")
+            wheels, warnings = fmt_folder.read_folder_wheels(
+                self.path, self.metadata.wheel_units or "rad", names
+            )
+            for w in warnings:
+                index.warnings.add("NaN wheel angle", w)
+            index.wheels = wheels
+            index.stamps["wheels.csv"] = wheels.stamps_ns
+            index.sources["wheels.csv"] = "file"
+        gt = fmt_folder.read_folder_poses(self.path)
+        if gt is not None:
+            index.stamps["ground_truth.csv"] = gt.stamps_ns
+            index.sources["ground_truth.csv"] = "file"
+            if self._gt_topic is not None:
+                index.ground_truth = gt
+        return index
+
+    def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:
+        # each camera in file order, cameras merged by stamp: the order a bag holds them in
+        lists = []
+        for ci, cam in enumerate(cameras):
+            stamps, files = self._frame_index[self._cameras[cam].split("/", 1)[1]]
+            lists.append([(int(t), ci, i, files[i]) for i, t in enumerate(stamps)])
+        for t, ci, i, file in heapq.merge(*lists, key=lambda e: e[0]):
+            yield ci, i, t, file
+
+    def _decode(self, camera: str, payload: Any, where: str) -> Frame:
+        return fmt_folder.read_png(Path(payload), where)
+
+    def _read_poses(self, topic: str) -> PoseSeries:
+        gt = fmt_folder.read_folder_poses(self.path)
+        assert gt is not None  # poses() checked the stream exists
+        return gt
+
+
+def _count_rows(path: Path) -> int:
+    try:
+        with open(path, encoding="utf-8") as f:
+            return max(sum(1 for line in f if line.strip()) - 1, 0)
+    except OSError:
+        return 0
+
+
+# =========================================================================== opening
+
+
+def detect_format(path: str | os.PathLike[str]) -> tuple[str, Path]:
+    """``(format, path to open)`` of a recording path.
+
+    ``.bag`` file: rosbag1. A folder with ``metadata.yaml``, or a ``.mcap``/``.db3`` file
+    inside one: rosbag2 (storage from the metadata). A folder with ``recording.yaml``: the
+    plain folder format.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise DataError(f"{p}: recording not found")
+    if p.is_dir():
+        if (p / fmt_folder.RECORDING_FILE).exists():
+            return "folder", p
+        if (p / "metadata.yaml").exists():
+            return _rosbag2_storage(p), p
+        inner = sorted(p.glob("*.mcap")) + sorted(p.glob("*.db3"))
+        if inner:
+            raise DataError(
+                f"{p}: a rosbag2 folder without metadata.yaml (holds {inner[0].name}); "
+                "reindex it with `ros2 bag reindex`"
+            )
+        raise DataError(
+            f"{p}: not a recording; expected a .bag file, a rosbag2 folder (metadata.yaml) "
+            f"or a recording folder ({fmt_folder.RECORDING_FILE})"
+        )
+    if p.suffix == ".bag":
+        return "rosbag1", p
+    if p.suffix in (".mcap", ".db3"):
+        if (p.parent / "metadata.yaml").exists():
+            return _rosbag2_storage(p.parent), p.parent
+        raise DataError(
+            f"{p}: a {p.suffix} file without the rosbag2 metadata.yaml beside it; "
+            "open its rosbag2 folder (or reindex it with `ros2 bag reindex`)"
+        )
+    raise DataError(
+        f"{p}: unknown recording type; expected a .bag file, a rosbag2 folder, a .mcap/.db3 "
+        f"file in one, or a recording folder ({fmt_folder.RECORDING_FILE})"
+    )
+
+
+def _rosbag2_storage(p: Path) -> str:
+    import yaml
+
+    try:
+        doc = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))
+        storage = str(doc["rosbag2_bagfile_information"]["storage_identifier"])
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
+        raise DataError(f"{p}: unreadable rosbag2 metadata.yaml ({_why(err)})") from err
+    return f"rosbag2-{storage}"
+
+
+def open_recording(
+    path: str | os.PathLike[str],
+    *,
+    camera_topics: Sequence[str] | Mapping[str, str] | None = None,
+    wheel_topic: str | None = None,
+    ground_truth_topic: str | None = None,
+    wheel_joints: tuple[str, str] | None = None,
+    sync_tolerance_ns: int | None = None,
+    rig: Rig | None = None,
+) -> Recording:
+    """Open a recording; the format is detected from the path (:func:`detect_format`).
+
+    Parameters
+    ----------
+    path
+        A rosbag1 ``.bag`` file, a rosbag2 folder (or the ``.mcap``/``.db3`` file in it),
+        or a folder in the plain format.
+    camera_topics
+        Image topics in camera order, or ``{camera name: topic}``. Default: detected. With
+        a rig stored, one image topic per rig camera named like it
+        (``/camera/<name>/...``); otherwise every image topic, by name.
+    wheel_topic
+        A ``sensor_msgs/JointState`` or ``visiodometry_msgs/WheelTicks`` topic. Default: the
+        only such topic.
+    ground_truth_topic
+        An Odometry/PoseStamped topic. Default: the only pose topic whose name says it is
+        ground truth (``ground_truth``, ``mocap``, ``vicon``, ...); wheel odometry topics
+        are never taken for ground truth.
+    wheel_joints
+        Names of the left and right wheel joints in the JointState messages. Default: the
+        only joints whose names contain ``left`` and ``right``.
+    sync_tolerance_ns
+        Largest stamp difference of frames of one set. Default: a quarter frame period.
+    rig
+        The rig to process with (e.g. from a calibration), in place of any stored one: its
+        camera names and order choose the image topics.
+
+    When a role cannot be detected (ambiguous or missing), using it raises a one-line
+    :class:`DataError` listing the topics there are, with types and counts.
+    """
+    fmt, p = detect_format(path)
+    kw: dict[str, Any] = {
+        "camera_topics": camera_topics,
+        "wheel_topic": wheel_topic,
+        "ground_truth_topic": ground_truth_topic,
+        "wheel_joints": wheel_joints,
+        "sync_tolerance_ns": sync_tolerance_ns,
+        "rig": rig,
+    }
+    if fmt == "folder":
+        return FolderRecording(p, **kw)
+    return BagRecording(p, fmt, bag_paths=[p], **kw)

@@ -1,0 +1,278 @@
+"""Trajectory files: TUM (as evo reads it) and CSV with a 3x3 covariance per pose.
+
+TUM: one pose per line, ``t x y z qx qy qz qw``, separated by single spaces, ``t`` in
+seconds printed with exactly 9 decimals (the int64 nanosecond stamp, digit for digit), the
+planar pose as ``z = 0`` and a rotation about z. Lines starting with ``#`` are comments.
+Reading takes the heading from the quaternion (rotation about z); ``z`` and the other
+rotations are ignored.
+
+CSV: the header ``stamp_ns,x_m,y_m,theta_rad,cov_xx,cov_xy,cov_xtheta,cov_yy,cov_ytheta,
+cov_thetatheta`` and one row per pose; the six entries are the upper triangle of the pose's
+3x3 covariance in its tangent space, ordered ``(x, y, theta)`` as ``gtsam.Pose2``'s
+(perturbations in the pose's own frame: ``pose * Expmap(delta)``). Empty covariance
+entries mean "no covariance".
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from dataclasses import dataclass
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from calibration.atomic import write_text_atomic
+from calibration.errors import InputError
+from datasets.errors import DataError
+
+Array = npt.NDArray[np.float64]
+
+CSV_HEADER = (
+    "stamp_ns",
+    "x_m",
+    "y_m",
+    "theta_rad",
+    "cov_xx",
+    "cov_xy",
+    "cov_xtheta",
+    "cov_yy",
+    "cov_ytheta",
+    "cov_thetatheta",
+)
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """Rotation about z (rad) of a unit quaternion: the planar heading of a 3-D orientation."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def quaternion_from_yaw(theta_rad: float) -> tuple[float, float, float, float]:
+    """``(qx, qy, qz, qw)`` of a rotation by ``theta_rad`` about z."""
+    return 0.0, 0.0, math.sin(theta_rad / 2.0), math.cos(theta_rad / 2.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """Stamped planar poses ``(x_m, y_m, theta_rad)`` with optional ``(n, 3, 3)`` covariances."""
+
+    stamps_ns: npt.NDArray[np.int64]
+    poses: Array
+    cov: Array | None = None
+
+    def __post_init__(self) -> None:
+        stamps = np.asarray(self.stamps_ns, dtype=np.int64).reshape(-1)
+        poses = np.asarray(self.poses, dtype=float).reshape(-1, 3)
+        if poses.shape[0] != stamps.size:
+            raise InputError(f"trajectory: {stamps.size} stamps but {poses.shape[0]} poses")
+        if not np.all(np.isfinite(poses)):
+            raise InputError("trajectory: poses hold NaN or infinite values")
+        if np.any(np.diff(stamps) <= 0):
+            i = int(np.flatnonzero(np.diff(stamps) <= 0)[0]) + 1
+            raise InputError(
+                f"trajectory: stamps must increase; pose {i} is not after pose {i - 1}"
+            )
+        cov = None
+        if self.cov is not None:
+            cov = np.asarray(self.cov, dtype=float)
+            if cov.shape != (stamps.size, 3, 3):
+                raise InputError(
+                    f"trajectory: cov must have shape ({stamps.size}, 3, 3), got {cov.shape}"
+                )
+            cov.setflags(write=False)
+        stamps.setflags(write=False)
+        poses.setflags(write=False)
+        object.__setattr__(self, "stamps_ns", stamps)
+        object.__setattr__(self, "poses", poses)
+        object.__setattr__(self, "cov", cov)
+
+    def __len__(self) -> int:
+        return int(self.stamps_ns.size)
+
+
+def format_stamp(stamp_ns: int) -> str:
+    """Seconds with exactly 9 decimals, exact for any int64 nanosecond stamp."""
+    sign = "-" if stamp_ns < 0 else ""
+    s, ns = divmod(abs(int(stamp_ns)), 1_000_000_000)
+    return f"{sign}{s}.{ns:09d}"
+
+
+def parse_stamp(text: str) -> int:
+    """Nanoseconds of a decimal seconds string, exactly (no float rounding)."""
+    try:
+        value = Decimal(text)
+    except InvalidOperation:
+        raise ValueError(f"not a number: {text!r}") from None
+    if not value.is_finite():
+        raise ValueError(f"not finite: {text!r}")
+    return int((value * 1_000_000_000).to_integral_value())
+
+
+# --------------------------------------------------------------------------- TUM
+
+
+def tum_text(traj: Trajectory) -> str:
+    """The trajectory as TUM text (see the module docstring)."""
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for t, (x, y, th) in zip(traj.stamps_ns, traj.poses):
+        qx, qy, qz, qw = quaternion_from_yaw(float(th))
+        lines.append(
+            f"{format_stamp(int(t))} {x:.9f} {y:.9f} 0.000000000 "
+            f"{qx:.12f} {qy:.12f} {qz:.12f} {qw:.12f}"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_tum(path: str | os.PathLike[str], traj: Trajectory) -> None:
+    """Write a TUM trajectory file atomically."""
+    write_text_atomic(Path(path), tum_text(traj))
+
+
+def parse_tum(text: str, *, source: str = "trajectory") -> Trajectory:
+    """Parse TUM text; errors name ``source`` and the line, as evo's do."""
+    stamps: list[int] = []
+    poses: list[tuple[float, float, float]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 8:
+            raise DataError(
+                f"{source}: line {lineno}: TUM trajectory files must have 8 entries per row "
+                f"(t x y z qx qy qz qw), got {len(parts)}"
+            )
+        try:
+            t = parse_stamp(parts[0])
+            x, y, _z, qx, qy, qz, qw = (float(v) for v in parts[1:])
+        except ValueError as err:
+            raise DataError(f"{source}: line {lineno}: {err}") from None
+        values = (x, y, qx, qy, qz, qw)
+        if not all(math.isfinite(v) for v in values):
+            raise DataError(f"{source}: line {lineno}: NaN or infinite value")
+        if qx * qx + qy * qy + qz * qz + qw * qw < 1e-12:
+            raise DataError(f"{source}: line {lineno}: zero quaternion")
+        if stamps and t <= stamps[-1]:
+            raise DataError(
+                f"{source}: line {lineno}: timestamp {parts[0]} is not after the previous one"
+            )
+        stamps.append(t)
+        poses.append((x, y, yaw_from_quaternion(qx, qy, qz, qw)))
+    if not stamps:
+        raise DataError(f"{source}: no poses found; expected lines of 't x y z qx qy qz qw'")
+    return Trajectory(np.array(stamps, dtype=np.int64), np.array(poses))
+
+
+def read_tum(path: str | os.PathLike[str]) -> Trajectory:
+    """Read a TUM trajectory file."""
+    return parse_tum(_read_text(path, "trajectory"), source=str(path))
+
+
+# --------------------------------------------------------------------------- CSV
+
+
+def csv_text(traj: Trajectory) -> str:
+    """The trajectory as CSV with covariances (see the module docstring)."""
+    lines = [",".join(CSV_HEADER)]
+    for i, (t, (x, y, th)) in enumerate(zip(traj.stamps_ns, traj.poses)):
+        cov = [""] * 6 if traj.cov is None else [f"{traj.cov[i][a, b]:.12g}" for a, b in _UPPER]
+        lines.append(",".join([str(int(t)), f"{x:.9f}", f"{y:.9f}", f"{th:.12f}", *cov]))
+    return "\n".join(lines) + "\n"
+
+
+def write_trajectory_csv(path: str | os.PathLike[str], traj: Trajectory) -> None:
+    """Write a trajectory CSV file atomically."""
+    write_text_atomic(Path(path), csv_text(traj))
+
+
+def parse_trajectory_csv(text: str, *, source: str = "trajectory") -> Trajectory:
+    """Parse trajectory CSV text; errors name ``source``, the line and the column."""
+    reader = csv.reader(text.splitlines())
+    header = next(reader, None)
+    if header is None or tuple(h.strip() for h in header) != CSV_HEADER:
+        raise DataError(f"{source}: line 1: expected the header {','.join(CSV_HEADER)}")
+    stamps: list[int] = []
+    poses: list[list[float]] = []
+    covs: list[Array] = []
+    have_cov: bool | None = None
+    for lineno, row in enumerate(reader, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(CSV_HEADER):
+            raise DataError(
+                f"{source}: line {lineno}: trajectory CSV files must have {len(CSV_HEADER)} "
+                f"entries per row, got {len(row)}"
+            )
+        cells = [c.strip() for c in row]
+        try:
+            t = int(cells[0])
+        except ValueError:
+            raise DataError(
+                f"{source}: line {lineno}: stamp_ns must be an integer, got {cells[0]!r}"
+            ) from None
+        pose = []
+        for name, cell in zip(CSV_HEADER[1:4], cells[1:4]):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise DataError(
+                    f"{source}: line {lineno}: {name} must be a number, got {cell!r}"
+                ) from None
+            if not math.isfinite(v):
+                raise DataError(f"{source}: line {lineno}: {name} must be finite")
+            pose.append(v)
+        row_has_cov = any(cells[4:])
+        if have_cov is None:
+            have_cov = row_has_cov
+        elif have_cov != row_has_cov:
+            raise DataError(f"{source}: line {lineno}: covariance given on some rows only")
+        if row_has_cov:
+            c = np.zeros((3, 3))
+            for name, cell, (a, b) in zip(CSV_HEADER[4:], cells[4:], _UPPER):
+                try:
+                    c[a, b] = c[b, a] = float(cell)
+                except ValueError:
+                    raise DataError(
+                        f"{source}: line {lineno}: {name} must be a number, got {cell!r}"
+                    ) from None
+            if not np.all(np.isfinite(c)):
+                raise DataError(f"{source}: line {lineno}: covariance must be finite")
+            covs.append(c)
+        if stamps and t <= stamps[-1]:
+            raise DataError(f"{source}: line {lineno}: stamp_ns {t} is not after the previous one")
+        stamps.append(t)
+        poses.append(pose)
+    if not stamps:
+        raise DataError(f"{source}: no poses found")
+    return Trajectory(
+        np.array(stamps, dtype=np.int64), np.array(poses), np.array(covs) if have_cov else None
+    )
+
+
+def read_trajectory_csv(path: str | os.PathLike[str]) -> Trajectory:
+    """Read a trajectory CSV file."""
+    return parse_trajectory_csv(_read_text(path, "trajectory"), source=str(path))
+
+
+def read_trajectory(path: str | os.PathLike[str]) -> Trajectory:
+    """Read a trajectory file: CSV when it starts with the CSV header, otherwise TUM."""
+    text = _read_text(path, "trajectory")
+    if text.lstrip().startswith(CSV_HEADER[0] + ","):
+        return parse_trajectory_csv(text, source=str(path))
+    return parse_tum(text, source=str(path))
+
+
+def _read_text(path: str | os.PathLike[str], what: str) -> str:
+    p = Path(path)
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{p}: {what} file not found") from None
+    except IsADirectoryError:
+        raise DataError(f"{p}: is a folder; expected a {what} file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{p}: cannot read {what} file ({err})") from err
