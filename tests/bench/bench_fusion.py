@@ -45,6 +45,15 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def current_rss_mb() -> float:
+    """Resident set size now (Linux /proc), to show that the smoother's memory stays flat."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+    return pages * resource.getpagesize() / 2**20
+
+
 def cholesky_failure_pose(n: int = 8000) -> int | None:
     """Pose at which fixed-lag iSAM2 with Cholesky fails on a straight 12 mm-step chain."""
     cov = np.diag([3e-6, 3e-6, 1e-5]) ** 2
@@ -108,7 +117,7 @@ def main() -> int:
             fuser.flush()
             now = time.process_time()
             bounds.append((k + 1, now - last))
-            rss_marks.append(rss_mb())
+            rss_marks.append(current_rss_mb())
             last = now
     total_s = time.perf_counter() - start
     total_cpu = time.process_time() - cpu_start
@@ -166,7 +175,7 @@ def main() -> int:
     )
     print(f"peak RSS after generating the run: {rss_after_generation:.0f} MB")
     print()
-    print(f"{'steps':>8} {'poses/s (CPU)':>14} {'peak RSS MB':>12}")
+    print(f"{'steps':>8} {'poses/s (CPU)':>14} {'RSS now MB':>12}")
     prev = 0
     for (k, dt), mb in zip(bounds, rss_marks):
         print(f"{k:>8} {(k - prev) / dt:>14.0f} {mb:>12.0f}")
