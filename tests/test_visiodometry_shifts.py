@@ -185,6 +185,7 @@ def test_dtypes_give_the_same_shift() -> None:
         lambda x: x.astype(np.uint16) * 257,
         lambda x: x.astype(np.float32) / 255.0,
         lambda x: x.astype(np.float64),
+        lambda x: x.astype(np.int64) - 128,
     ):
         assert np.allclose(estimate_shift(conv(a), conv(b)).shift_px, ref, atol=1e-3)
 

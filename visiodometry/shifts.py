@@ -4,26 +4,34 @@ The paper (§2.1) estimates the translation between consecutive ground images wi
 normalised phase correlation (Kuglin and Hines, 1975) to the nearest pixel. This module
 keeps the method and makes it sub-pixel, honest about its uncertainty and robust:
 
-1. Each frame: the window-weighted mean is removed, an apodisation window applied (so the
-   image edges do not correlate), and its spectrum computed once; the next pair reuses it.
-2. Each pair: the cross-power spectrum ``C = F_b conj(F_a)`` is normalised to unit magnitude
-   (phase correlation) and weighted by a Gaussian in spatial frequency, which suppresses the
-   high frequencies where noise, blur and rotation destroy the phase.
-3. The integer peak of the weighted correlation surface within ``max_shift_px`` of zero (or
-   of a predicted shift): periodic textures and wrap-around cannot give a large wrong shift.
-4. Newton iterations maximise the weighted band-limited correlation
-   ``S(d) = Re sum_f W(f) P(f) exp(+2 pi i f.d)`` at continuous ``d``, evaluated exactly in
-   the frequency domain (no interpolation of the surface, no peak-shape assumption).
-5. Covariance: a sandwich estimate from the per-frequency residual phases
-   ``r_f = arg P(f) + 2 pi f.d``, ``H^-1 B H^-1`` with ``H`` the Hessian of ``S`` and ``B``
-   the covariance of its gradient, including the correlation of neighbouring frequencies
-   that the apodisation window causes.
+1. Each frame: the mean is removed, a Hann window applied (so the image edges do not
+   correlate), the spectrum computed once (cv2's real transform) and kept only on the band
+   of frequencies the weighting uses, whitened (phase normalisation of the cross-power
+   spectrum is separable into the two frames), and the frame's shift information
+   (outer products of the whitened image's gradient) summarised by its first moments.
+2. Each pair: the weighted, phase-normalised cross-power spectrum
+   ``Q = W(f) C(f) / |C(f)|``, ``C = F_b conj(F_a)``, with ``W`` a Gaussian in spatial
+   frequency that suppresses the high frequencies where noise, blur and rotation destroy
+   the phase.
+3. The best sample of the correlation surface (the band's inverse transform) within
+   ``max_shift_px`` of zero (or ``search_radius_px`` of a predicted shift): periodic
+   textures and wrap-around cannot give a large wrong shift.
+4. Newton's method maximises the band-limited correlation
+   ``S(d) = Re sum_f Q(f) exp(+2 pi i f.d)`` at continuous ``d``, evaluated exactly in the
+   frequency domain (no interpolation of the surface, no peak-shape assumption).
+5. Covariance: a sandwich estimate ``H^-1 B H^-1`` from the per-frequency residual phases
+   ``r_f = arg P(f) + 2 pi f.d``, with ``H`` the Hessian of ``S`` and ``B`` the covariance
+   of its gradient, inflated for the correlation of neighbouring frequencies that the
+   window causes.
+6. The point the shift refers to: the estimate is the information-weighted average of
+   the local displacement, so under rotation it is the displacement at the frames'
+   information centroid ``point_px``, computed from the moments of step 1.
 
 Conventions: a shift ``[du, dv]`` (pixels, u right, v down) is the displacement of image
 content from the previous frame to this one. Phase correlation is symmetric in its two
-frames, so under rotation it measures the displacement of the ground point that is at the
-image centre midway between the frames (the midpoint model of
-``calibration.rig.Camera.shift_for_motion``).
+frames, so it measures the displacement of the ground point that is at ``point_px``
+midway between the frames (the midpoint model of
+``calibration.rig.Camera.shift_for_motion``, at that point).
 """
 
 from __future__ import annotations
@@ -42,6 +50,10 @@ Array = npt.NDArray[np.float64]
 CArray = npt.NDArray[np.complex64]
 
 _MIN_SIZE = 16
+#: Pixel types passed to cv2 as they are; others are converted to float32 first.
+_CV_TYPES: frozenset[np.dtype[Any]] = frozenset(
+    np.dtype(t) for t in (np.uint8, np.uint16, np.int16, np.float32, np.float64)
+)
 
 
 @dataclass(frozen=True)
@@ -96,7 +108,8 @@ class _Spectrum:
     """What one frame contributes to every pair it is part of (computed once)."""
 
     X: CArray  # whitened, weighted spectrum sqrt(W) F / |F|
-    energy: float  # sum of squares of the windowed zero-mean frame
+    energy: float  # spectral energy of the windowed zero-mean frame in the band
+    textureless: bool  # below a millionth of the grey level everywhere
     shape: tuple[int, int]
     info: Array  # (7,) moments of the frame's shift information, see _spectrum
 
@@ -161,6 +174,7 @@ class _Geometry:
     w: int
     window: npt.NDArray[np.float32]
     window_sum: float
+    window_sq_sum: float
     rows: npt.NDArray[np.intp]  # FFT-order row indices of the band
     cols: npt.NDArray[np.intp]
     sqrt_weight: npt.NDArray[np.float32]  # (mh, mw)
@@ -172,17 +186,34 @@ class _Geometry:
     av: CArray
     xu: Array  # (mw,) band-grid sample offsets from the image centre, pixels
     xv: Array  # (mh,)
+    xu1: npt.NDArray[np.float32]  # (mw, 2): columns 1, xu
+    xv1: npt.NDArray[np.float32]  # (2, mh): rows 1, xv
     inflation: float
+    newton: _NewtonConstants
     mirror_rows: npt.NDArray[np.intp]  # row index of -v for each band row
+    col0_re: npt.NDArray[np.intp]  # CCS rows of Re F(v, 0) for the band rows
+    col0_im: npt.NDArray[np.intp]  # ... of Im F(v, 0) (any row where it is zero)
+    col0_sign: npt.NDArray[np.float32]  # 0 where Im is zero, -1 for conj (v > h/2)
     fast_dft: bool  # even sizes: unpack the band from cv2's real (CCS) transform
     candidates: dict[float, tuple[npt.NDArray[np.intp], ...]] = field(default_factory=dict)
 
-    def grid_shift(self, iu: int, iv: int) -> Array:
-        """Shift in pixels of band-grid sample ``(iu, iv)`` of the correlation surface."""
-        mh, mw = len(self.rows), len(self.cols)
-        su = iu - mw if iu >= (mw + 1) // 2 else iu
-        sv = iv - mh if iv >= (mh + 1) // 2 else iv
-        return np.array([su * self.w / mw, sv * self.h / mh])
+
+def _ccs_column0(h: int, rows: npt.NDArray[np.intp]) -> dict[str, Any]:
+    """Where cv2's packed (CCS) layout keeps ``F(v, 0)`` for each band row ``v``."""
+    k = h // 2
+    re = np.zeros(len(rows), dtype=np.intp)
+    im = np.zeros(len(rows), dtype=np.intp)
+    sign = np.zeros(len(rows), dtype=np.float32)
+    for j, v in enumerate(rows):
+        a = int(v) if v <= k else h - int(v)  # F(-a, 0) = conj F(a, 0)
+        if a == 0:
+            re[j] = 0
+        elif h % 2 == 0 and a == k:
+            re[j] = h - 1
+        else:
+            re[j], im[j] = 2 * a - 1, 2 * a
+            sign[j] = 1.0 if v <= k else -1.0
+    return {"col0_re": re, "col0_im": im, "col0_sign": sign}
 
 
 def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
@@ -211,6 +242,7 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
         w=w,
         window=win,
         window_sum=float(win.sum()),
+        window_sq_sum=float(np.square(win, dtype=np.float64).sum()),
         rows=rows,
         cols=cols,
         sqrt_weight=np.sqrt(weight).astype(np.float32),
@@ -222,8 +254,14 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
         av=(1j * tp * fv).astype(np.complex64),
         xu=np.asarray(np.arange(mw) * (w / mw) - (w - 1) / 2.0, dtype=np.float64),
         xv=np.asarray(np.arange(mh) * (h / mh) - (h - 1) / 2.0, dtype=np.float64),
+        xu1=np.stack([np.ones(mw), np.arange(mw) * (w / mw) - (w - 1) / 2.0], 1).astype(np.float32),
+        xv1=np.stack([np.ones(mh), np.arange(mh) * (h / mh) - (h - 1) / 2.0], 0).astype(np.float32),
         inflation=_window_inflation(win),
+        newton=_newton_constants(
+            h, w, np.asarray(tp * fu, np.float64), np.asarray(tp * fv, np.float64), mh, mw
+        ),
         mirror_rows=np.asarray((-rows) % h, dtype=np.intp),
+        **_ccs_column0(h, rows),
         fast_dft=(h % 2 == 0 and w % 2 == 0 and len(cols) // 2 < w // 2),
     )
 
@@ -361,7 +399,9 @@ class ShiftTracker:
         return _estimate(prev, spec, geom, self, pred)
 
 
-def _check_frame(frame: npt.ArrayLike) -> npt.NDArray[np.float32]:
+def _check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
+    """The frame as a 2-D array of a type cv2 handles (uint8, uint16, int16, float32,
+    float64 as given; other numeric types converted to float32), or an InputError."""
     if not isinstance(frame, np.ndarray):
         try:
             frame = np.asarray(frame)
@@ -375,10 +415,12 @@ def _check_frame(frame: npt.ArrayLike) -> npt.NDArray[np.float32]:
         )
     if frame.dtype.kind not in "uif":
         raise InputError(f"frame: expected uint8, uint16 or float pixels, got {frame.dtype}")
-    img = np.asarray(frame, dtype=np.float32)
-    if frame.dtype.kind == "f" and not np.isfinite(img).all():
+    if frame.dtype not in _CV_TYPES:
+        frame = np.asarray(frame, dtype=np.float32)
+    if frame.dtype.kind == "f" and not math.isfinite(float(frame.sum(dtype=np.float64))):
+        # NaN or infinity anywhere makes the sum non-finite (so does overflow near 1e308).
         raise InputError("frame: NaN or infinite pixel values; expected finite grey levels")
-    return img
+    return frame
 
 
 def _crop(F: CArray, geom: _Geometry) -> CArray:
@@ -405,41 +447,52 @@ def _band_spectrum(g: npt.NDArray[np.float32], geom: _Geometry) -> CArray:
     """
     import cv2
 
-    h = geom.h
-    mh, mw = len(geom.rows), len(geom.cols)
+    mw = len(geom.cols)
     U = mw // 2
-    ccs = cv2.dft(g)
-    pos = np.empty((h, U + 1), dtype=np.complex64)
-    pos[:, 1:] = np.ascontiguousarray(ccs[:, 1 : 2 * U + 1]).view(np.complex64)
-    c0 = ccs[:, 0]
-    col = np.empty(h, dtype=np.complex64)
-    col[0] = c0[0]
-    k = h // 2
-    col[1:k] = c0[1 : 2 * k - 1 : 2] + 1j * c0[2 : 2 * k : 2]
-    col[k] = c0[h - 1]
-    col[k + 1 :] = np.conj(col[1:k][::-1])
-    pos[:, 0] = col
     th = mw - U
-    out = np.empty((mh, mw), dtype=np.complex64)
-    out[:, :th] = pos[geom.rows, :th]
-    out[:, th:] = np.conj(pos[geom.mirror_rows, U:0:-1])
+    ccs = cv2.dft(g)
+    out = np.empty((len(geom.rows), mw), dtype=np.complex64)
+    # u = 1 .. U: (Re, Im) column pairs, gathered for the band rows and their mirrors.
+    out[:, 1:th] = ccs[geom.rows, 1 : 2 * th - 1].view(np.complex64)
+    out[:, th:] = np.conj(ccs[geom.mirror_rows, 1 : 2 * U + 1].view(np.complex64)[:, ::-1])
+    # u = 0: the packed 1-D spectrum of column 0 (Re at odd, Im at even rows).
+    c0 = ccs[:, 0]
+    out[:, 0] = c0[geom.col0_re] + 1j * (geom.col0_sign * c0[geom.col0_im])
     return out
 
 
-def _spectrum(img: npt.NDArray[np.float32], geom: _Geometry) -> _Spectrum:
+def _matmul_1t(a: npt.NDArray[Any], b: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """``a @ b`` in row blocks small enough that BLAS runs them on the calling thread: its
+    thread pool would spin between calls and slow the FFTs around them (measured here:
+    milliseconds instead of microseconds)."""
+    rows = max(1, 8192 // a.shape[1])
+    if a.shape[0] <= rows:
+        return np.asarray(a @ b)
+    out = np.empty((a.shape[0], b.shape[1]), dtype=np.result_type(a, b))
+    for i in range(0, a.shape[0], rows):
+        np.matmul(a[i : i + rows], b, out=out[i : i + rows])
+    return out
+
+
+def _spectrum(img: npt.NDArray[Any], geom: _Geometry) -> _Spectrum:
     """Window, transform and whiten one frame, and measure where its information lies."""
     import cv2
 
     # The plain mean is enough: what the window leaks of the remaining mean lands within
     # its own half-width of DC, where the weighting is zero.
-    g = (img - np.float32(cv2.mean(img)[0])) * geom.window
-    energy = float(cv2.norm(g, cv2.NORM_L2SQR))
+    mean = float(cv2.mean(img)[0])
+    # Subtract a scalar and convert to float32 in one pass (the stubs miss scalar operands).
+    subtract: Any = cv2.subtract
+    g = subtract(img, (mean, 0.0, 0.0, 0.0), dtype=cv2.CV_32F)
+    np.multiply(g, geom.window, out=g)
     if geom.fast_dft:
         F = _band_spectrum(g, geom)
     else:
         F = _crop(cv2.dft(g, flags=cv2.DFT_COMPLEX_OUTPUT).view(np.complex64)[..., 0], geom)
     # Phase normalisation of the cross-power spectrum is separable: whiten each frame once.
     mag = np.abs(F)
+    # Energy of the frame's texture in the band (a constant frame has none).
+    energy = float(np.vdot(mag, mag).real) if mag.size <= 8192 else float(np.square(mag).sum())
     np.maximum(mag, np.float32(1e-30), out=mag)
     np.divide(geom.sqrt_weight, mag, out=mag)
     X = F * mag
@@ -451,21 +504,22 @@ def _spectrum(img: npt.NDArray[np.float32], geom: _Geometry) -> _Spectrum:
     np.square(c.real, out=p[0])
     np.square(c.imag, out=p[1])
     np.multiply(c.real, c.imag, out=p[2])
-    cols = p.sum(axis=1)  # (3, mw): over v
-    rows = p.sum(axis=2)  # (3, mh): over u
-    suu, svv, suv = (float(x) for x in cols.sum(axis=1))
+    # Moments sum_x I(x) (1, x_u) per row, then against (1, x_v): (3, 2, 2).
+    m = geom.xv1 @ _matmul_1t(p.reshape(-1, p.shape[2]), geom.xu1).reshape(3, -1, 2)
+    # m[k] = [[sum, sum x_u], [sum x_v, sum x_u x_v]] of p[k] = (Iuu, Ivv, Iuv)
     info = np.array(
-        [
-            suu,
-            suv,
-            svv,
-            float(rows[0] @ geom.xv),
-            float(cols[2] @ geom.xu),
-            float(rows[2] @ geom.xv),
-            float(cols[1] @ geom.xu),
-        ]
+        [m[0, 0, 0], m[2, 0, 0], m[1, 0, 0], m[0, 1, 0], m[2, 0, 1], m[2, 1, 0], m[1, 0, 1]],
+        dtype=np.float64,
     )
-    return _Spectrum(X=X, energy=energy, shape=(img.shape[0], img.shape[1]), info=info)
+    # Parseval: a frame whose windowed deviations stay below 1e-6 of its grey level.
+    floor = geom.h * geom.w * geom.window_sq_sum * (1e-6 * (1.0 + abs(mean))) ** 2
+    return _Spectrum(
+        X=X,
+        energy=energy,
+        textureless=energy <= floor,
+        shape=(img.shape[0], img.shape[1]),
+        info=info,
+    )
 
 
 def _info_point(info: Array) -> Array:
@@ -505,9 +559,8 @@ def _estimate(
     import cv2
 
     h, w = geom.h, geom.w
-    # A constant frame has nothing to correlate; a grey level of noise is far above this.
-    floor = 1e-6 * geom.window_sum
-    if a.energy <= floor or b.energy <= floor:
+    # A constant frame has nothing to correlate.
+    if a.textureless or b.textureless:
         return _invalid("textureless frame: constant grey level, nothing to correlate")
 
     Q = b.X * np.conj(a.X)  # W(f) C(f) / |C(f)| on the band
@@ -536,17 +589,17 @@ def _estimate(
             f"predicted shift {[round(float(x), 2) for x in pred] if pred is not None else 0} "
             f"is farther than max_shift_px={max_shift:g} from zero"
         )
-    vals = surf[cand[0], cand[1]]
+    vals = surf.ravel().take(cand[2])
     k = int(np.argmax(vals))
     iv, iu = int(cand[0][k]), int(cand[1][k])
-    d0 = geom.grid_shift(iu, iv) + _parabolic(surf, iu, iv) * np.array([w / mw, h / mh])
+    d0 = _start(surf, iu, iv, geom)
     quality = _psr(surf, iu, iv, float(vals[k]), 5.0 * mw / w, 5.0 * mh / h)
 
-    d, H, converged = _newton(Q, geom, d0)
+    d, H, converged, wsin = _newton(Q, geom, d0)
     if not converged:
         est = _invalid("sub-pixel fit did not converge at the correlation peak", quality)
         return est
-    cov = _sandwich(Q, geom, d, H)
+    cov = _sandwich(wsin, geom, H)
     point = _info_point(a.info + b.info)
 
     def result(valid: bool, reason: str) -> ShiftEstimate:
@@ -570,28 +623,30 @@ def _estimate(
     return result(True, "")
 
 
-def _parabolic(surf: npt.NDArray[np.float32], iu: int, iv: int) -> Array:
-    """Sub-sample offset of the peak by a parabola through 3 samples per axis (the start
-    for Newton's method only, so its known bias does not matter)."""
+def _start(surf: npt.NDArray[np.float32], iu: int, iv: int, geom: _Geometry) -> Array:
+    """Shift (px) of surface sample ``(iu, iv)`` refined by a parabola through 3 samples per
+    axis: the start for Newton's method only, so the parabola's known bias does not matter.
+    """
     mh, mw = surf.shape
     c = float(surf[iv, iu])
-    out = np.zeros(2)
-    for axis, (lo, hi) in enumerate(
-        (
-            (float(surf[iv, (iu - 1) % mw]), float(surf[iv, (iu + 1) % mw])),
-            (float(surf[(iv - 1) % mh, iu]), float(surf[(iv + 1) % mh, iu])),
-        )
-    ):
+    out = [0.0, 0.0]
+    pairs = (
+        (float(surf[iv, iu - 1 if iu else mw - 1]), float(surf[iv, (iu + 1) % mw])),
+        (float(surf[iv - 1 if iv else mh - 1, iu]), float(surf[(iv + 1) % mh, iu])),
+    )
+    for axis, (lo, hi) in enumerate(pairs):
         den = lo - 2.0 * c + hi
         if den < 0:
-            out[axis] = float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5))
-    return out
+            out[axis] = min(max(0.5 * (lo - hi) / den, -0.5), 0.5)
+    su = iu - mw if iu >= (mw + 1) // 2 else iu
+    sv = iv - mh if iv >= (mh + 1) // 2 else iv
+    return np.array([(su + out[0]) * geom.w / mw, (sv + out[1]) * geom.h / mh])
 
 
 def _candidates(
     geom: _Geometry, centre: Array, radius: float, max_shift: float
-) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
-    """Band-grid (row, column) indices of surface samples within ``radius`` of ``centre``
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Band-grid (row, column, flat) indices of surface samples within ``radius`` of ``centre``
     and within ``max_shift`` of zero (pixels)."""
     mh, mw = len(geom.rows), len(geom.cols)
     su, sv = geom.w / mw, geom.h / mh
@@ -604,7 +659,9 @@ def _candidates(
     keep = ((pu - centre[0]) ** 2 + (pv - centre[1]) ** 2 <= (radius + slack) ** 2) & (
         pu**2 + pv**2 <= (max_shift + slack) ** 2
     )
-    return np.mod(nv[keep], mh).astype(np.intp), np.mod(nu[keep], mw).astype(np.intp)
+    rows = np.mod(nv[keep], mh).astype(np.intp)
+    cols = np.mod(nu[keep], mw).astype(np.intp)
+    return rows, cols, rows * mw + cols
 
 
 def _psr(
@@ -614,101 +671,137 @@ def _psr(
     within ``(ru, rv)`` of the peak (5 px)."""
     import cv2
 
-    mh, mw = surf.shape
-    rows = np.mod(np.arange(iv - math.ceil(rv), iv + math.ceil(rv) + 1), mh)
-    cols = np.mod(np.arange(iu - math.ceil(ru), iu + math.ceil(ru) + 1), mw)
-    block = surf[np.ix_(rows, cols)].astype(np.float64)
+    kr, kc = math.ceil(rv), math.ceil(ru)
+    block = (
+        surf.take(range(iv - kr, iv + kr + 1), axis=0, mode="wrap")
+        .take(range(iu - kc, iu + kc + 1), axis=1, mode="wrap")
+        .astype(np.float64)
+    )
     mean_all, std_all = cv2.meanStdDev(surf)
     n_all = surf.size
     n = n_all - block.size
     m_all, s_all = float(mean_all[0, 0]), float(std_all[0, 0])
     s1 = m_all * n_all - float(block.sum())
-    s2 = (s_all**2 + m_all**2) * n_all - float(np.square(block).sum())
+    s2 = (s_all**2 + m_all**2) * n_all - float(np.vdot(block, block))
     mean = s1 / n
     var = max(s2 / n - mean * mean, 1e-300)
     return float((peak - mean) / math.sqrt(var))
 
 
-def _newton(Q: CArray, geom: _Geometry, d0: Array) -> tuple[Array, Array, bool]:
+def _newton(
+    Q: CArray, geom: _Geometry, d0: Array
+) -> tuple[Array, Array, bool, npt.NDArray[np.float32]]:
     """Maximise ``S(d) = Re sum_f Q(f) exp(2 pi i f.d)`` from the start ``d0``.
 
-    ``S`` is the bilinear form ``Re ev^T Q eu`` of the separable phasors
-    ``eu = exp(2 pi i fu du)``, ``ev = exp(2 pi i fv dv)``, so its value, gradient and
-    Hessian come from one matrix product with three columns and one with three rows, over
-    the half-plane ``fu >= 0`` (Hermitian symmetry gives the other half). The
-    band-limited correlation is evaluated exactly at continuous ``d``: no interpolation of
-    a sampled surface and no assumed peak shape.
+    Over the half-plane ``fu >= 0`` (each column ``fu > 0`` stands for its Hermitian
+    mirror too), ``T = Q exp(2 pi i f.d)`` gives the value, gradient and Hessian as the
+    weighted sums ``Re sum T``, ``Re sum T (2 pi i f)`` and ``Re sum T (2 pi i f)(2 pi i f)^T``:
+    the band-limited correlation is evaluated exactly at continuous ``d``, with no
+    interpolation of a sampled surface and no assumed peak shape. Returns the shift, the
+    Hessian, whether it converged, and ``W sin r`` (``Im T``) at the last evaluation for
+    the covariance.
     """
+    c = geom.newton
+    Qh = c.Qh_from(Q)
     d = d0.copy()
     H = np.full((2, 2), np.nan)
-    mw = len(geom.cols)
-    th = mw - mw // 2  # columns 0 .. th-1 hold the non-negative u frequencies
-    # Each u > 0 column stands for itself and its Hermitian mirror.
-    cw = np.full(th, 2.0)
-    cw[0] = 1.0
-    au = geom.au[:th]
-    tfu = geom.tfu[:th]
-    av = geom.av
-    Qh = np.ascontiguousarray(Q[:, :th])
-    # Row blocks small enough that BLAS runs them on the calling thread: its thread pool
-    # would spin between calls and slow the FFTs around them.
-    step_rows = max(1, 8192 // th)
-    blocks = [Qh[i : i + step_rows] for i in range(0, Qh.shape[0], step_rows)]
-    cu = np.empty((th, 3), dtype=np.complex64)
-    rv = np.empty((3, len(av)), dtype=np.complex64)
-    reach = 0.75 * math.hypot(geom.w / len(geom.cols), geom.h / len(geom.rows)) + 1.0
     n = math.inf
+    T = Qh
     for _ in range(12):
-        eu = cw * np.exp((1j * d[0]) * tfu)
-        ev = np.exp((1j * d[1]) * geom.tfv)
-        cu[:, 0] = eu
-        cu[:, 1] = au * eu
-        cu[:, 2] = au * cu[:, 1]
-        rv[0] = ev
-        rv[1] = av * ev
-        rv[2] = av * rv[1]
-        Y = np.concatenate([blk @ cu for blk in blocks])
-        Z = (rv @ Y).real.astype(np.float64)
+        eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
+        ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
+        T = Qh * ev[:, None] * eu[None, :]
+        # Row sums against (1, 2 pi i fu, -(2 pi fu)^2) times the mirror weights, then
+        # column sums against (1, 2 pi i fv, -(2 pi fv)^2); only real parts are needed.
+        Z = (c.rv @ _matmul_1t(T, c.cu)).real.astype(np.float64)
         g = np.array([Z[0, 1], Z[1, 0]])
         H = np.array([[Z[0, 2], Z[1, 1]], [Z[1, 1], Z[2, 0]]])
         det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
         if not (H[0, 0] < 0 and det > 0):
-            return d, H, False
-        step = -np.array([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[0, 1] * g[0]]) / det
+            return d, H, False, T.imag
+        step = np.array([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[0, 1] * g[0]])
+        step /= -det
         # Bound the step to stay on the peak's concave cap; the next iteration decides.
-        n = float(np.max(np.abs(step)))
+        n = float(max(abs(step[0]), abs(step[1])))
         if n > 0.5:
             step *= 0.5 / n
         d = d + step
-        if math.hypot(d[0] - d0[0], d[1] - d0[1]) > reach:
-            return d, H, False
-        if n < 2e-4:
-            return d, H, True
-    return d, H, bool(n < 1e-3)
+        if math.hypot(d[0] - d0[0], d[1] - d0[1]) > c.reach:
+            return d, H, False, T.imag
+        if n < 0.1:
+            # The correlation peak is symmetric to third order, so from within 0.1 px one
+            # Newton step leaves an error of order 0.1^3: stop, and evaluate the residual
+            # phases at the final shift for the covariance.
+            eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
+            ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
+            return d, H, True, (Qh * ev[:, None] * eu[None, :]).imag
+    return d, H, False, T.imag
 
 
-def _sandwich(Q: CArray, geom: _Geometry, d: Array, H: Array) -> Array:
+@dataclass
+class _NewtonConstants:
+    """Half-plane constants of :func:`_newton` and :func:`_sandwich` for one geometry."""
+
+    th: int  # columns 0 .. th-1 of the band hold fu >= 0
+    tfu: Array  # (th,) 2 pi fu
+    tfv: Array  # (mh,) 2 pi fv
+    cu: CArray  # (th, 3): mirror weight times (1, 2 pi i fu, (2 pi i fu)^2)
+    rv: CArray  # (3, mh): (1, 2 pi i fv, (2 pi i fv)^2)
+    mirror: npt.NDArray[np.float32]  # (th,) 1 for fu = 0, 2 elsewhere
+    tfu2: npt.NDArray[np.float32]
+    tfv2: npt.NDArray[np.float32]
+    tfu32: npt.NDArray[np.float32]
+    tfv32: npt.NDArray[np.float32]
+    sand_u: npt.NDArray[np.float32]  # (th, 3): mirror * ((2 pi fu)^2, 2 pi fu, 1)
+    reach: float
+
+    def Qh_from(self, Q: CArray) -> CArray:
+        return np.ascontiguousarray(Q[:, : self.th])
+
+
+def _newton_constants(
+    h: int, w: int, tfu_band: Array, tfv_band: Array, mh: int, mw: int
+) -> _NewtonConstants:
+    th = mw - mw // 2
+    tfu = tfu_band[:th]
+    mirror = np.full(th, 2.0)
+    mirror[0] = 1.0
+    au = 1j * tfu
+    av = 1j * tfv_band
+    cu = np.stack([mirror, mirror * au, mirror * au * au], axis=1).astype(np.complex64)
+    rv = np.stack([np.ones_like(av), av, av * av], axis=0).astype(np.complex64)
+    return _NewtonConstants(
+        th=th,
+        tfu=tfu,
+        tfv=tfv_band,
+        cu=cu,
+        rv=rv,
+        mirror=mirror.astype(np.float32),
+        tfu2=(tfu**2).astype(np.float32),
+        tfv2=(tfv_band**2).astype(np.float32),
+        tfu32=tfu.astype(np.float32),
+        tfv32=tfv_band.astype(np.float32),
+        sand_u=(mirror[:, None] * np.stack([tfu**2, tfu, np.ones_like(tfu)], 1)).astype(np.float32),
+        reach=0.75 * math.hypot(w / mw, h / mh) + 1.0,
+    )
+
+
+def _sandwich(s: npt.NDArray[np.float32], geom: _Geometry, H: Array) -> Array:
     """Sandwich covariance ``H^-1 B H^-1`` of the shift from the residual phases.
 
     With residual phases ``r_f = arg P(f) + 2 pi f.d`` the estimate solves
-    ``sum_f W(f) sin(r_f) 2 pi f = 0``; ``B`` is the covariance of that sum, estimated from
-    the residuals themselves (each Hermitian pair is one independent frequency, and the
-    window's spectral leakage correlates neighbours: ``_window_inflation``). Summed over
-    the half-plane ``fu >= 0``, whose columns ``fu > 0`` stand for their mirrors too.
+    ``sum_f W(f) sin(r_f) 2 pi f = 0``; ``s = W sin r`` on the half-plane ``fu >= 0``.
+    ``B`` is the covariance of that sum, estimated from the residuals themselves: each
+    Hermitian pair is one independent frequency (the full band counts it twice), and the
+    window's spectral leakage correlates neighbours (``_window_inflation``).
     """
-    mw = len(geom.cols)
-    th = mw - mw // 2
-    tfu = geom.tfu[:th]
-    eu = np.exp((1j * d[0]) * tfu).astype(np.complex64)
-    ev = np.exp((1j * d[1]) * geom.tfv).astype(np.complex64)
-    s = (Q[:, :th] * np.outer(ev, eu)).imag  # W sin r
+    c = geom.newton
     s2 = s * s
-    s2[:, 1:] *= 2.0
-    col = s2.sum(axis=0)
-    buu = float(col @ tfu**2)
-    bvv = float(s2.sum(axis=1) @ geom.tfv**2)
-    buv = float((s2 * geom.tfu32[:th]).sum(axis=1) @ geom.tfv)
-    # The full band counts each independent frequency twice (Hermitian pairs).
+    # Per row: sum_u mirror (fu^2, fu, 1) s^2; then against (1, fv, fv^2).
+    y = _matmul_1t(s2, c.sand_u)
+    buu = float(y[:, 0].sum())
+    buv = float(y[:, 1] @ c.tfv32)
+    bvv = float(y[:, 2] @ c.tfv2)
     k = 2.0 * geom.inflation
     b00, b01, b11 = k * buu, k * buv, k * bvv
     det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
