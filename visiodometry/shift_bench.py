@@ -162,9 +162,10 @@ def covariance_calibration(res: PairResults) -> tuple[float, float, int]:
     return float(n.mean()), float(np.mean(n <= 5.991)), len(n)
 
 
-def speed(texture: str, *, n_frames: int = 120, repeats: int = 5) -> tuple[float, float]:
+def speed(texture: str, *, n_frames: int = 60, repeats: int = 20) -> tuple[float, float]:
     """Single-thread throughput: our streaming tracker (frames/s) and ``cv2.phaseCorrelate``
-    (pairs/s) on the same frames, interleaved, best of ``repeats`` each.
+    (pairs/s) on the same frames, in short alternating rounds, best round of each (the
+    least disturbed by other load on the machine).
 
     cv2 gets its frames already converted to float32 and its window made once (it rejects
     uint8); ours gets the raw uint8 frames and converts them itself.

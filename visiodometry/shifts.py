@@ -128,14 +128,22 @@ def _window(kind: str, h: int, w: int) -> npt.NDArray[np.float32]:
     return np.outer(one(h), one(w)).astype(np.float32)
 
 
+#: Calibration of the sandwich covariance, measured on pairs (seeds 11-14 of
+#: ``synthetic.random_specs``) disjoint from the benchmark's and the tests': the factor that
+#: brings the mean normalised squared error to 2. The residual phases also carry what is not
+#: noise (rotation, blur, the content entering and leaving the frame), which the sandwich
+#: counts as noise; this factor takes that back on average.
+_COVARIANCE_SCALE = 0.56
+
+
 def _window_inflation(window: npt.NDArray[np.float32]) -> float:
     """Variance inflation of sums over frequencies caused by the window's spectral leakage.
 
     Windowing multiplies the image by ``w``, which convolves its spectrum with the window's
-    transform, so neighbouring frequency bins are no longer independent. The factor used is
-    the window's equivalent noise bandwidth in bins, ``N sum w^2 / (sum w)^2`` (1.5 for
-    Hann), per axis: the standard variance inflation of spectral estimates from windowed
-    data. The covariance calibration tests (normalised squared errors) check it.
+    transform, so neighbouring frequency bins are no longer independent. The factor is the
+    window's equivalent noise bandwidth in bins, ``N sum w^2 / (sum w)^2`` (1.5 for Hann),
+    per axis (the standard variance inflation of spectral estimates from windowed data),
+    times ``_COVARIANCE_SCALE``. The covariance calibration tests check the result.
     """
     w = np.asarray(window, dtype=np.float64)
     col = w[:, w.shape[1] // 2]
@@ -144,7 +152,20 @@ def _window_inflation(window: npt.NDArray[np.float32]) -> float:
     def enbw(x: Array) -> float:
         return float(len(x) * np.sum(x * x) / np.sum(x) ** 2)
 
-    return enbw(col) * enbw(row)
+    return enbw(col) * enbw(row) * _COVARIANCE_SCALE
+
+
+def _window_curvature(window: npt.NDArray[np.float32]) -> tuple[float, float]:
+    """Curvature ``-d^2/ds^2 log R(s)`` at ``s = 0`` of the window's autocorrelation
+    ``R(s) = sum_x w(x) w(x + s)`` along u and along v (the window is separable)."""
+
+    def one(x: Array) -> float:
+        n = len(x)
+        r = np.real(np.fft.ifft(np.abs(np.fft.fft(x, 4 * n)) ** 2))  # linear, not circular
+        return float(-(np.log(r[1]) + np.log(r[-1]) - 2.0 * np.log(r[0])))
+
+    w = np.asarray(window, dtype=np.float64)
+    return one(w[w.shape[0] // 2, :]), one(w[:, w.shape[1] // 2])
 
 
 def _band(n: int, sigma: float) -> npt.NDArray[np.intp]:
@@ -189,6 +210,7 @@ class _Geometry:
     xu1: npt.NDArray[np.float32]  # (mw, 2): columns 1, xu
     xv1: npt.NDArray[np.float32]  # (2, mh): rows 1, xv
     inflation: float
+    window_curvature: tuple[float, float]  # -d^2/ds^2 log R_w at 0 along u and v, px^-2
     newton: _NewtonConstants
     mirror_rows: npt.NDArray[np.intp]  # row index of -v for each band row
     col0_re: npt.NDArray[np.intp]  # CCS rows of Re F(v, 0) for the band rows
@@ -257,6 +279,7 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
         xu1=np.stack([np.ones(mw), np.arange(mw) * (w / mw) - (w - 1) / 2.0], 1).astype(np.float32),
         xv1=np.stack([np.ones(mh), np.arange(mh) * (h / mh) - (h - 1) / 2.0], 0).astype(np.float32),
         inflation=_window_inflation(win),
+        window_curvature=_window_curvature(win),
         newton=_newton_constants(
             h, w, np.asarray(tp * fu, np.float64), np.asarray(tp * fv, np.float64), mh, mw
         ),
@@ -308,7 +331,7 @@ class ShiftTracker:
         max_shift_px: float | None = None,
         search_radius_px: float = 4.0,
         window: str = "hann",
-        weight_sigma: float = 0.08,
+        weight_sigma: float = 0.07,
         min_quality: float = 10.0,
         max_std_px: float = 0.5,
     ) -> None:
@@ -595,11 +618,12 @@ def _estimate(
     d0 = _start(surf, iu, iv, geom)
     quality = _psr(surf, iu, iv, float(vals[k]), 5.0 * mw / w, 5.0 * mh / h)
 
-    d, H, converged, wsin = _newton(Q, geom, d0)
+    d, H, peak, converged, wsin = _newton(Q, geom, d0)
     if not converged:
         est = _invalid("sub-pixel fit did not converge at the correlation peak", quality)
         return est
     cov = _sandwich(wsin, geom, H)
+    d = _unshrink(d, H, peak, geom)
     point = _info_point(a.info + b.info)
 
     def result(valid: bool, reason: str) -> ShiftEstimate:
@@ -621,6 +645,29 @@ def _estimate(
             False, f"uncertain shift (standard deviation {std:.2f} px > {opts.max_std_px:g} px)"
         )
     return result(True, "")
+
+
+def _unshrink(d: Array, H: Array, peak: float, geom: _Geometry) -> Array:
+    """Remove the window's pull towards zero shift.
+
+    Both frames are windowed at the same image position, so content that moved by ``d``
+    is weighted by ``w(x) w(x + d)``: the correlation surface is the content's peak times
+    the window's autocorrelation ``R_w(s)``, which peaks at zero. With the curvatures
+    ``L_w = -grad^2 log R_w(0)`` (known from the window) and
+    ``L = -H / S`` (measured: the whole peak's), the content's own is ``L_K = L - L_w`` and
+    the maximum lies at ``s = (L_K + L_w)^-1 L_K d``; hence ``d = s + L_K^-1 L_w s``. This
+    is 0.1-0.2% of the shift (0.02-0.04 px at 20 px, more under blur, which flattens the
+    content's peak).
+    """
+    if not peak > 0:
+        return d
+    lw_u, lw_v = geom.window_curvature
+    k00, k01, k11 = -H[0, 0] / peak - lw_u, -H[0, 1] / peak, -H[1, 1] / peak - lw_v
+    det = k00 * k11 - k01 * k01
+    if not (k00 > 0 and det > 0):
+        return d
+    au, av = lw_u * d[0], lw_v * d[1]
+    return np.array([d[0] + (k11 * au - k01 * av) / det, d[1] + (k00 * av - k01 * au) / det])
 
 
 def _start(surf: npt.NDArray[np.float32], iu: int, iv: int, geom: _Geometry) -> Array:
@@ -690,7 +737,7 @@ def _psr(
 
 def _newton(
     Q: CArray, geom: _Geometry, d0: Array
-) -> tuple[Array, Array, bool, npt.NDArray[np.float32]]:
+) -> tuple[Array, Array, float, bool, npt.NDArray[np.float32]]:
     """Maximise ``S(d) = Re sum_f Q(f) exp(2 pi i f.d)`` from the start ``d0``.
 
     Over the half-plane ``fu >= 0`` (each column ``fu > 0`` stands for its Hermitian
@@ -698,8 +745,8 @@ def _newton(
     weighted sums ``Re sum T``, ``Re sum T (2 pi i f)`` and ``Re sum T (2 pi i f)(2 pi i f)^T``:
     the band-limited correlation is evaluated exactly at continuous ``d``, with no
     interpolation of a sampled surface and no assumed peak shape. Returns the shift, the
-    Hessian, whether it converged, and ``W sin r`` (``Im T``) at the last evaluation for
-    the covariance.
+    Hessian and the value of ``S`` there, whether it converged, and ``W sin r`` (``Im T``)
+    at the shift for the covariance.
     """
     c = geom.newton
     Qh = c.Qh_from(Q)
@@ -707,6 +754,7 @@ def _newton(
     H = np.full((2, 2), np.nan)
     n = math.inf
     T = Qh
+    Z = np.full((3, 3), np.nan)
     for _ in range(12):
         eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
         ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
@@ -718,7 +766,7 @@ def _newton(
         H = np.array([[Z[0, 2], Z[1, 1]], [Z[1, 1], Z[2, 0]]])
         det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
         if not (H[0, 0] < 0 and det > 0):
-            return d, H, False, T.imag
+            return d, H, float(Z[0, 0]), False, T.imag
         step = np.array([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[0, 1] * g[0]])
         step /= -det
         # Bound the step to stay on the peak's concave cap; the next iteration decides.
@@ -727,15 +775,15 @@ def _newton(
             step *= 0.5 / n
         d = d + step
         if math.hypot(d[0] - d0[0], d[1] - d0[1]) > c.reach:
-            return d, H, False, T.imag
+            return d, H, float(Z[0, 0]), False, T.imag
         if n < 0.1:
             # The correlation peak is symmetric to third order, so from within 0.1 px one
             # Newton step leaves an error of order 0.1^3: stop, and evaluate the residual
             # phases at the final shift for the covariance.
             eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
             ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
-            return d, H, True, (Qh * ev[:, None] * eu[None, :]).imag
-    return d, H, False, T.imag
+            return d, H, float(Z[0, 0]), True, (Qh * ev[:, None] * eu[None, :]).imag
+    return d, H, float("nan"), False, T.imag
 
 
 @dataclass
