@@ -24,7 +24,7 @@ def _err(est: shifts.ShiftEstimate, spec: PairSpec) -> float:
 @pytest.mark.parametrize("texture", ["grass", "gravel", "brick"])
 @pytest.mark.parametrize("shift", [(0.37, -0.81), (7.25, 3.5), (-13.6, 11.1), (19.5, 0.0)])
 def test_known_subpixel_shift_on_photos(texture: str, shift: tuple[float, float]) -> None:
-    # 1 grey level of noise on 8-bit frames: the tracker's RMS error is about 0.016 px
+    # 1 grey level of noise on 8-bit frames: the tracker's RMS error is about 0.012 px
     # here (benchmark), so 0.06 px is about four standard deviations.
     spec = PairSpec(texture, shift, noise_dn=1.0, seed=3)
     est = estimate_shift(*render_pair(spec))
