@@ -234,3 +234,45 @@ def test_lighting_changes_slowly() -> None:
     gains = np.array([model.gain(t, 0.3) for t in np.arange(0.0, 30.0, 0.04)])
     assert gains.max() - gains.min() == pytest.approx(0.1, abs=1e-3)
     assert np.abs(np.diff(gains)).max() < 0.05 * 2 * np.pi * 0.04 / 30.0 + 1e-12
+
+
+def content_rotation(mv: np.ndarray) -> float:
+    """Rotation (u towards v) of the image content between frames, from the rig's maps."""
+    p = CAM.pixel_to_vis(np.array([[100.0, 128.0], [156.0, 128.0]]))  # two points, frame k+1
+    c, s = np.cos(mv[2]), np.sin(mv[2])
+    q = np.stack([mv[0] + c * p[:, 0] - s * p[:, 1], mv[1] + s * p[:, 0] + c * p[:, 1]], -1)
+    a = CAM.vis_to_pixel(q)  # the same ground points in frame k
+    b = np.array([[100.0, 128.0], [156.0, 128.0]])
+    da, db = a[1] - a[0], b[1] - b[0]
+    return float(np.arctan2(db[1], db[0]) - np.arctan2(da[1], da[0]))
+
+
+@pytest.mark.parametrize(("kind", "rms_px"), [("gravel", 0.03), ("carpet", 0.06)])
+def test_tracker_recovers_the_rig_geometry_shift(kind: str, rms_px: float) -> None:
+    # Simulated frame pairs as the simulator makes them (motion blur, sensor noise, lighting)
+    # under random motions of up to 2 mm (shifts up to about 22 px, the range the estimator's
+    # accuracy is stated for) and 1 degree: the shift estimator's result, taken at the image
+    # centre, agrees with Camera.shift_for_motion of the true V motion to the estimator's
+    # stated accuracy (README: 0.022 px RMS on photos, 0.059 px on carpet).
+    from visiodometry.shifts import estimate_shift
+
+    g = GroundTexture(kind, seed=8)
+    r = CameraRenderer(CAM, g)
+    sensor = Sensor(SensorModel(), 256, 256, seed=8, index=0)
+    rng = np.random.default_rng(2)
+    errs = []
+    for k in range(24):
+        T0 = np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-np.pi, np.pi)])
+        d, heading = rng.uniform(0.2e-3, 2e-3), rng.uniform(-np.pi, np.pi)
+        mv = np.array([d * np.cos(heading), d * np.sin(heading), np.radians(rng.uniform(-1, 1))])
+        T1 = se2.compose(T0, mv)
+        expected = CAM.shift_for_motion(mv)
+        blur = 0.15 * expected  # 4 ms of a 40 ms frame interval is open: 10% of the motion
+        a = sensor.expose(r.ideal(T0, motion_px=blur), t_s=0.04 * k, frame=2 * k)
+        b = sensor.expose(r.ideal(T1, motion_px=blur), t_s=0.04 * k + 0.04, frame=2 * k + 1)
+        est = estimate_shift(a, b, max_shift_px=60)
+        assert est.valid, est.reason
+        errs.append(est.shift_at_centre(content_rotation(mv)) - expected)
+    rms = float(np.sqrt(np.mean(np.sum(np.square(errs), axis=1) / 2)))
+    print(f"{kind}: rendered-shift RMS error {rms:.4f} px per axis over {len(errs)} pairs")
+    assert rms < rms_px, rms

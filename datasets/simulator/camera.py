@@ -294,11 +294,16 @@ class Sensor:
         m = self.model
         signal = ideal * np.float32(255.0 * m.gain(t_s, self.phase))
         if self._vignette is not None:
-            signal = signal * self._vignette
-        sigma = np.sqrt(
-            np.float32(m.read_noise_dn**2) + np.float32(m.shot_noise_dn) * np.maximum(signal, 0.0)
-        )
+            signal *= self._vignette
+        # in place: sigma = sqrt(read^2 + shot * max(signal, 0)); out = signal + sigma * n
+        sigma = np.maximum(signal, np.float32(0.0))
+        sigma *= np.float32(m.shot_noise_dn)
+        sigma += np.float32(m.read_noise_dn**2)
+        np.sqrt(sigma, out=sigma)
         cv2.setRNGSeed(int(hash_u64(self.seed, self.index, frame) & 0x7FFFFFFF))
         cv2.randn(self._noise, _ZERO, _ONE)
-        out = signal + sigma * self._noise + np.float32(0.5)
-        return np.asarray(np.clip(out, 0.0, 255.0), dtype=np.uint8)
+        sigma *= self._noise
+        signal += sigma
+        signal += np.float32(0.5)
+        np.clip(signal, 0.0, 255.0, out=signal)
+        return signal.astype(np.uint8)

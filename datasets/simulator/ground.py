@@ -118,14 +118,15 @@ def _filtered_noise(
 ) -> FloatImage:
     """Periodic Gaussian noise with amplitude spectrum ``gain(f)`` (f in cycles per metre),
     normalised to zero mean and unit standard deviation."""
-    white = rng.standard_normal((size, size))
-    f = np.fft.fftfreq(size, d=texel_m)
-    fr = np.hypot(f[:, None], f[None, :])
-    spec = np.fft.fft2(white) * gain(fr)
+    white = rng.standard_normal((size, size), dtype=np.float32)
+    fy = np.fft.fftfreq(size, d=texel_m).astype(np.float32)
+    fx = np.fft.rfftfreq(size, d=texel_m).astype(np.float32)
+    spec = np.fft.rfft2(white)  # float32 in, complex64 out (NumPy >= 2), half the spectrum
+    spec *= gain(np.hypot(fy[:, None], fx[None, :])).astype(np.float32)
     spec[0, 0] = 0.0
-    img = np.real(np.fft.ifft2(spec))
+    img = np.fft.irfft2(spec, s=(size, size)).astype(np.float32)
     img /= img.std()
-    return img.astype(np.float32)
+    return img
 
 
 def _band_limit(f: np.ndarray, nyquist_cpm: float) -> np.ndarray:
