@@ -306,4 +306,4 @@ class Sensor:
         signal += sigma
         signal += np.float32(0.5)
         np.clip(signal, 0.0, 255.0, out=signal)
-        return signal.astype(np.uint8)
+        return np.asarray(signal, dtype=np.uint8)
