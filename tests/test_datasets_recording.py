@@ -366,6 +366,22 @@ def test_joint_state_wheels_by_name_and_nan(tmp_path: Path, fmt: str) -> None:
         assert "NaN wheel angle: 1" in str(rec.summary())
 
 
+def test_backward_wheel_stamp_is_an_error(tmp_path: Path) -> None:
+    path = target(tmp_path, "sqlite3")
+    t = stamps(5, 20_000_000)
+    t[3] = t[1] - 5  # stamped before its predecessors (stored late)
+    items = joint_items(
+        "sqlite3", "/joint_states", t, ["l_wheel_left", "r_wheel_right"], [[0.0, 0.0]] * 5
+    )
+    items = [(tp, ty, T0 + k * 20_000_000, m) for k, (tp, ty, _, m) in enumerate(items)]
+    write_bag(path, "sqlite3", items)
+    with (
+        open_recording(path) as rec,
+        pytest.raises(DataError, match=r"/joint_states: stamp goes backward at message 3 \(t="),
+    ):
+        _ = rec.wheels
+
+
 def test_ambiguous_joints_ask_for_names(tmp_path: Path) -> None:
     path = target(tmp_path, "mcap")
     names = ["front_left_wheel", "front_right_wheel", "rear_left_wheel", "rear_right_wheel"]

@@ -199,6 +199,18 @@ def test_tilt_bends_the_view_only_away_from_the_centre() -> None:
     assert np.linalg.norm(d1) / np.linalg.norm(d0) == pytest.approx(1 / (1 + expected), rel=1e-6)
 
 
+def test_tilted_view_agrees_at_the_centre_and_bends_at_the_edges() -> None:
+    g = GroundTexture("gravel", seed=6)
+    T = np.array([0.2, -0.3, 0.4])
+    flat = CameraRenderer(CAM, g).ideal(T).astype(float)
+    tilted = (
+        CameraRenderer(CAM, g, tilt_rad=(np.radians(4.0), np.radians(-3.0))).ideal(T).astype(float)
+    )
+    centre = np.abs(flat - tilted)[120:136, 120:136].mean()
+    corner = np.abs(flat - tilted)[:16, :16].mean()
+    assert centre < 0.1 * corner
+
+
 def test_blur_kernel_is_symmetric_and_normalised() -> None:
     k = blur_kernel((3.3, -1.2))
     assert k is not None

@@ -6,12 +6,13 @@ the robot's pose carries to the world and the ground texture turns into brightne
 renderer composes these maps into one 3x3 matrix per frame and resamples the texture in one
 OpenCV warp, so the geometry is exactly the rig's.
 
-Band-limited sampling (what keeps sub-pixel shifts unbiased): each camera pixel is the mean
-of ``supersample x supersample`` point samples spread evenly over the pixel's footprint (box
-integration over the pixel, as a sensor does), and the texture holds no content above the
-camera's Nyquist frequency at twice that rate (see :mod:`datasets.simulator.ground`), so
-bilinear interpolation of it is accurate. The test ``tests/test_datasets_render.py``
-measures the remaining bias against a 5th-order spline rendering of the same texture.
+Band-limited sampling (what keeps sub-pixel shifts unbiased): the texture is stored at half
+the camera's pixel size and holds no content above the camera's Nyquist frequency, and it
+already includes the pixel's aperture (a blur of the variance of a one-pixel box, see
+:mod:`datasets.simulator.ground`); bilinear interpolation of such a texture is accurate, so
+each pixel samples it once, at its centre. ``supersample=k`` averages ``k x k`` samples
+spread over the pixel's footprint instead (exact box integration, ``k**2`` times the
+work). ``tests/test_datasets_render.py`` measures the remaining bias.
 
 Motion blur: the exposure of ``exposure_s`` is centred on the frame's stamp; the image is
 blurred along the straight path that the scene origin's ground point travels in the image
@@ -144,7 +145,8 @@ class CameraRenderer:
     ground
         The ground texture.
     supersample
-        Point samples per pixel along each axis (box integration over the pixel).
+        Point samples per pixel along each axis (1: one at the pixel centre; k > 1: box
+        integration over the pixel's footprint).
     tilt_rad
         Small tilts of the optical axis toward +u and +v (perspective); ``(0, 0)`` renders
         the rig's affine model exactly.
@@ -159,7 +161,7 @@ class CameraRenderer:
         camera: Camera,
         ground: GroundTexture,
         *,
-        supersample: int = 2,
+        supersample: int = 1,
         tilt_rad: Sequence[float] = (0.0, 0.0),
         height_m: float = 0.5,
     ) -> None:

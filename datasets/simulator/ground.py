@@ -170,6 +170,11 @@ def make_sources(kind: str, *, seed: int, texel_m: float) -> tuple[FloatImage, .
     return _sources(kind, int(seed), float(texel_m))
 
 
+#: Standard deviation (texels) of the blur built into the sources: a camera pixel's box
+#: aperture is two texels wide, variance 4/12 texel^2.
+APERTURE_SIGMA_TEXELS = math.sqrt(4.0 / 12.0)
+
+
 @functools.lru_cache(maxsize=8)
 def _sources(kind: str, seed: int, texel_m: float) -> tuple[FloatImage, ...]:
     if GROUND_KINDS[kind].needs_skimage:
@@ -178,8 +183,14 @@ def _sources(kind: str, seed: int, texel_m: float) -> tuple[FloatImage, ...]:
         rng = np.random.default_rng(hash_u64(seed, 0x5EED, len(kind)))
         make = _carpet_source if kind == "carpet" else _concrete_source
         out = [make(rng, 1024, texel_m) for _ in range(3)]
-    for img in out:
-        img.setflags(write=False)
+    for i, img in enumerate(out):
+        # The camera's optics and pixel aperture, applied once to the sources: a Gaussian
+        # with the variance of a one-pixel box (1/12 px^2, two texels to a pixel).
+        blurred = cv2.GaussianBlur(
+            img, (0, 0), APERTURE_SIGMA_TEXELS, borderType=cv2.BORDER_REFLECT
+        )
+        out[i] = np.ascontiguousarray(blurred, dtype=np.float32)
+        out[i].setflags(write=False)
     return tuple(out)
 
 

@@ -86,6 +86,7 @@ class SimConfig:
     survey_sigma_m: float = 5.0e-4
     tape: bool = False
     start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    supersample: int = 1
 
     def __post_init__(self) -> None:
         if self.fps <= 0 or self.encoder_rate_hz <= 0:
@@ -111,6 +112,7 @@ class SimConfig:
             "encoder_rate_hz": self.encoder_rate_hz,
             "wheel_units": self.wheel_units,
             "drop_rate": self.drop_rate,
+            "supersample": self.supersample,
             "tilt_rad": [list(t) for t in self.tilt_rad],
             "sensor": {
                 "exposure_s": self.sensor.exposure_s,

@@ -208,6 +208,7 @@ def simulate(
             c,
             GroundTexture(cfg.ground, seed=cfg.seed),
             tilt_rad=cfg.tilt_rad[i] if i < len(cfg.tilt_rad) else (0.0, 0.0),
+            supersample=cfg.supersample,
         )
         for i, c in enumerate(cams)
     ]
