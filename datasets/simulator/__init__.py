@@ -1,5 +1,11 @@
 """The simulator: recordings with exact ground truth.
 
+- :func:`simulate` (:mod:`datasets.simulator.run`): a preset or configuration to a recording
+  in any format, streamed to disk, with the nominal and the true rig stored.
+- :mod:`datasets.simulator.presets`: ``paper-run1``, ``paper-run2``, ``slip``,
+  ``calibration``, ``tape``, ``random``.
+- :mod:`datasets.simulator.robot`: the differential drive with imperfect wheels, encoders and
+  injected slip; the true rig (:func:`true_rig`, :class:`RigErrors`).
 - :mod:`datasets.simulator.ground`: the infinite, seeded ground texture (photographs and
   procedural carpet), generated tile by tile.
 - :mod:`datasets.simulator.camera`: rendering the ground through the rig's camera model,
@@ -11,6 +17,9 @@ from __future__ import annotations
 
 from datasets.simulator.camera import CameraRenderer, Sensor, SensorModel, image_motion_px
 from datasets.simulator.ground import GROUND_KINDS, GroundTexture
+from datasets.simulator.presets import PRESETS, SimConfig, preset
+from datasets.simulator.robot import NO_ERRORS, RigErrors, Segment, SlipEvent, true_rig
+from datasets.simulator.run import SimResult, prepare, simulate
 from datasets.simulator.tape import (
     TapePlacement,
     TapeStyle,
@@ -21,14 +30,25 @@ from datasets.simulator.tape import (
 
 __all__ = [
     "GROUND_KINDS",
+    "NO_ERRORS",
+    "PRESETS",
     "CameraRenderer",
     "GroundTexture",
+    "RigErrors",
+    "Segment",
     "Sensor",
     "SensorModel",
+    "SimConfig",
+    "SimResult",
+    "SlipEvent",
     "TapePlacement",
     "TapeStyle",
     "TapeViews",
     "default_placements",
     "image_motion_px",
+    "prepare",
+    "preset",
     "render_tape_views",
+    "simulate",
+    "true_rig",
 ]

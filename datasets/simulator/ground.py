@@ -256,6 +256,7 @@ class GroundTexture:
         self._rise = np.sin(phase).astype(np.float32)
         self._fall = np.cos(phase).astype(np.float32)
         self._layout = self._tile_layout()
+        self._scratch = np.empty((self.tile, self.tile), dtype=np.float32)
         self.tiles_made = 0
 
     # Patch of node (a, b) covers texels [a*T - L, (a+1)*T + L) in each axis: 1 in the middle,
@@ -272,6 +273,7 @@ class GroundTexture:
                 wx = self._weights(da, c0, c1)
                 w = np.ascontiguousarray(np.outer(wy, wx), dtype=np.float32)
                 layout.append((da, db, slice(r0, r1), slice(c0, c1), w))
+        layout.sort(key=lambda e: (e[0], e[1]) != (0, 0))  # the tile's own patch first
         return layout
 
     def _weights(self, offset: int, lo: int, hi: int) -> npt.NDArray[np.float32]:
@@ -285,10 +287,11 @@ class GroundTexture:
         w[last] = self._fall[o[last] - T]
         return w
 
-    def _oriented(self, src_i: int, turn: int) -> FloatImage:
-        """Source ``src_i`` turned by ``turn`` steps of ``2 pi / n_angles``, cropped to the
-        largest axis-aligned square inside it (computed once per process, then shared)."""
-        key = (self.kind, self.seed, self.texel_m, self.n_angles, src_i, turn)
+    def _oriented(self, src_i: int, turn: int, mirror: bool) -> FloatImage:
+        """Source ``src_i`` turned by ``turn`` steps of ``2 pi / n_angles`` (and mirrored),
+        cropped to the largest axis-aligned square inside it, minus the source mean
+        (computed once per process, then shared; contiguous, for fast crops)."""
+        key = (self.kind, self.seed, self.texel_m, self.n_angles, src_i, turn, mirror)
         img = _TURNED.get(key)
         if img is not None:
             return img
@@ -311,9 +314,11 @@ class GroundTexture:
             dtype=np.float32,
         )
         img -= np.float32(self._means[src_i])
+        if mirror:
+            img = np.ascontiguousarray(img[:, ::-1])
         img.setflags(write=False)
         with _TURNED_LOCK:
-            if len(_TURNED) > 128:
+            if len(_TURNED) > 256:
                 _TURNED.clear()
             _TURNED[key] = img
         return img
@@ -342,9 +347,7 @@ class GroundTexture:
         ``2 pi / n_angles`` and randomly mirrored: texel copies, no resampling per patch.
         """
         src_i, turn, mirror, ox, oy = self.patch_params(a, b)
-        img = self._oriented(src_i, turn)
-        if mirror:
-            img = img[:, ::-1]
+        img = self._oriented(src_i, turn, mirror)
         T, L = self.tile, self.overlap
         lc = c0 - (a * T - L)
         lr = r0 - (b * T - L)
@@ -352,12 +355,19 @@ class GroundTexture:
 
     def _make_tile(self, ti: int, tj: int) -> FloatImage:
         T = self.tile
-        tile = np.full((T, T), self.mean, dtype=np.float32)
-        for da, db, rows, cols, w in self._layout:
+        tile = np.empty((T, T), dtype=np.float32)
+        for da, db, rows, cols, w in self._layout:  # the tile's own patch first
+            h, wd = w.shape
             piece = self._patch_piece(
-                ti + da, tj + db, ti * T + cols.start, tj * T + rows.start, w.shape[1], w.shape[0]
+                ti + da, tj + db, ti * T + cols.start, tj * T + rows.start, wd, h
             )
-            tile[rows, cols] += piece * w
+            if da == 0 and db == 0:
+                np.multiply(piece, w, out=tile)
+            else:
+                part = self._scratch[:h, :wd]
+                np.multiply(piece, w, out=part)
+                tile[rows, cols] += part
+        tile += np.float32(self.mean)
         self.tiles_made += 1
         return tile
 

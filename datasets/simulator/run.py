@@ -30,7 +30,6 @@ import numpy.typing as npt
 
 from calibration import se2
 from calibration.rig import Rig, default_rig
-from datasets.errors import DataError
 from datasets.model import SlipLabel, TapeNote
 from datasets.simulator.camera import CameraRenderer, Sensor, image_motion_px
 from datasets.simulator.ground import GroundTexture, hash_u64
@@ -194,7 +193,6 @@ def simulate(
     motion, labels, frame_t, enc_t = run.motion, run.labels, run.frame_t, run.enc_t
     n_frames, n_enc = frame_t.size, enc_t.size
     period_ns = 1e9 / cfg.fps
-    ticks_l, ticks_r = run.wheel_left, run.wheel_right
     wheel_l, wheel_r = run.wheel_left, run.wheel_right
     poses_mid = motion.pose_at(frame_t)
     half = int(cfg.sensor.exposure_s * 0.5e9)
@@ -283,7 +281,7 @@ def simulate(
                 t_next = int(frame_t[k + 1]) if k + 1 < n_frames else t + int(period_ns)
                 while j < n_enc and enc_t[j] < t_next:
                     if cfg.wheel_units == "ticks":
-                        value: tuple[float, float] = (int(ticks_l[j]), int(ticks_r[j]))
+                        value: tuple[float, float] = (int(wheel_l[j]), int(wheel_r[j]))
                     else:
                         value = (float(wheel_l[j]), float(wheel_r[j]))
                     push(int(enc_t[j]) + lat_whl, "wheels", int(enc_t[j]), value)
@@ -395,11 +393,3 @@ def _simulate_tape(
         time.perf_counter() - started,
         _size(out),
     )
-
-
-def check_format(format: str) -> None:
-    """Raise a one-line error for an unknown output format."""
-    from datasets.writers import FORMATS
-
-    if format not in FORMATS:
-        raise DataError(f"simulation: format must be one of {list(FORMATS)}, got {format!r}")

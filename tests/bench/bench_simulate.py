@@ -88,6 +88,8 @@ def stages(n: int = 150) -> dict[str, float]:
     poses = se2.accumulate(np.zeros(3), np.repeat(step[None], n, axis=0))
     t = {"tiles": 0.0, "render": 0.0, "expose": 0.0, "serialise": 0.0}
     made = ground.tiles_made
+    for k in range(40):  # warm up: turned sources, first window
+        renderer.ideal(se2.compose(poses[k], rig.T_robot_vis))
     for k in range(n):
         T = se2.compose(poses[k], rig.T_robot_vis)
         b = image_motion_px(cam, se2.compose(T, -0.05 * step), T, se2.compose(T, 0.05 * step))
@@ -101,17 +103,17 @@ def stages(n: int = 150) -> dict[str, float]:
         t["render"] += t1 - t0
         t["expose"] += t2 - t1
         t["serialise"] += t3 - t2
-    # time to make the tiles this stretch needed, measured on its own
-    fresh = GroundTexture("carpet", seed=2)
-    fresh.region(0, 0, 8, 8)
+    # time to make the tiles this stretch needed, measured on its own (sources warm)
     n_tiles = ground.tiles_made - made
     t0 = time.perf_counter()
     for i in range(n_tiles):
-        fresh.tile_at(i + 10, 3)
+        ground.tile_at(i + 1000, 3)
     t["tiles"] = time.perf_counter() - t0
     t["render"] -= t["tiles"]
     cv2.setNumThreads(threads)
-    return {k: 1e3 * v / n for k, v in t.items()}
+    out = {k: 1e3 * v / n for k, v in t.items()}
+    out["tiles made per frame"] = n_tiles / n
+    return out
 
 
 def main() -> int:
@@ -121,9 +123,9 @@ def main() -> int:
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_simulate_"))
     try:
-        print("stage costs, one camera frame, single thread (ms):")
+        print("stage costs, one camera frame, single thread (ms; tiles made per frame):")
         for name, ms in stages().items():
-            print(f"  {name:<10} {ms:6.3f}")
+            print(f"  {name:<21} {ms:6.3f}")
         short = 300
         print(
             f"\nformats and encodings, paper-run2's first {short} frames per camera "
