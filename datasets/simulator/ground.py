@@ -197,7 +197,7 @@ def _sources(kind: str, seed: int, texel_m: float) -> tuple[FloatImage, ...]:
 # --------------------------------------------------------------------------- the ground
 
 # Turned copies of the sources, shared by all textures of a process (one per camera).
-_TURNED: dict[tuple[str, int, float, int, int, int], FloatImage] = {}
+_TURNED: dict[tuple[str, int, float, int, int, int, bool], FloatImage] = {}
 _TURNED_LOCK = threading.Lock()
 
 
