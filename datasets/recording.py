@@ -615,11 +615,22 @@ class Recording:
         quarter of the first camera's frame period unless given); a frame without partners
         is skipped and counted (``unmatched frames``), and :attr:`FrameSet.skipped` tells
         the consumer how many frame periods a step spans. Frames are decoded as their set
-        is yielded.
+        is yielded. If the wheel topic or joints could not be chosen, the sets carry no
+        wheel samples (``wheels not used`` warning; :attr:`wheels` raises the reason).
+
+        A recording is read by one thread at a time: iterate here and hand the frames to
+        worker threads.
         """
         plan = self._ensure_plan()
         names = self.camera_names
-        wheels = self.wheels
+        index = self._ensure_index()
+        unresolved = self._wheel_error or index.wheel_error
+        if unresolved:
+            # Frames do not need wheels: say why there are none rather than refuse.
+            self.warnings.add("wheels not used", unresolved)
+            wheels = None
+        else:
+            wheels = self.wheels
         n_sets = plan.set_stamps.size
         buffer: dict[int, dict[int, tuple[int, Any]]] = {}
         filled = [dict(m) for m in plan.members]

@@ -394,6 +394,14 @@ def test_ambiguous_joints_ask_for_names(tmp_path: Path) -> None:
         _ = rec.wheels
     with open_recording(path, wheel_joints=("rear_left_wheel", "rear_right_wheel")) as rec:
         assert rec.wheels is not None and len(rec.wheels) == 4
+    # frames alone do not need the wheels: sets come without them, and say why
+    path2 = target(tmp_path, "mcap", "cams")
+    items += cam_items("mcap", "/camera/a/image_raw", stamps(4))
+    write_bag(path2, "mcap", sorted(items, key=lambda x: x[2]))
+    with open_recording(path2) as rec:
+        sets = list(rec)
+        assert len(sets) == 4 and all(fs.wheels is None for fs in sets)
+        assert "cannot tell the left and right" in rec.warnings.examples["wheels not used"]
 
 
 def pose_items(

@@ -276,6 +276,16 @@ def simulate(
                 )
             T_rv = truth.T_robot_vis
             j = 0
+            pending: tuple[int, int, int, list[tuple[int, Any]]] | None = None
+
+            def finish(k: int, t: int, t_next: int, jobs: list[tuple[int, Any]]) -> None:
+                for i, job in jobs:
+                    push(t + lat_img + int(jitter[k, i]), cams[i].name, t, job.result())
+                push(t, "pose", t, poses_mid[k])
+                flush(t_next)
+                if bar is not None:
+                    bar.update(1)
+
             for k in range(n_frames):
                 t = int(frame_t[k])
                 t_next = int(frame_t[k + 1]) if k + 1 < n_frames else t + int(period_ns)
@@ -295,12 +305,12 @@ def simulate(
                     for i in range(len(cams))
                     if not dropped[k, i]
                 ]
-                for i, job in jobs:
-                    push(t + lat_img + int(jitter[k, i]), cams[i].name, t, job.result())
-                push(t, "pose", t, poses_mid[k])
-                flush(t_next)
-                if bar is not None:
-                    bar.update(1)
+                # write the previous frame while this one renders
+                if pending is not None:
+                    finish(*pending)
+                pending = (k, t, t_next, jobs)
+            if pending is not None:
+                finish(*pending)
             flush(2**62)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
