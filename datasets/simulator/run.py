@@ -30,7 +30,6 @@ import numpy.typing as npt
 
 from calibration import se2
 from calibration.rig import Rig, default_rig
-from datasets.errors import DataError
 from datasets.model import SlipLabel, TapeNote
 from datasets.simulator.camera import CameraRenderer, Sensor, image_motion_px
 from datasets.simulator.ground import GroundTexture, hash_u64
@@ -194,7 +193,6 @@ def simulate(
     motion, labels, frame_t, enc_t = run.motion, run.labels, run.frame_t, run.enc_t
     n_frames, n_enc = frame_t.size, enc_t.size
     period_ns = 1e9 / cfg.fps
-    ticks_l, ticks_r = run.wheel_left, run.wheel_right
     wheel_l, wheel_r = run.wheel_left, run.wheel_right
     poses_mid = motion.pose_at(frame_t)
     half = int(cfg.sensor.exposure_s * 0.5e9)
@@ -208,6 +206,7 @@ def simulate(
             c,
             GroundTexture(cfg.ground, seed=cfg.seed),
             tilt_rad=cfg.tilt_rad[i] if i < len(cfg.tilt_rad) else (0.0, 0.0),
+            supersample=cfg.supersample,
         )
         for i, c in enumerate(cams)
     ]
@@ -277,12 +276,22 @@ def simulate(
                 )
             T_rv = truth.T_robot_vis
             j = 0
+            pending: tuple[int, int, int, list[tuple[int, Any]]] | None = None
+
+            def finish(k: int, t: int, t_next: int, jobs: list[tuple[int, Any]]) -> None:
+                for i, job in jobs:
+                    push(t + lat_img + int(jitter[k, i]), cams[i].name, t, job.result())
+                push(t, "pose", t, poses_mid[k])
+                flush(t_next)
+                if bar is not None:
+                    bar.update(1)
+
             for k in range(n_frames):
                 t = int(frame_t[k])
                 t_next = int(frame_t[k + 1]) if k + 1 < n_frames else t + int(period_ns)
                 while j < n_enc and enc_t[j] < t_next:
                     if cfg.wheel_units == "ticks":
-                        value: tuple[float, float] = (int(ticks_l[j]), int(ticks_r[j]))
+                        value: tuple[float, float] = (int(wheel_l[j]), int(wheel_r[j]))
                     else:
                         value = (float(wheel_l[j]), float(wheel_r[j]))
                     push(int(enc_t[j]) + lat_whl, "wheels", int(enc_t[j]), value)
@@ -296,12 +305,12 @@ def simulate(
                     for i in range(len(cams))
                     if not dropped[k, i]
                 ]
-                for i, job in jobs:
-                    push(t + lat_img + int(jitter[k, i]), cams[i].name, t, job.result())
-                push(t, "pose", t, poses_mid[k])
-                flush(t_next)
-                if bar is not None:
-                    bar.update(1)
+                # write the previous frame while this one renders
+                if pending is not None:
+                    finish(*pending)
+                pending = (k, t, t_next, jobs)
+            if pending is not None:
+                finish(*pending)
             flush(2**62)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
@@ -394,11 +403,3 @@ def _simulate_tape(
         time.perf_counter() - started,
         _size(out),
     )
-
-
-def check_format(format: str) -> None:
-    """Raise a one-line error for an unknown output format."""
-    from datasets.writers import FORMATS
-
-    if format not in FORMATS:
-        raise DataError(f"simulation: format must be one of {list(FORMATS)}, got {format!r}")
