@@ -36,8 +36,9 @@ import numpy.typing as npt
 
 from calibration.errors import InputError
 from calibration.rig import Wheels
+from datasets.trajectory import Trajectory
 from fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
-from fusion.smoother import Smoother, Trajectory
+from fusion.smoother import Smoother
 from fusion.steps import InputProblems, MotionSteps, covariances_ok, motion_problem
 from fusion.wheels import WheelNoise, WheelOdometry, WheelSteps, wheel_motion_covariance
 

@@ -341,25 +341,26 @@ class SlipReport:
 
     def write(self, out_dir: str | os.PathLike[str]) -> Path:
         """Write the folder atomically; returns its path."""
+        target = Path(out_dir)
+        with atomic_dir(target) as tmp:
+            self.write_into(tmp)
+        return target
+
+    def write_into(self, folder: Path) -> None:
+        """Write the report's files into an existing (temporary) folder, for callers that
+        assemble a larger output folder atomically themselves."""
         images = {
             "trajectory_slip.png": self.trajectory_png(),
             "slip_ratio.png": self.slip_ratio_png(),
         }
         page = self.html(images)
-        target = Path(out_dir)
-        with atomic_dir(target) as tmp:
-            # mkdtemp makes the folder private; give it the usual permissions.
-            umask = os.umask(0)
-            os.umask(umask)
-            tmp.chmod(0o777 & ~umask)
-            (tmp / "slip.json").write_text(
-                json.dumps(self.slip_json(), indent=2) + "\n", encoding="utf-8"
-            )
-            (tmp / "steps.csv").write_text(self.steps_csv(), encoding="utf-8")
-            for name, data in images.items():
-                (tmp / name).write_bytes(data)
-            (tmp / "report.html").write_text(page, encoding="utf-8")
-        return target
+        (folder / "slip.json").write_text(
+            json.dumps(self.slip_json(), indent=2) + "\n", encoding="utf-8"
+        )
+        (folder / "steps.csv").write_text(self.steps_csv(), encoding="utf-8")
+        for name, data in images.items():
+            (folder / name).write_bytes(data)
+        (folder / "report.html").write_text(page, encoding="utf-8")
 
 
 def write_slip_report(

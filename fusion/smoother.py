@@ -46,6 +46,7 @@ import numpy.typing as npt
 from gtsam.symbol_shorthand import X
 
 from calibration.errors import InputError, VisiodometryError
+from datasets.trajectory import Trajectory
 from fusion.steps import covariance_problem
 
 Array = npt.NDArray[np.float64]
@@ -57,23 +58,6 @@ FACTORIZATIONS = ("QR", "CHOLESKY")
 
 class SmootherError(VisiodometryError):
     """The smoother could not solve the graph (for example Cholesky on an ill-posed chain)."""
-
-
-@dataclass(frozen=True, eq=False)
-class Trajectory:
-    """Poses with their stamps and marginal covariances (local coordinates of each pose).
-
-    ``poses`` ``(n, 3)`` as ``(x, y, theta)`` in the frame of the start pose's parent,
-    ``covariances`` ``(n, 3, 3)``: the true pose is ``pose * Exp(delta)``,
-    ``delta ~ N(0, cov)`` (GTSAM's convention).
-    """
-
-    stamps_ns: IntArray
-    poses: Array
-    covariances: Array
-
-    def __len__(self) -> int:
-        return int(self.stamps_ns.shape[0])
 
 
 class _Growable:

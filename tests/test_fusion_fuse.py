@@ -80,7 +80,7 @@ def test_fused_covariances_are_honest() -> None:
     for seed in range(30):
         run = generate_run(duration_s=20, seed=200 + seed, slip=False)
         res = _fuse(run)
-        values.append(nees(res.trajectory.poses, run.truth_poses, res.trajectory.covariances)[-1])
+        values.append(nees(res.trajectory.poses, run.truth_poses, res.trajectory.cov)[-1])
     assert 1.8 <= float(np.mean(values)) <= 4.5, values
 
 

@@ -68,7 +68,7 @@ def test_isam2_agrees_with_batch_levenberg_marquardt() -> None:
         got = sm.marginal_covariance(i)
         np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-6 * np.abs(ref).max())
         np.testing.assert_allclose(
-            batch.trajectory.covariances[i], ref, rtol=1e-6, atol=1e-6 * np.abs(ref).max()
+            batch.trajectory.cov[i], ref, rtol=1e-6, atol=1e-6 * np.abs(ref).max()
         )
     # the survey pulls the end: its error is within a few sigma of the survey's
     end = se2.between(inc.poses[0], inc.poses[-1])
@@ -84,9 +84,9 @@ def test_fixed_lag_records_the_smoothed_chain() -> None:
     _fill(lag, run, wheel)
     a, b = full.trajectory(), lag.trajectory()
     np.testing.assert_allclose(b.poses, a.poses, atol=1e-9)
-    scale = np.abs(a.covariances).max(axis=(1, 2))[:, None, None]
-    np.testing.assert_allclose(b.covariances, a.covariances, atol=1e-6 * scale.max())
-    assert np.all(np.abs(b.covariances - a.covariances) <= 1e-5 * scale + 1e-18)
+    scale = np.abs(a.cov).max(axis=(1, 2))[:, None, None]
+    np.testing.assert_allclose(b.cov, a.cov, atol=1e-6 * scale.max())
+    assert np.all(np.abs(b.cov - a.cov) <= 1e-5 * scale + 1e-18)
 
 
 def _straight_chain(sm: Smoother, n: int) -> None:

@@ -127,9 +127,7 @@ def main() -> int:
         res.intervals, events, slip_free_s=run.slip_free_duration_s * n / len(run.steps)
     )
     truth = run.truth_poses[: n + 1]
-    metrics = trajectory_metrics(
-        res.trajectory.poses, truth, covariances=res.trajectory.covariances
-    )
+    metrics = trajectory_metrics(res.trajectory.poses, truth, covariances=res.trajectory.cov)
     wheel_only = se2.accumulate(np.zeros(3), np.nan_to_num(res.wheel_motion))
     wheel_metrics = trajectory_metrics(wheel_only, truth)
 
@@ -166,7 +164,7 @@ def main() -> int:
         f.add_wheel_samples(r.samples.stamps_ns, r.samples.left_rad, r.samples.right_rad)
         f.add_steps(r.steps)
         tr = f.result().trajectory
-        finals.append(float(nees(tr.poses, r.truth_poses, tr.covariances)[-1]))
+        finals.append(float(nees(tr.poses, r.truth_poses, tr.cov)[-1]))
 
     first = bounds[0][0] / bounds[0][1]
     last_rate = (bounds[-1][0] - (bounds[-2][0] if len(bounds) > 1 else 0)) / bounds[-1][1]
