@@ -287,7 +287,8 @@ class _BagWriter:
             self.serialize = self.store.serialize_ros1
         else:
             plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
-            self.writer = Writer2(path, version=9, storage_plugin=plugin)
+            # metadata version 8: readable by ROS 2 Iron and later (rosbags writes 8 or 9)
+            self.writer = Writer2(path, version=8, storage_plugin=plugin)
             self.serialize = self.store.serialize_cdr
         self.writer.open()
         self.connections: dict[str, Any] = {}

@@ -139,15 +139,16 @@ def test_encoders_integrate_back_to_the_true_trajectory(units: str) -> None:
         err_xy = np.hypot(*(odo[:, :2] - gt[:, :2]).T).max()
         err_th = np.abs(se2.wrap_angle(odo[:, 2] - gt[:, 2])).max()
         # quantisation: at most one tick per wheel -> 2 * 1.2 mm / 0.33 m = 7.4 mrad
+        bound = 2 * TICK * wheels.radius_left_m / wheels.wheelbase_m
         if ok:
-            assert err_th < 2 * TICK * wheels.radius_left_m / wheels.wheelbase_m + 1e-6
+            assert err_th < bound + 1e-6
             assert err_xy < 0.01
-        else:
-            assert err_th > 0.05
+        else:  # a 1.2 % wheelbase error over half-turns: about 40 mrad, far beyond quantisation
+            assert err_th > 4 * bound
     if units == "ticks":
-        raw = np.asarray(run.wheel_left)
+        raw = np.stack([run.wheel_left, run.wheel_right]).astype(np.int64)
         assert raw.max() < 2**16 and raw.min() >= 0
-        assert (np.diff(raw) < -30000).any()  # the 16-bit counter wrapped around
+        assert (np.abs(np.diff(raw, axis=1)) > 30000).any()  # a 16-bit counter wrapped
     # encoders have their own rate and phase, not the cameras'
     d = np.diff(run.enc_t)
     assert np.all(np.abs(d - 20_000_000) <= 1)

@@ -7,7 +7,7 @@ and random drives.
                 frames per camera in 69.8 s at 25 fps, plain carpet, end-pose survey stored
 ``paper-run2``  run 2: the same square clockwise and slower (358.0 degrees in all), 2945
                 frames per camera (117.8 s)
-``slip``        straights, turns and an arc on gravel with seven labelled slip events: spin and
+``slip``        88 s of straights, turns and an arc on gravel with seven labelled slip events: spin and
                 slide of either wheel (8 % to a locked wheel), and a lateral skid
 ``calibration`` spot rotations both ways, straight drives forwards and backwards, arcs both
                 ways: what the joint kinematic-extrinsic calibration needs, on carpet
@@ -48,6 +48,10 @@ from datasets.simulator.robot import (
 )
 
 PRESETS = ("paper-run1", "paper-run2", "slip", "calibration", "tape", "random")
+
+# Speeds stay within what frame-to-frame phase correlation handles well: at 25 fps, 0.1 m/s
+# moves the ground 40 px (0.1 mm/px) between frames, and 0.35 rad/s turns the image by
+# 0.8 degrees and moves it up to 34 px (cameras 0.24 m from the centre of a spot turn).
 
 #: Total angle turned in the paper's two runs by its ground truth (§4.2): 351.3 degrees
 #: counter-clockwise and 358.0 degrees clockwise. Each of the four turns of the square is a
@@ -182,13 +186,13 @@ def _segment_starts(plan: Sequence[Segment]) -> list[tuple[float, float]]:
 def _slip_plan() -> tuple[tuple[Segment, ...], tuple[SlipEvent, ...]]:
     plan = (
         still(1.0),
-        straight(2.0, 0.15),
-        turn(math.pi / 2, 0.4),
-        straight(1.5, 0.15),
-        arc(1.2, 1.0, 0.12),
-        straight(1.5, 0.15),
-        turn(-math.pi / 2, 0.4),
-        straight(1.2, 0.15),
+        straight(2.0, 0.1),
+        turn(math.pi / 2, 0.35),
+        straight(1.5, 0.1),
+        arc(1.2, 1.0, 0.09),
+        straight(1.5, 0.1),
+        turn(-math.pi / 2, 0.35),
+        straight(1.2, 0.1),
         still(1.0),
     )
     spans = _segment_starts(plan)
@@ -217,20 +221,18 @@ def _slip_plan() -> tuple[tuple[Segment, ...], tuple[SlipEvent, ...]]:
 def _calibration_plan() -> tuple[Segment, ...]:
     return (
         still(1.0),
-        turn(2 * math.pi, 0.5),
+        turn(math.pi, 0.35),
         still(0.5),
-        turn(-2 * math.pi, 0.5),
+        turn(-math.pi, 0.35),
         still(0.5),
-        straight(1.0, 0.12),
+        straight(1.0, 0.08),
         still(0.5),
-        straight(-1.0, 0.12),
+        straight(-1.0, 0.08),
         still(0.5),
-        turn(math.pi, 0.5),
-        arc(1.0, 0.6, 0.1),
-        arc(1.0, -0.6, 0.1),
-        turn(-math.pi / 2, 0.3),
-        straight(0.8, 0.08),
-        turn(math.pi / 2, 0.3),
+        turn(math.pi / 2, 0.35),
+        arc(0.8, 0.6, 0.08),
+        arc(0.8, -0.6, 0.08),
+        turn(-math.pi / 2, 0.35),
         still(1.0),
     )
 
@@ -244,14 +246,14 @@ def _random_plan(seed: int, duration_s: float) -> tuple[Segment, ...]:
             plan.append(
                 straight(
                     float(rng.uniform(0.3, 1.5)) * rng.choice([1.0, 1.0, 1.0, -1.0]),
-                    float(rng.uniform(0.05, 0.15)),
+                    float(rng.uniform(0.04, 0.1)),
                 )
             )
         elif kind == "turn":
             plan.append(
                 turn(
                     float(rng.uniform(0.3, 3.1)) * rng.choice([-1.0, 1.0]),
-                    float(rng.uniform(0.2, 0.6)),
+                    float(rng.uniform(0.15, 0.35)),
                 )
             )
         elif kind == "arc":
@@ -259,7 +261,7 @@ def _random_plan(seed: int, duration_s: float) -> tuple[Segment, ...]:
                 arc(
                     float(rng.uniform(0.3, 1.5)),
                     float(rng.uniform(0.3, 2.0)) * rng.choice([-1.0, 1.0]),
-                    float(rng.uniform(0.05, 0.15)),
+                    float(rng.uniform(0.04, 0.1)),
                 )
             )
         else:

@@ -129,7 +129,8 @@ def prepare(cfg: SimConfig, truth: Rig) -> PreparedRun:
     enc_t = T0_NS + np.rint(phase + np.arange(n_enc) * enc_period).astype(np.int64)
     w = truth.wheels
     span = 1 << w.counter_bits if 0 < w.counter_bits < 63 else 1 << 31
-    starts = (int(span - rng.integers(200, 2000)), int(span - rng.integers(200, 2000)))
+    # counters start 50-400 ticks (6-50 cm of travel) before they wrap: runs exercise it
+    starts = (int(span - rng.integers(50, 400)), int(span - rng.integers(50, 400)))
     ang_l = sample_on_grid(wt.enc_left, T0_NS, enc_t)
     ang_r = sample_on_grid(wt.enc_right, T0_NS, enc_t)
     left: npt.NDArray[np.generic]
