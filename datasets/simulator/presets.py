@@ -7,14 +7,15 @@ and random drives.
                 frames per camera in 69.8 s at 25 fps, plain carpet, end-pose survey stored
 ``paper-run2``  run 2: the same square clockwise and slower (358.0 degrees in all), 2945
                 frames per camera (117.8 s)
-``slip``        88 s of straights, turns and an arc on gravel with seven labelled slip events: spin and
-                slide of either wheel (8 % to a locked wheel), and a lateral skid
-``calibration`` spot rotations both ways, straight drives forwards and backwards, arcs both
-                ways: what the joint kinematic-extrinsic calibration needs, on carpet
+``slip``        88 s of straights, turns and an arc on gravel with seven labelled slip
+                events: spin and slide of either wheel (8 % to a locked wheel), a lateral skid
+``calibration`` 78 s of half-turns on the spot both ways, straight drives forwards and
+                backwards, arcs both ways: what the joint kinematic-extrinsic calibration
+                needs, on carpet
 ``tape``        still robot, a tape measure laid at several placements crossing both cameras
                 (and two oblique ones per camera), one frame per camera and placement, true
                 marks and noted readings stored
-``random``      a seeded random drive of straights, turns, arcs and stops (60 s by default)
+``random``      a seeded random drive of straights, turns, arcs and stops (about 60 s)
 =============  =================================================================================
 
 Every preset uses the same robot: the nominal rig is :func:`calibration.rig.default_rig`,
