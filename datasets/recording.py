@@ -902,27 +902,30 @@ class BagRecording(Recording):
                 wheel.add(i, log_ns, self._deserialize(topic, raw, f"message {i}"))
             elif topic == gt_topic:
                 msg = self._deserialize(topic, raw, f"message {i}")
-                gt_t.append(msgs.stamp_of(msg) if topic in headered else log_ns)
+                gt_t.append((msgs.stamp_of(msg) or log_ns) if topic in headered else log_ns)
                 gt_p.append(msgs.decode_pose(types[topic], msg))
         for topic in types:
             logs = np.array(log_t[topic], dtype=np.int64)
-            if topic in headered and header_t[topic] and not all(h == 0 for h in header_t[topic]):
+            if topic in headered and header_t[topic]:
                 hdr = np.array(header_t[topic], dtype=np.int64)
-                index.stamps[topic] = hdr
-                index.sources[topic] = "header"
-                off = (logs - hdr) * 1e-6
-                index.offsets[topic] = (float(np.median(off)), float(np.abs(off).max()))
-            else:
-                if topic in headered and header_t[topic]:
+                zero = hdr == 0  # an unset stamp: the message is timed by the bag
+                index.stamps[topic] = np.where(zero, logs, hdr)
+                index.sources[topic] = "bag" if zero.all() else "header"
+                if zero.any():
                     index.warnings.add(
-                        "zero header stamps", f"{topic}: header stamps are zero; using bag time"
+                        "zero header stamps",
+                        f"{topic}: {int(zero.sum())} message(s) with a zero header stamp; "
+                        "bag time used for them",
+                        int(zero.sum()),
                     )
+                if not zero.all():
+                    off = (logs[~zero] - hdr[~zero]) * 1e-6
+                    index.offsets[topic] = (float(np.median(off)), float(np.abs(off).max()))
+            else:
                 index.stamps[topic] = logs
                 index.sources[topic] = "bag"
-        index.wheels = wheel.samples(index.sources.get(wheel_topic or "", "bag"))
+        index.wheels = wheel.samples()
         if gt_topic is not None:
-            if gt_topic in index.sources and index.sources[gt_topic] == "bag":
-                gt_t = list(log_t[gt_topic])
             index.ground_truth = PoseSeries(
                 np.array(gt_t, dtype=np.int64), np.array(gt_p).reshape(-1, 3), gt_topic
             )
@@ -931,24 +934,19 @@ class BagRecording(Recording):
     def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:
         topics = [self._cameras[c] for c in cameras]
         pos = {t: i for i, t in enumerate(topics)}
-        index = self._index
-        use_header = {t: (index is None or index.sources.get(t) == "header") for t in topics}
         types = {s.topic: s.msgtype for s in self._streams}
         store = self._reader.typestore
-        for t in topics:
-            if use_header[t] and not msgs.has_header(store, types[t]):
-                use_header[t] = False
+        use_header = {t: msgs.has_header(store, types[t]) for t in topics}
         counter = dict.fromkeys(topics, 0)
         for topic, log_ns, raw in self._messages(topics, "reading frames"):
             i = counter[topic]
             counter[topic] += 1
+            stamp = log_ns
             if use_header[topic]:
                 try:
-                    stamp = msgs.raw_header_stamp_ns(raw, self.ros1)
+                    stamp = msgs.raw_header_stamp_ns(raw, self.ros1) or log_ns
                 except (ValueError, IndexError) as err:
                     raise DataError(f"{self.path}: {topic} message {i}: {err}") from err
-            else:
-                stamp = log_ns
             yield pos[topic], i, stamp, raw
 
     def _decode(self, camera: str, payload: Any, where: str) -> Frame:
@@ -996,7 +994,6 @@ class _WheelDecoder:
         self.index = index
         self.names: tuple[str, str] | None = None
         self.stamps: list[int] = []
-        self.logs: list[int] = []
         self.left: list[float] = []
         self.right: list[float] = []
         self.error = ""
@@ -1053,16 +1050,15 @@ class _WheelDecoder:
                 "NaN wheel angle", f"{where}: NaN joint position; sample skipped"
             )
             return
-        self.stamps.append(msgs.stamp_of(msg))
-        self.logs.append(log_ns)
+        self.stamps.append(msgs.stamp_of(msg) or log_ns)
         self.left.append(lv)
         self.right.append(rv)
 
-    def samples(self, source: str) -> WheelSamples | None:
+    def samples(self) -> WheelSamples | None:
         self.index.wheel_error = self.error
         if not self.topic or self.error:
             return None
-        stamps = self.stamps if source == "header" else self.logs
+        stamps = self.stamps
         names = self.names if self.names and self.names != ("0", "1") else ("left", "right")
         if not stamps:
             self.index.wheel_error = f"{self.rec.path}: {self.topic}: no usable wheel samples"

@@ -233,8 +233,8 @@ def test_image_encodings_honour_step(encoding: str, pad: int) -> None:
         "bgra8": cv2.COLOR_BGRA2GRAY,
     }[encoding]
     np.testing.assert_array_equal(got, cv2.cvtColor(img, code))
-    # red and blue are told apart: a pure red image is darker in grey than a pure blue... no,
-    # BT.601 weighs red 0.299 and blue 0.114: check the order is honoured
+    # the channel order is honoured: BT.601 weighs red 0.299 and blue 0.114, so full first
+    # channel is grey 76 for rgb and 29 for bgr
     red = np.zeros((2, 2, channels), np.uint8)
     red[..., 0] = 255
     if channels == 4:
@@ -364,6 +364,49 @@ def test_joint_state_wheels_by_name_and_nan(tmp_path: Path, fmt: str) -> None:
         assert rec.warnings.counts["NaN wheel angle"] == 1
         assert "message 3" in rec.warnings.examples["NaN wheel angle"]
         assert "NaN wheel angle: 1" in str(rec.summary())
+
+
+@pytest.mark.parametrize("fmt", ["bag1", "mcap"])
+def test_padded_colour_images_in_a_bag(tmp_path: Path, fmt: str) -> None:
+    # bgr8 rows padded to a multiple of 16 bytes, as some drivers send them
+    path = target(tmp_path, fmt)
+    store = msgs.typestore(fmt == "bag1")
+    rng = np.random.default_rng(1)
+    imgs = [rng.integers(0, 255, (6, 7, 3), dtype=np.uint8) for _ in range(3)]
+    items = []
+    for k, img in enumerate(imgs):
+        ns = image_ns(img, "bgr8", pad=11)  # 21 bytes of pixels + 11 = 32 per row
+        msg = store.types[msgs.IMAGE](
+            header=msgs._header(store, stamps(3)[k], "cam", k),
+            height=6,
+            width=7,
+            encoding="bgr8",
+            is_bigendian=0,
+            step=ns.step,
+            data=ns.data,
+        )
+        items.append(("/camera/front/image_raw", msgs.IMAGE, stamps(3)[k], msg))
+    write_bag(path, fmt, items)
+    with open_recording(path) as rec:
+        got = [f for _, f in rec.frames("front")]
+    for g, img in zip(got, imgs):
+        np.testing.assert_array_equal(g, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+
+
+def test_zero_header_stamps_fall_back_to_bag_time(tmp_path: Path) -> None:
+    path = target(tmp_path, "mcap")
+    store = msgs.typestore(False)
+    items = []
+    for k, t in enumerate(stamps(4)):
+        msg = msgs.image_msg(store, 0, "cam", np.full((4, 4), k, np.uint8))  # stamp never set
+        items.append(("/camera/front/image_raw", msgs.IMAGE, t, msg))
+    write_bag(path, "mcap", items)
+    with open_recording(path) as rec:
+        assert [t for t, _ in rec.frames("front")] == stamps(4)
+        summary = rec.summary()
+        assert summary.topics[0].stamp_source == "bag"
+        assert rec.warnings.counts["zero header stamps"] == 4
+        assert [fs.stamp_ns for fs in rec] == stamps(4)
 
 
 def test_backward_wheel_stamp_is_an_error(tmp_path: Path) -> None:
