@@ -26,6 +26,7 @@ from __future__ import annotations
 import heapq
 import math
 import os
+import re
 from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,7 +74,14 @@ _IMAGE_SUFFIXES = {
     "compressed",
     "raw",
 }
-_TRUTH_WORDS = ("ground_truth", "groundtruth", "truth", "mocap", "vicon", "optitrack", "gt")
+_TRUTH_WORDS = ("ground_truth", "groundtruth", "truth", "mocap", "vicon", "optitrack")
+
+
+def is_truth_topic(topic: str) -> bool:
+    """Whether a pose topic's name says it is ground truth (``/ground_truth/pose``,
+    ``/mocap/robot``, ``/gt/odom``, ...)."""
+    name = topic.lower().replace("-", "_")
+    return any(w in name for w in _TRUTH_WORDS) or "gt" in re.split(r"[/_.]", name)
 
 
 def _secs(stamp_ns: int) -> str:
@@ -330,11 +338,7 @@ class Recording:
                 )
             self._gt_topic = self._req_gt
         else:
-            truth = [
-                s
-                for s in pose_streams
-                if any(w in s.topic.lower().replace("-", "_") for w in _TRUTH_WORDS)
-            ]
+            truth = [s for s in pose_streams if is_truth_topic(s.topic)]
             if len(truth) == 1:
                 self._gt_topic = truth[0].topic
             elif len(truth) > 1:

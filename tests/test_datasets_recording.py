@@ -549,6 +549,15 @@ def test_a_given_rig_orders_and_names_the_cameras(tmp_path: Path) -> None:
         _ = rec.camera_names
 
 
+def test_truth_topic_names() -> None:
+    from datasets.recording import is_truth_topic
+
+    assert is_truth_topic("/ground_truth/pose") and is_truth_topic("/vicon/robot_1")
+    assert is_truth_topic("/gt/odom") and is_truth_topic("/robot/odom_gt")
+    assert not is_truth_topic("/odom") and not is_truth_topic("/weight_gtx")
+    assert not is_truth_topic("/jackal_velocity_controller/odom")
+
+
 def test_camera_names_of_topics() -> None:
     assert camera_name_of("/camera/left/image_raw") == "left"
     assert camera_name_of("/right_cam/image_raw/compressed") == "right_cam"
