@@ -20,6 +20,36 @@ from visiodometry._version import __version__
 
 # verb -> (module, one-line help, example)
 VERBS: dict[str, tuple[str, str, str]] = {
+    "inspect": (
+        "visiodometry.commands.inspect",
+        "show what a recording holds and what the toolkit would use",
+        "visiodometry inspect run.bag",
+    ),
+    "simulate": (
+        "visiodometry.commands.simulate",
+        "simulate a recording with exact ground truth",
+        "visiodometry simulate run1 --preset paper-run1 --format mcap --seed 0",
+    ),
+    "track": (
+        "visiodometry.commands.track",
+        "visiodometry alone: the robot's path from the two ground cameras",
+        "visiodometry track run1 --rig rig.yaml -o run1.track",
+    ),
+    "smooth": (
+        "visiodometry.commands.smooth",
+        "fuse visiodometry with wheel odometry: the smoothed trajectory and its metrics",
+        "visiodometry smooth run1 --rig rig.yaml -o run1.smooth --survey lengths.csv",
+    ),
+    "slip": (
+        "visiodometry.commands.slip",
+        "wheel slip report: when, which wheel, what kind, how much",
+        "visiodometry slip run1 --rig rig.yaml -o run1.slip",
+    ),
+    "evaluate": (
+        "visiodometry.commands.evaluate",
+        "metrics between an estimated and a ground-truth trajectory file",
+        "visiodometry evaluate run1.smooth/trajectory_fused.tum --gt run1.smooth/ground_truth.tum",
+    ),
     "demo": (
         "visiodometry.demo",
         "run the built-in demonstration on built-in data",

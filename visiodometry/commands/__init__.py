@@ -1,0 +1,1 @@
+"""The verbs of the ``visiodometry`` command line, one module each (see :mod:`visiodometry.cli`)."""

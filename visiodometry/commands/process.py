@@ -1,0 +1,146 @@
+"""``track``, ``smooth`` and ``slip``: one pipeline run, three kinds of output folder."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Any
+
+from visiodometry.commands.common import (
+    add_quiet_argument,
+    add_recording_arguments,
+    add_rig_argument,
+    config_text,
+    default_output,
+    load_rig_option,
+    open_from_args,
+    rig_for,
+)
+
+
+def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
+    add_recording_arguments(parser)
+    add_rig_argument(parser)
+    parser.add_argument(
+        "-o", "--output", metavar="DIR", help=f"output folder (default: <REC name>.{verb})"
+    )
+    parser.add_argument(
+        "--max-speed",
+        type=float,
+        default=0.6,
+        metavar="M_S",
+        help="fastest plausible ground speed under a camera, bounds the shift search",
+    )
+    parser.add_argument(
+        "--threads", type=int, default=2, help="threads for the cameras' shift trackers"
+    )
+    if verb == "smooth":
+        parser.add_argument(
+            "--survey",
+            metavar="CSV",
+            help="end-pose survey lengths (paper 4.1): adds the surveyed end pose to the graph",
+        )
+        parser.add_argument(
+            "--return-to-start",
+            action="store_true",
+            help="the run ended where it started: add that constraint to the graph",
+        )
+    add_quiet_argument(parser)
+
+
+def run_process(args: argparse.Namespace, verb: str) -> int:
+    from calibration.errors import ConfigError
+    from visiodometry.pipeline import PipelineOptions, run_pipeline
+
+    if not (isinstance(args.max_speed, float) and math.isfinite(args.max_speed)):
+        raise ConfigError(f"--max-speed: expected a speed in m/s, got {args.max_speed!r}")
+    rig = load_rig_option(args.rig)
+    out = args.output or default_output(args.recording, verb)
+    survey = getattr(args, "survey", None)
+    back_home = bool(getattr(args, "return_to_start", False))
+    absolute = None
+    if survey or back_home:
+        absolute = _absolute_factors(survey, back_home)
+    options = PipelineOptions(
+        max_speed_m_s=args.max_speed,
+        fuse=verb != "track",
+        mode="full" if absolute is not None else "fixed_lag",
+        threads=args.threads,
+        progress=not args.quiet,
+    )
+    with open_from_args(args, rig=rig) as rec:
+        rig = rig_for(rec, rig, args.rig)
+        if verb != "track" and rec.wheels is None:
+            raise ConfigError(
+                f"{rec.path}: no wheel data ({rec.summary().wheel_problem or 'no wheel topic'}); "
+                f"'{verb}' needs wheel encoders (give --wheel-topic, or use 'track')"
+            )
+        result = run_pipeline(rec, rig, options=options, absolute=absolute)
+        labels = rec.labels
+    methods = ("vis",) if verb == "track" else ("vis", "wheels", "fused")
+    from visiodometry.outputs import write_run_folder
+
+    report = None
+    if verb == "slip":
+        report = _slip_report(result, labels, args)
+    path = write_run_folder(
+        out,
+        result,
+        methods=methods,
+        command=verb,
+        recording=str(args.recording),
+        config_yaml=config_text(args),
+        slip_report=report,
+    )
+    _print_outcome(result, verb, path)
+    return 0
+
+
+def _absolute_factors(survey: str | None, back_home: bool) -> Any:
+    import numpy as np
+
+    from datasets import read_survey, survey_end_pose
+
+    lengths = read_survey(survey) if survey else None
+
+    def add(fuser: Any) -> None:
+        if lengths is not None:
+            # the fused estimate so far picks the right one of the survey's mirror solutions
+            res = survey_end_pose(lengths, prior_end_pose=fuser.estimate())
+            fuser.add_surveyed_end_pose(res.end_pose, res.cov)
+        if back_home:
+            fuser.add_return_to_start(np.diag([1e-3, 1e-3, np.radians(0.25)]) ** 2)
+
+    return add
+
+
+def _slip_report(result: Any, labels: Any, args: argparse.Namespace) -> Any:
+    from fusion.report import SlipReport
+
+    if result.fusion is None:
+        from calibration.errors import ConfigError
+
+        raise ConfigError("slip: no wheel data, so no slip report")
+    return SlipReport(
+        result.fusion,
+        title=f"Slip report: {args.recording}",
+        config=getattr(args, "_settings", {}),
+    )
+
+
+def _print_outcome(result: Any, verb: str, path: Any) -> None:
+    s = result.steps
+    n_bad = int((~s.valid).sum())
+    print(
+        f"{verb}: {len(s)} steps over {(s.stamps_ns[-1] - s.stamps_ns[0]) * 1e-9:.1f} s, "
+        f"{n_bad} without a visiodometry estimate"
+        + (f"; {len(result.fusion.intervals)} slip interval(s)" if result.fusion else "")
+    )
+    for name, m in result.metrics().items():
+        print(
+            f"  {name:<7} heading error {m.heading_error_pct:6.3f} % of "
+            f"{math.degrees(m.total_turned_rad):.1f} deg turned, end pose "
+            f"{m.end_translation_m * 1e3:.1f} mm, ATE {m.ate_rmse_m * 1e3:.1f} mm"
+        )
+    print(f"wrote {path}", file=sys.stdout)

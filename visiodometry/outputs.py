@@ -1,0 +1,181 @@
+"""Output folders of ``track``, ``smooth`` and ``slip``: files a person or a program can use.
+
+Every folder is written atomically (:func:`calibration.atomic.atomic_dir`): it appears
+complete or not at all, and an earlier result is replaced only once the new one is whole.
+
+* ``trajectory_<method>.tum``: TUM trajectories (``t x y z qx qy qz qw``, evo reads them) of
+  ``vis`` (visiodometry alone), ``wheels`` (wheel odometry alone) and ``fused``;
+  ``trajectory_<method>.csv`` the same with the 3x3 covariance per pose (where known);
+  ``ground_truth.tum`` when the recording has ground truth;
+* ``steps.csv`` (``track``) or ``vis_steps.csv``: per step the shifts, their standard
+  deviations and quality per camera, the robot motion and the rigidity check;
+* ``metrics.json``: the metrics of each trajectory against ground truth (when there is
+  some), with the paper's percentage heading error;
+* ``summary.json``: counts (frame sets, invalid steps and why, bridged steps), timings,
+  problems, the recording's path and the toolkit version;
+* ``config.yaml``: the resolved configuration of the command.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.atomic import atomic_dir
+from datasets.trajectory import Trajectory, csv_text, tum_text
+from visiodometry.pipeline import PipelineResult
+
+
+def _finite(value: Any) -> Any:
+    """JSON-safe numbers (NaN and infinity as null)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, np.generic):
+        return _finite(value.item())
+    return value
+
+
+def json_text(data: Any) -> str:
+    return json.dumps(_finite(data), indent=2) + "\n"
+
+
+def steps_csv(result: PipelineResult) -> str:
+    """Per-step visiodometry table (module docstring)."""
+    s = result.steps
+    names = [c.name for c in result.rig.cameras]
+    cols = ["stamp_ns_start", "stamp_ns_end"]
+    for n in names:
+        cols += [f"{n}_du_px", f"{n}_dv_px", f"{n}_sigma_px", f"{n}_quality", f"{n}_valid"]
+    cols += ["dx_m", "dy_m", "dtheta_rad", "sigma_theta_rad", "rigidity_um", "valid", "reason"]
+    buf = io.StringIO()
+    buf.write(",".join(cols) + "\n")
+    sigma = np.sqrt(np.maximum(np.trace(s.shift_cov_px2, axis1=2, axis2=3) / 2.0, 0.0))
+    sig_th = np.sqrt(np.abs(s.robot_cov[:, 2, 2]))
+    rig_um = s.rigidity_residual_m * 1e6
+    for k in range(len(s)):
+        row = [str(int(s.stamps_ns[k])), str(int(s.stamps_ns[k + 1]))]
+        for c in range(len(names)):
+            ok = bool(s.shift_valid[k, c])
+            row += [
+                f"{s.shift_px[k, c, 0]:.5f}" if ok else "",
+                f"{s.shift_px[k, c, 1]:.5f}" if ok else "",
+                f"{sigma[k, c]:.5f}" if ok else "",
+                f"{s.quality[k, c]:.2f}" if np.isfinite(s.quality[k, c]) else "",
+                "1" if ok else "0",
+            ]
+        ok = bool(s.valid[k])
+        m = s.robot_motion[k]
+        row += [
+            f"{m[0]:.9f}" if ok else "",
+            f"{m[1]:.9f}" if ok else "",
+            f"{m[2]:.10f}" if ok else "",
+            f"{sig_th[k]:.3e}" if ok else "",
+            f"{rig_um[k]:.3f}" if np.isfinite(rig_um[k]) else "",
+            "1" if ok else "0",
+            '"' + s.reason[k].replace('"', "'") + '"' if s.reason[k] else "",
+        ]
+        buf.write(",".join(row) + "\n")
+    return buf.getvalue()
+
+
+def trajectories(result: PipelineResult) -> dict[str, Trajectory]:
+    """The run's trajectories by method, with covariances where known."""
+    out = {}
+    for name, poses in result.poses.items():
+        out[name] = Trajectory(result.stamps_ns, poses, result.covariances.get(name))
+    return out
+
+
+def metrics_json(result: PipelineResult) -> dict[str, Any]:
+    """Metrics of every method against ground truth, in the units of their names."""
+    metrics = result.metrics()
+    out: dict[str, Any] = {"format": "visiodometry-metrics/1", "methods": {}}
+    for name, m in metrics.items():
+        d = m.to_dict()
+        d["end_heading_deg"] = math.degrees(m.end_heading_rad)
+        d["total_turned_deg"] = math.degrees(m.total_turned_rad)
+        out["methods"][name] = d
+    return out
+
+
+def summary_json(
+    result: PipelineResult, *, recording: str, command: str, extra: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    from visiodometry._version import __version__
+
+    s = result.steps
+    out: dict[str, Any] = {
+        "format": "visiodometry-summary/1",
+        "version": __version__,
+        "command": command,
+        "recording": recording,
+        "cameras": [c.name for c in result.rig.cameras],
+        "steps": len(s),
+        "duration_s": float((s.stamps_ns[-1] - s.stamps_ns[0]) * 1e-9),
+        "valid_steps": int(np.count_nonzero(s.valid)),
+        "counts": dict(result.counts),
+        "timings_s": dict(result.timings_s),
+    }
+    if result.fusion is not None:
+        f = result.fusion
+        out["fusion"] = {
+            "slip_intervals": len(f.intervals),
+            "downweighted_steps": f.downweighted_steps,
+            "problems": {"counts": f.problems.counts, "examples": f.problems.examples},
+            "config": f.config,
+        }
+    if extra:
+        out.update(extra)
+    return out
+
+
+def write_run_folder(
+    out_dir: str | Path,
+    result: PipelineResult,
+    *,
+    methods: Iterable[str],
+    command: str,
+    recording: str,
+    config_yaml: str,
+    extra_files: Mapping[str, str | bytes] | None = None,
+    slip_report: Any = None,
+) -> Path:
+    """Write one command's output folder atomically (module docstring)."""
+    target = Path(out_dir)
+    trajs = trajectories(result)
+    with atomic_dir(target) as tmp:
+        for name in methods:
+            if name not in trajs:
+                continue
+            (tmp / f"trajectory_{name}.tum").write_text(tum_text(trajs[name]), encoding="utf-8")
+            if trajs[name].cov is not None:
+                (tmp / f"trajectory_{name}.csv").write_text(csv_text(trajs[name]), encoding="utf-8")
+        if result.truth is not None:
+            gt = Trajectory(result.stamps_ns, result.truth)
+            (tmp / "ground_truth.tum").write_text(tum_text(gt), encoding="utf-8")
+            (tmp / "metrics.json").write_text(json_text(metrics_json(result)), encoding="utf-8")
+        name = "steps.csv" if slip_report is None else "vis_steps.csv"
+        (tmp / name).write_text(steps_csv(result), encoding="utf-8")
+        (tmp / "summary.json").write_text(
+            json_text(summary_json(result, recording=recording, command=command)),
+            encoding="utf-8",
+        )
+        (tmp / "config.yaml").write_text(config_yaml, encoding="utf-8")
+        for fname, data in (extra_files or {}).items():
+            if isinstance(data, bytes):
+                (tmp / fname).write_bytes(data)
+            else:
+                (tmp / fname).write_text(data, encoding="utf-8")
+        if slip_report is not None:
+            slip_report.write_into(tmp)
+    return target
