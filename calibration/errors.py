@@ -26,6 +26,14 @@ class InputError(VisiodometryError, ValueError):
     """An array handed to an algorithm has the wrong shape, type or non-finite values."""
 
 
+class CalibrationWarning(UserWarning):
+    """Calibration went ahead, but some data was weak, excluded or not observable.
+
+    Raised through :func:`warnings.warn`; the message is one line that says what is missing
+    and which manoeuvre or placement would provide it. Results also keep these messages.
+    """
+
+
 def one_line(message: str) -> str:
     """Collapse whitespace so that an error message stays on one line."""
     return " ".join(message.split())

@@ -99,10 +99,37 @@ def conjugate(T: npt.ArrayLike, motion: npt.ArrayLike) -> Array:
 
 
 def adjoint(T: npt.ArrayLike) -> Array:
-    """The 3x3 adjoint of one pose, as ``gtsam.Pose2.AdjointMap`` (tangent ordering x, y, theta)."""
-    x, y, th = (float(v) for v in np.asarray(T, dtype=float))
+    """The 3x3 adjoint of poses ``(..., 3)`` as ``(..., 3, 3)``, as ``gtsam.Pose2.AdjointMap``.
+
+    Tangent ordering ``(x, y, theta)``: ``T * Exp(xi) * T^-1 = Exp(adjoint(T) @ xi)``.
+    """
+    T = np.asarray(T, dtype=float)
+    x, y, th = T[..., 0], T[..., 1], T[..., 2]
     c, s = np.cos(th), np.sin(th)
-    return np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])
+    out = np.zeros((*T.shape[:-1], 3, 3))
+    out[..., 0, 0] = c
+    out[..., 0, 1] = -s
+    out[..., 0, 2] = y
+    out[..., 1, 0] = s
+    out[..., 1, 1] = c
+    out[..., 1, 2] = -x
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def cumulative(steps: npt.ArrayLike) -> Array:
+    """Running products ``s_1 * ... * s_k`` of ``(..., n, 3)`` steps along the second-last axis.
+
+    Batched and loop-free like :func:`accumulate` (headings by cumulative sum, positions by
+    summing the rotated steps); ``cumulative(steps)[..., -1, :]`` is the whole product.
+    """
+    s = np.asarray(steps, dtype=float)
+    theta = np.cumsum(s[..., 2], axis=-1)
+    before = theta - s[..., 2]
+    c, si = np.cos(before), np.sin(before)
+    x = np.cumsum(c * s[..., 0] - si * s[..., 1], axis=-1)
+    y = np.cumsum(si * s[..., 0] + c * s[..., 1], axis=-1)
+    return np.stack([x, y, wrap_angle(theta)], axis=-1)
 
 
 def accumulate(start: npt.ArrayLike, steps: npt.ArrayLike) -> Array:

@@ -53,6 +53,14 @@ def test_adjoint_matches_gtsam_and_conjugation() -> None:
     np.testing.assert_allclose(lhs, rhs, atol=1e-14)
 
 
+def test_adjoint_is_vectorised() -> None:
+    poses = random_poses(50, 0.5)
+    stacked = se2.adjoint(poses)
+    assert stacked.shape == (50, 3, 3)
+    for T, A in zip(poses, stacked):
+        np.testing.assert_allclose(A, gtsam.Pose2(*T).AdjointMap(), atol=1e-15)
+
+
 def test_accumulate_equals_sequential_compose() -> None:
     steps = random_poses(200, 0.05)
     out = se2.accumulate([1.0, 2.0, 0.5], steps)
@@ -60,6 +68,14 @@ def test_accumulate_equals_sequential_compose() -> None:
     for k, s in enumerate(steps):
         p = se2.compose(p, s)
         np.testing.assert_allclose(out[k + 1], p, atol=1e-10)
+
+
+def test_cumulative_is_batched_accumulate() -> None:
+    steps = random_poses(4 * 30, 0.05).reshape(4, 30, 3)
+    got = se2.cumulative(steps)
+    assert got.shape == (4, 30, 3)
+    for batch, out in zip(steps, got):
+        np.testing.assert_allclose(out, se2.accumulate([0.0, 0.0, 0.0], batch)[1:], atol=1e-12)
 
 
 def test_wrap_angle_range() -> None:
