@@ -1,0 +1,900 @@
+"""Joint kinematic-extrinsic calibration: wheel radii, wheelbase and ``T_robot_vis`` at once.
+
+From any drive that excites them: per interval the wheel angle increments and the motion of
+the exteroceptive frame V (pose of V at the interval's end in V at its start). The robot
+motion the wheels predict is the exact arc ``W_k`` of ``calibration.kinematics``; the one V
+implies is ``T V_k T^-1`` with ``T = T_robot_vis`` (paper eq. 5). The residual of interval
+(or group of consecutive intervals) ``k`` is::
+
+    r_k = Log(W_k^-1 * T V_k T^-1)          (robot-frame twist: x_m, y_m, theta_rad)
+
+Method (Censi, Franchi, Marchionni, Oriolo, "Simultaneous calibration of odometry and sensor
+parameters for mobile robots", IEEE T-RO 29(2), 2013):
+
+1. Closed-form start. The heading change is linear in ``J21 = -r_L / b`` and
+   ``J22 = r_R / b``: ``theta_k = J21 dphi_L + J22 dphi_R`` (linear least squares). With
+   those fixed the robot translation is ``b`` times a known vector, so ``W_k T = T V_k`` is
+   linear in ``(b, x, y, cos yaw, sin yaw)``; minimising it on ``cos^2 + sin^2 = 1`` reduces
+   to the smallest eigenvector of a 2x2 Schur complement. Both steps trim outliers.
+2. Nonlinear refinement: one GTSAM ``CustomFactor`` per residual, Levenberg-Marquardt, first
+   with a Cauchy kernel (outlier intervals do not pull), then, with the outliers found by
+   their Mahalanobis distance removed, with the plain Gaussian model whose marginals give
+   the covariance of the result.
+
+Noise: either known (``vis_covariance`` of the V motions and ``wheel_sigma_rad``, the
+quantisation sigma of one wheel angle reading), propagated to every residual; or, when
+neither is given, a diagonal residual covariance estimated robustly from the data (what
+Censi et al. do).
+
+The model has an exact mirror ambiguity: negative radii and wheelbase with ``T`` turned by
+180 degrees about the robot origin predict the same motions; the physical solution
+(positive wheelbase) is returned. The camera scale (from the tape calibration) and the
+wheel radii are not both observable from driving: scaling V by ``k`` scales the radii,
+wheelbase and the position of V by ``k`` and fits equally well. The radii are therefore
+exactly as good as the tape scale; ``scale_rel_sigma`` adds its uncertainty.
+
+Quantised encoders: one tick error on an interval of a 25 fps recording is 15 % of the wheel
+motion, but it does not accumulate (the count is exact up to the last tick). Grouping
+``window`` consecutive intervals into one residual (compose the V motions, compose the
+per-interval arcs) keeps the error of one tick while the motion grows: use about one second.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from calibration import kinematics, se2
+from calibration.checks import finite_array
+from calibration.errors import CalibrationError, CalibrationWarning, InputError
+from calibration.rig import Wheels
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+#: Order of the estimated parameters, with the rig's dotted names.
+PARAMETER_NAMES = (
+    "wheels.radius_left_m",
+    "wheels.radius_right_m",
+    "wheels.wheelbase_m",
+    "T_robot_vis.x_m",
+    "T_robot_vis.y_m",
+    "T_robot_vis.yaw_rad",
+)
+
+#: Mahalanobis distance squared beyond which a residual is an outlier: the chi-square
+#: (3 dof) quantile at 0.999: one clean residual in a thousand is dropped, which costs little,
+#: while an interval with a failed shift of a few pixels inside a group is caught.
+OUTLIER_CHI2 = 16.27
+
+#: The same for single intervals screened inside groups: the chi-square quantile at 1 - 1e-6.
+#: A single interval's residual is less Gaussian (one encoder tick is a large part of it,
+#: and the two wheels' ticks are correlated when they turn in lockstep), so the bound is
+#: wider; a failed exteroceptive motion is far beyond it in the lateral component anyway.
+SCREEN_CHI2 = 30.7
+
+#: Less rotation than this (sum of |heading change|) leaves wheelbase and V's position free.
+MIN_ROTATION_RAD = math.radians(5.0)
+
+#: Below this share of the wheel motion, "no translation" / "no rotation".
+MIN_SHARE = 0.02
+
+#: Least circular spread (1 - resultant length) of the wheel ratio ``dphi_R : dphi_L`` over
+#: the residuals, as a doubled angle (direction-free): less than this is one wheel-speed
+#: ratio throughout (within about 5 %), which cannot separate the radii.
+MIN_RATIO_SPREAD = 5e-3
+
+#: 1-sigma bounds beyond which a parameter is reported as poorly determined.
+WEAK_RELATIVE = 0.01  # radii and wheelbase: 1 %
+WEAK_POSITION_M = 0.005
+WEAK_YAW_RAD = math.radians(1.0)
+
+
+@dataclass(frozen=True, eq=False)
+class JointCalibration:
+    """The result of :func:`calibrate_joint`.
+
+    ``wheels`` and ``T_robot_vis`` are the estimate; ``covariance`` its 6x6 covariance in
+    the order of :data:`PARAMETER_NAMES` (``T_robot_vis`` as ``(x_m, y_m, yaw_rad)`` in the
+    robot frame). ``initial`` is the closed-form start in the same order. Per residual
+    (group of intervals ``groups[g] = (start, stop)``): ``residuals`` (robot-frame twist
+    ``x_m, y_m, theta_rad``), ``mahalanobis2`` and ``inlier``. ``noise_estimated`` tells
+    whether the residual covariance was estimated from the data; ``residual_sigma`` is its
+    per-component 1-sigma (median over residuals where it was propagated).
+    """
+
+    wheels: Wheels
+    T_robot_vis: Array
+    covariance: Array
+    initial: Array
+    groups: IntArray
+    residuals: Array
+    mahalanobis2: Array
+    inlier: npt.NDArray[np.bool_]
+    screened: IntArray
+    window: int
+    noise_estimated: bool
+    residual_sigma: Array
+    scale_rel_sigma: float
+    iterations: int
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def values(self) -> Array:
+        """The estimate as a vector in the order of :data:`PARAMETER_NAMES`."""
+        w = self.wheels
+        return np.array([w.radius_left_m, w.radius_right_m, w.wheelbase_m, *self.T_robot_vis])
+
+    @property
+    def uncertainty(self) -> dict[str, float]:
+        """1-sigma of each parameter, keyed by its dotted rig name."""
+        sd = np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
+        return {name: float(s) for name, s in zip(PARAMETER_NAMES, sd)}
+
+    def residual_stats(self) -> dict[str, float | int]:
+        """Residual statistics of the inliers (RMS per component) and counts."""
+        r = self.residuals[self.inlier]
+        dof = max(3 * len(r) - 6, 1)
+        return {
+            "residuals": len(self.residuals),
+            "outliers": int(np.count_nonzero(~self.inlier)),
+            "rms_x_mm": float(np.sqrt(np.mean(r[:, 0] ** 2)) * 1e3),
+            "rms_y_mm": float(np.sqrt(np.mean(r[:, 1] ** 2)) * 1e3),
+            "rms_theta_deg": float(np.degrees(np.sqrt(np.mean(r[:, 2] ** 2)))),
+            "chi2_per_dof": float(np.sum(self.mahalanobis2[self.inlier]) / dof),
+        }
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True)
+class _Groups:
+    """Intervals grouped into residuals, padded with identity motions to equal length."""
+
+    phi_l: Array  # (G, w)
+    phi_r: Array  # (G, w)
+    vis: Array  # (G, 3) composed V motion
+    vis_cov: Array | None  # (G, 3, 3) in the composed motion's tangent space
+    spans: IntArray  # (G, 2) interval ranges [start, stop)
+    last: IntArray  # (G,) position of the last real interval in the padded row
+
+
+def _group(
+    dphi_l: Array,
+    dphi_r: Array,
+    vis: Array,
+    vis_cov: Array | None,
+    good: npt.NDArray[np.bool_],
+    window: int,
+) -> _Groups:
+    """Consecutive good intervals in groups of ``window`` (a bad interval ends a group)."""
+    spans: list[tuple[int, int]] = []
+    k, n = 0, len(dphi_l)
+    while k < n:
+        if not good[k]:
+            k += 1
+            continue
+        stop = k
+        while stop < n and stop - k < window and good[stop]:
+            stop += 1
+        spans.append((k, stop))
+        k = stop
+    G = len(spans)
+    pl = np.zeros((G, window))
+    pr = np.zeros((G, window))
+    steps = np.zeros((G, window, 3))
+    covs = np.zeros((G, window, 3, 3)) if vis_cov is not None else None
+    last = np.zeros(G, dtype=np.int64)
+    for g, (a, b) in enumerate(spans):
+        m = b - a
+        pl[g, :m] = dphi_l[a:b]
+        pr[g, :m] = dphi_r[a:b]
+        steps[g, :m] = vis[a:b]
+        if covs is not None and vis_cov is not None:
+            covs[g, :m] = vis_cov[a:b]
+        last[g] = m - 1
+    composed, cov = _compose_with_covariance(steps, covs)
+    return _Groups(pl, pr, composed, cov, np.array(spans, dtype=np.int64).reshape(-1, 2), last)
+
+
+def _compose_with_covariance(steps: Array, covs: Array | None) -> tuple[Array, Array | None]:
+    """Compose ``(G, w, 3)`` motions; covariances in the right-perturbation tangent space.
+
+    ``V_1 e^d1 ... V_w e^dw = V exp(sum_k Ad(S_k^-1) d_k)`` with ``S_k = V_{k+1} ... V_w``.
+    """
+    prefix = se2.cumulative(steps)  # V_1 ... V_k
+    total = prefix[:, -1]
+    if covs is None:
+        return total, None
+    S = se2.between(prefix, total[:, None, :])  # V_{k+1} ... V_w
+    Ad = se2.adjoint(se2.inverse(S))
+    cov = np.einsum("gkij,gkjl,gkml->gim", Ad, covs, Ad)
+    return total, cov
+
+
+def _wheel_motion(groups: _Groups, p: Array) -> Array:
+    """Composed exact-arc robot motions of every group for ``p = (r_L, r_R, b)``."""
+    dl, dr = kinematics.wheel_distances(groups.phi_l, groups.phi_r, float(p[0]), float(p[1]))
+    return se2.cumulative(kinematics.arc_motion(dl, dr, float(p[2])))[:, -1]
+
+
+def _residuals(groups: _Groups, x: Array) -> Array:
+    """``Log(W^-1 T V T^-1)`` of every group for ``x = (r_L, r_R, b, x, y, yaw)``."""
+    W = _wheel_motion(groups, x[:3])
+    A = se2.conjugate(x[3:], groups.vis)
+    return se2.logmap(se2.between(W, A))
+
+
+def _jacobian(groups: _Groups, x: Array) -> Array:
+    """``(G, 3, 6)``: derivative of the residuals for ``r_L, r_R, b`` (additive) and ``T``
+    (right perturbation ``T * Exp(d)``, GTSAM's tangent space for ``Pose2``), by central
+    differences (the residual is smooth; steps are scaled to the parameters)."""
+    J = np.zeros((len(groups.vis), 3, 6))
+    for i in range(6):
+        if i < 3:
+            h = 1e-6 * max(abs(float(x[i])), 1e-3)
+            xp, xm = x.copy(), x.copy()
+            xp[i] += h
+            xm[i] -= h
+        else:
+            h = 1e-7
+            d = np.zeros(3)
+            d[i - 3] = h
+            xp, xm = x.copy(), x.copy()
+            xp[3:] = se2.compose(x[3:], se2.expmap(d))
+            xm[3:] = se2.compose(x[3:], se2.expmap(-d))
+        J[:, :, i] = (_residuals(groups, xp) - _residuals(groups, xm)) / (2 * h)
+    return J
+
+
+def _wheel_noise(groups: _Groups, x: Array, sigma_rad: float) -> tuple[Array, Array]:
+    """Residual covariance from the quantisation of the wheel angle readings.
+
+    Interval ``k`` of a group spans readings ``c_k`` and ``c_{k+1}``; an error in reading
+    ``c_j`` enters interval ``j - 1`` with ``+`` and interval ``j`` with ``-``. Every reading
+    of the group (its two ends and those inside, which bend the composed path) contributes
+    ``sigma_rad**2 * D_j D_j^T`` with ``D_j = dr/dphi_{j-1} - dr/dphi_j``, per wheel,
+    independently. Consecutive groups share the reading between them, which correlates
+    their residuals: ``cross[g] = Cov(r_{g+1}, r_g)`` (zero where they are not contiguous).
+    """
+    G, w = groups.phi_l.shape
+    cov = np.zeros((G, 3, 3))
+    cross = np.zeros((G, 3, 3))
+    if sigma_rad <= 0:
+        return cov, cross
+    h = 1e-6
+    rows = np.arange(G)
+    contiguous = np.zeros(G, dtype=bool)
+    contiguous[:-1] = groups.spans[1:, 0] == groups.spans[:-1, 1]
+    for side in ("l", "r"):
+        dphi = np.zeros((G, w + 2, 3))  # dr/dphi_k at position k + 1, zero padding around
+        for k in range(w):
+            col = np.full(G, k, dtype=np.int64)
+            plus = _shifted(groups, side, rows, col, h)
+            minus = _shifted(groups, side, rows, col, -h)
+            d = (_residuals(plus, x) - _residuals(minus, x)) / (2 * h)
+            d[k > groups.last] = 0.0  # padding is not an interval
+            dphi[:, k + 1] = d
+        D = dphi[:, :-1] - dphi[:, 1:]  # (G, w + 1, 3): readings c_0 .. c_w
+        cov += sigma_rad**2 * np.einsum("gji,gjk->gik", D, D)
+        first = D[:, 0]
+        last = D[rows, groups.last + 1]
+        cross[:-1] += sigma_rad**2 * np.einsum("gi,gj->gij", first[1:], last[:-1])
+    cross[~contiguous] = 0.0
+    return cov, cross
+
+
+def _shifted(groups: _Groups, side: str, rows: IntArray, col: IntArray, h: float) -> _Groups:
+    pl, pr = groups.phi_l.copy(), groups.phi_r.copy()
+    (pl if side == "l" else pr)[rows, col] += h
+    return _Groups(pl, pr, groups.vis, groups.vis_cov, groups.spans, groups.last)
+
+
+@dataclass(frozen=True)
+class _Noise:
+    """Residual covariance: marginal blocks per group, cross blocks between neighbours."""
+
+    blocks: Array  # (G, 3, 3)
+    cross: Array | None  # (G, 3, 3): cross[g] = Cov(r_{g+1}, r_g); None: independent
+
+    def mahalanobis2(self, r: Array) -> Array:
+        """Per-group ``r^T C^-1 r`` with the marginal blocks."""
+        return np.asarray(np.einsum("gi,gij,gj->g", r, np.linalg.inv(self.blocks), r))
+
+
+def _residual_covariance(
+    groups: _Groups, x: Array, wheel_sigma_rad: float, fallback: Array | None
+) -> _Noise:
+    """Propagated residual covariance (V noise through ``Ad_T``, wheel quantisation), or
+    ``fallback`` for every group when the noise is estimated."""
+    if groups.vis_cov is None and fallback is not None:
+        return _Noise(np.broadcast_to(fallback, (len(groups.vis), 3, 3)).copy(), None)
+    cov, cross = _wheel_noise(groups, x, wheel_sigma_rad)
+    if groups.vis_cov is not None:
+        Ad = se2.adjoint(x[3:])
+        cov = cov + Ad @ groups.vis_cov @ Ad.T
+    # a tiny floor keeps a perfectly noiseless component invertible
+    cov = cov + np.eye(3) * 1e-14
+    return _Noise(cov, cross if np.any(cross) else None)
+
+
+@dataclass(frozen=True)
+class _Whitener:
+    """Block Cholesky of the (block-tridiagonal) covariance of the active residuals.
+
+    ``C = L L^T`` with diagonal blocks ``L_a`` and sub-diagonal blocks ``M_a``; whitening is
+    the forward substitution ``e_a = L_a^-1 (v_a - M_a e_{a-1})``.
+    """
+
+    index: IntArray
+    Linv: Array  # (A, 3, 3)
+    M: Array | None  # (A, 3, 3), M[0] = 0
+
+    @staticmethod
+    def build(noise: _Noise, active: npt.NDArray[np.bool_]) -> _Whitener:
+        idx = np.flatnonzero(active).astype(np.int64)
+        blocks = noise.blocks[idx]
+        if noise.cross is None:
+            L = np.linalg.cholesky(blocks)
+            return _Whitener(idx, np.linalg.inv(L), None)
+        A = len(idx)
+        Linv = np.zeros((A, 3, 3))
+        M = np.zeros((A, 3, 3))
+        prev_Linv: Array | None = None
+        for a, g in enumerate(idx):
+            D = blocks[a]
+            if a > 0 and idx[a - 1] == g - 1 and prev_Linv is not None:
+                # M L_prev^T = Cov(r_g, r_{g-1})
+                M[a] = noise.cross[g - 1] @ prev_Linv.T
+                D = D - M[a] @ M[a].T
+            L = np.linalg.cholesky(D)
+            Linv[a] = np.linalg.inv(L)
+            prev_Linv = Linv[a]
+        return _Whitener(idx, Linv, M)
+
+    def apply(self, v: Array) -> Array:
+        """Whiten ``(G, 3, k)`` per-group vectors (all groups; the active ones are used)."""
+        va = v[self.index]
+        if self.M is None:
+            return np.asarray(self.Linv @ va)
+        out = np.zeros_like(va)
+        for a in range(len(va)):
+            rhs = va[a] - self.M[a] @ out[a - 1] if a > 0 else va[a]
+            out[a] = self.Linv[a] @ rhs
+        return out
+
+
+# --------------------------------------------------------------------------- closed form
+
+
+def _robust_sigma(values: Array) -> float:
+    """1.4826 * median absolute deviation (scale of a Gaussian, blind to outliers)."""
+    med = np.median(values)
+    return float(1.4826 * np.median(np.abs(values - med)))
+
+
+def _unit_arcs(groups: _Groups, J21: float, J22: float) -> Array:
+    """Composed robot motions with the wheelbase set to 1 (translations are ``1/b`` of the
+    true ones): per interval the twist ``((J22 phi_R - J21 phi_L) / 2, 0, J21 phi_L + J22
+    phi_R)``."""
+    pl, pr = groups.phi_l, groups.phi_r
+    twist = np.stack([(J22 * pr - J21 * pl) / 2.0, np.zeros_like(pl), J21 * pl + J22 * pr], axis=-1)
+    return se2.cumulative(se2.expmap(twist))[:, -1]
+
+
+def _closed_form(
+    groups: _Groups, use: npt.NDArray[np.bool_]
+) -> tuple[Array, npt.NDArray[np.bool_]]:
+    """Censi et al. 2013 closed form with trimming; returns ``(x0, used)``.
+
+    Raises CalibrationError when the radii come out with opposite signs (an encoder that
+    counts backwards).
+    """
+    PL = groups.phi_l.sum(axis=1)
+    PR = groups.phi_r.sum(axis=1)
+    th = groups.vis[:, 2]
+    keep = use.copy()
+    for _ in range(4):
+        L = np.stack([PL[keep], PR[keep]], axis=-1)
+        J21, J22 = np.linalg.lstsq(L, th[keep], rcond=None)[0]
+        e = th - (J21 * PL + J22 * PR)
+        s = max(_robust_sigma(e[use]), 1e-12)
+        new = use & (np.abs(e) <= 4.0 * s)
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    keep2 = keep.copy()
+    for _ in range(4):
+        unit = _unit_arcs(groups, float(J21), float(J22))
+        C = unit[:, :2]
+        c, s_ = np.cos(th), np.sin(th)
+        vx, vy = groups.vis[:, 0], groups.vis[:, 1]
+        # b C + (R(th) - I) l = R(yaw) v  ->  rows . (b, lx, ly, cos yaw, sin yaw) = 0
+        A = np.zeros((len(th), 2, 5))
+        A[:, 0] = np.stack([C[:, 0], c - 1.0, -s_, -vx, vy], axis=-1)
+        A[:, 1] = np.stack([C[:, 1], s_, c - 1.0, -vy, -vx], axis=-1)
+        M = np.einsum("gia,gib->ab", A[keep2], A[keep2])
+        M11, M12, M22 = M[:3, :3], M[:3, 3:], M[3:, 3:]
+        try:
+            S = M22 - M12.T @ np.linalg.solve(M11, M12)
+        except np.linalg.LinAlgError as err:
+            raise CalibrationError(
+                "joint calibration: the closed-form start is singular; the data do not excite "
+                "wheelbase and sensor position (drive spot rotations and straight runs)"
+            ) from err
+        _, evecs = np.linalg.eigh(S)
+        cs = evecs[:, 0]
+        x3 = -np.linalg.solve(M11, M12 @ cs)
+        if x3[0] < 0:  # the mirror solution: choose the positive wheelbase
+            x3, cs = -x3, -cs
+        e2 = np.linalg.norm(np.einsum("gia,a->gi", A, np.concatenate([x3, cs])), axis=1)
+        s2 = max(_robust_sigma(e2[keep2]), 1e-15)
+        new = keep & (e2 <= np.median(e2[keep2]) + 4.0 * s2)
+        if np.array_equal(new, keep2):
+            break
+        keep2 = new
+    b = float(x3[0])
+    rl, rr = -float(J21) * b, float(J22) * b
+    if rl <= 0 or rr <= 0:
+        bad = "left" if rl <= 0 else "right"
+        raise CalibrationError(
+            f"joint calibration: the {bad} wheel radius comes out negative while the other is "
+            f"positive: the {bad} encoder counts backwards, or left and right are swapped; "
+            "fix the wheel angle signs"
+        )
+    x0 = np.array([rl, rr, b, x3[1], x3[2], math.atan2(cs[1], cs[0])])
+    return x0, keep2
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _excitation(groups: _Groups, use: npt.NDArray[np.bool_]) -> None:
+    """Raise a one-line CalibrationError naming the missing manoeuvre."""
+    PL = groups.phi_l[use].sum(axis=1)
+    PR = groups.phi_r[use].sum(axis=1)
+    forward = float(np.sum(np.abs(PL + PR)))
+    turning = float(np.sum(np.abs(PR - PL)))
+    total = forward + turning
+    rotation = float(np.sum(np.abs(groups.vis[use, 2])))
+    n = int(np.count_nonzero(use))
+    if total <= 0:
+        raise CalibrationError(
+            f"joint calibration: the wheels do not turn in any of the {n} intervals; "
+            "drive the robot (spot rotations both ways and straight runs forward and back)"
+        )
+    if rotation < MIN_ROTATION_RAD or turning < MIN_SHARE * total:
+        raise CalibrationError(
+            f"joint calibration: the data hold almost no rotation ({math.degrees(rotation):.1f} "
+            "degrees in total): the wheelbase and the position of V on the robot are not "
+            "observable; add spot rotations or curves (a full turn each way)"
+        )
+    if forward < MIN_SHARE * total:
+        raise CalibrationError(
+            "joint calibration: the data hold almost no translation (the wheels turn in "
+            "opposite directions throughout): only radius/wheelbase and the robot origin in V "
+            "are observable, not the radii, the wheelbase or the heading of V; "
+            "add straight runs forward and back"
+        )
+    # The ratio dphi_R : dphi_L as an angle, direction-free (doubled): a spot rotation and a
+    # straight run are opposite on the doubled circle, a single ratio is one point on it.
+    size = np.abs(PL) + np.abs(PR)
+    weight = size * (size > 0.2 * np.median(size[size > 0]))  # ignore ticks at a stop
+    doubled = 2.0 * np.arctan2(PR, PL)
+    resultant = abs(np.sum(weight * np.exp(1j * doubled))) / np.sum(weight)
+    if 1.0 - resultant < MIN_RATIO_SPREAD:
+        moving = weight > 0
+        ratio = float(np.median(PR[moving] / np.where(PL[moving] == 0, np.nan, PL[moving])))
+        raise CalibrationError(
+            f"joint calibration: the wheels keep one speed ratio throughout (right/left "
+            f"{ratio:.3g}), so the left and right radii cannot be told apart; "
+            "drive both straight runs and spot rotations"
+        )
+    if n < 10:
+        raise CalibrationError(
+            f"joint calibration: {n} usable residuals, at least 10 are needed; "
+            "record a longer calibration drive"
+        )
+
+
+def _weak(x: Array, cov: Array) -> list[str]:
+    """Warnings for parameters whose 1-sigma exceeds the bounds, with the manoeuvre."""
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    out = []
+    hints = {
+        0: "straight runs",
+        1: "straight runs",
+        2: "spot rotations",
+        3: "spot rotations",
+        4: "spot rotations",
+        5: "straight runs",
+    }
+    for i in range(6):
+        if i < 3:
+            weak = sd[i] > WEAK_RELATIVE * abs(x[i])
+            what = f"{100 * sd[i] / abs(x[i]):.2g} %"
+        elif i < 5:
+            weak = sd[i] > WEAK_POSITION_M
+            what = f"{sd[i] * 1e3:.2g} mm"
+        else:
+            weak = sd[i] > WEAK_YAW_RAD
+            what = f"{math.degrees(sd[i]):.2g} degrees"
+        if weak:
+            out.append(
+                f"joint calibration: {PARAMETER_NAMES[i]} is poorly determined (1-sigma "
+                f"{what}); add {hints[i]} to the calibration drive"
+            )
+    return out
+
+
+# --------------------------------------------------------------------------- refinement
+
+
+class _Cache:
+    """Residuals and Jacobians of all groups at one parameter vector, computed once.
+
+    GTSAM calls each factor's error function separately; all of them see the same values,
+    so evaluating the whole (vectorised) model once per distinct value keeps the cost of a
+    linearisation at one numpy pass instead of one Python evaluation per factor.
+    """
+
+    def __init__(self, groups: _Groups) -> None:
+        self.groups = groups
+        self.key: tuple[float, ...] | None = None
+        self.r: Array = np.zeros((0, 3))
+        self.J: Array | None = None
+
+    def get(self, x: Array, need_jacobian: bool) -> tuple[Array, Array | None]:
+        key = tuple(float(v) for v in x)
+        if key != self.key:
+            self.key, self.r, self.J = key, _residuals(self.groups, x), None
+        if need_jacobian and self.J is None:
+            self.J = _jacobian(self.groups, x)
+        return self.r, self.J
+
+
+def _optimise(
+    groups: _Groups,
+    x0: Array,
+    noise: _Noise,
+    active: npt.NDArray[np.bool_],
+    *,
+    robust: bool,
+) -> tuple[Array, Array | None, int]:
+    """Levenberg-Marquardt with GTSAM over the active groups; ``(x, cov6, iterations)``.
+
+    Robust: one ``CustomFactor`` per residual with a Cauchy kernel on its marginal
+    covariance (outliers do not pull; no covariance is returned). Otherwise one
+    ``CustomFactor`` holding all active residuals whitened with the full (correlated)
+    covariance, whose marginals give the covariance of the result.
+    """
+    import gtsam
+
+    KW, KT = 0, 1
+    cache = _Cache(groups)
+
+    def values_x(values: Any) -> Array:
+        p = values.atVector(KW)
+        T = values.atPose2(KT)
+        return np.array([p[0], p[1], p[2], T.x(), T.y(), T.theta()])
+
+    graph = gtsam.NonlinearFactorGraph()
+    if robust:
+
+        def make(g: int) -> Callable[[Any, Any, Any], Array]:
+            def error(_: Any, values: Any, H: Any) -> Array:
+                r, J = cache.get(values_x(values), H is not None)
+                if H is not None and J is not None:
+                    H[0] = J[g, :, :3]
+                    H[1] = J[g, :, 3:]
+                return np.asarray(r[g])
+
+            return error
+
+        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)
+        for g in np.flatnonzero(active):
+            gauss = gtsam.noiseModel.Gaussian.Covariance(noise.blocks[g])
+            graph.add(
+                gtsam.CustomFactor(
+                    gtsam.noiseModel.Robust.Create(kernel, gauss), [KW, KT], make(int(g))
+                )
+            )
+    else:
+        white = _Whitener.build(noise, active)
+
+        def error_all(_: Any, values: Any, H: Any) -> Array:
+            r, J = cache.get(values_x(values), H is not None)
+            if H is not None and J is not None:
+                Jw = white.apply(J).reshape(-1, 6)
+                H[0] = Jw[:, :3]
+                H[1] = Jw[:, 3:]
+            return np.asarray(white.apply(r[:, :, None]).reshape(-1))
+
+        dim = 3 * len(white.index)
+        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KW, KT], error_all))
+    initial = gtsam.Values()
+    initial.insert(KW, np.array(x0[:3], dtype=float))
+    initial.insert(KT, gtsam.Pose2(*x0[3:]))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setDiagonalDamping(True)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    result = optimizer.optimize()
+    x = values_x(result)
+    cov6 = None
+    if not robust:
+        marginals = gtsam.Marginals(graph, result)
+        local = marginals.jointMarginalCovariance([KW, KT]).fullMatrix()
+        # Pose2's tangent is (dx, dy) in T's own frame, dtheta: rotate to the robot frame
+        B = np.eye(6)
+        B[3:5, 3:5] = se2.rot2(float(x[5]))
+        cov6 = B @ local @ B.T
+    return x, cov6, int(optimizer.iterations())
+
+
+def auto_window(
+    dphi_left_rad: npt.ArrayLike, dphi_right_rad: npt.ArrayLike, wheel_sigma_rad: float
+) -> int:
+    """Intervals per residual so that wheel-reading noise stays below 0.3 % of the motion.
+
+    A group's wheel increments carry the error of two readings (``2 sigma^2``) whatever its
+    length; the window is the smallest ``w`` with ``sqrt(2) sigma / (w m) <= 0.003``, ``m``
+    the median wheel angle per moving interval. The errors-in-variables bias of the
+    wheelbase goes with the square of that ratio; spot rotations, slower at the wheels than
+    the median, still keep it near 0.01 %.
+    """
+    pl = np.abs(np.asarray(dphi_left_rad, dtype=float))
+    pr = np.abs(np.asarray(dphi_right_rad, dtype=float))
+    moving = 0.5 * (pl + pr)
+    moving = moving[moving > 0]
+    if wheel_sigma_rad <= 0 or len(moving) == 0:
+        return 1
+    m = float(np.median(moving))
+    return max(1, math.ceil(math.sqrt(2.0) * wheel_sigma_rad / (m * 3e-3)))
+
+
+def mirror_solution(values: npt.ArrayLike) -> Array:
+    """The mirror of a solution ``(r_L, r_R, b, x, y, yaw)``: negated radii and wheelbase,
+    ``T`` turned by 180 degrees about the robot origin; it predicts exactly the same motions.
+    """
+    v = np.array(values, dtype=float)
+    out = v.copy()
+    out[:3] = -v[:3]
+    out[3:] = se2.compose([0.0, 0.0, math.pi], v[3:])
+    return np.asarray(out, dtype=float)
+
+
+def calibrate_joint(
+    dphi_left_rad: npt.ArrayLike,
+    dphi_right_rad: npt.ArrayLike,
+    vis_motion: npt.ArrayLike,
+    *,
+    vis_covariance: npt.ArrayLike | None = None,
+    wheel_sigma_rad: float | None = None,
+    window: int | None = None,
+    nominal: Wheels | None = None,
+    scale_rel_sigma: float = 0.0,
+    robust: bool = True,
+) -> JointCalibration:
+    """Estimate wheel radii, wheelbase and ``T_robot_vis`` from a drive (Censi et al. 2013).
+
+    Parameters
+    ----------
+    dphi_left_rad, dphi_right_rad
+        ``(n,)`` wheel angle increments per interval (positive: the wheel rolls the robot
+        forward).
+    vis_motion
+        ``(n, 3)`` motion of V over each interval: pose of V at its end in V at its start,
+        ``(x_m, y_m, theta_rad)``, as ``gtsam.Pose2``. Intervals with a NaN anywhere are
+        skipped (a warning counts them).
+    vis_covariance
+        ``(3, 3)`` or ``(n, 3, 3)`` covariance of ``vis_motion`` in its tangent space (GTSAM
+        convention: ``V * Exp(d)``, order x, y, theta).
+    wheel_sigma_rad
+        1-sigma error of one wheel angle reading (encoder quantisation: ``tick / sqrt(12)``).
+        With neither this nor ``vis_covariance`` the residual covariance is estimated from
+        the data; with one of them the other is taken as zero.
+    window
+        Consecutive intervals per residual (compose V, compose the per-interval arcs). By
+        default the smallest window in which the quantisation error of the wheel readings
+        is at most 0.3 % of the typical wheel motion (see :func:`auto_window`); 1 when
+        ``wheel_sigma_rad`` is not given. Noisy wheel increments bias least squares
+        (errors in the variables: the wheelbase comes out too large by about the relative
+        variance of the increments, 2 % at 25 fps with 500-tick encoders), grouping removes
+        that bias.
+    nominal
+        Encoder description (ticks per revolution, counter width) copied to the result.
+    scale_rel_sigma
+        Relative 1-sigma of the camera scale (from the tape calibration): radii, wheelbase
+        and the position of V scale with it, and the covariance includes it.
+    robust
+        Cauchy kernel first, then outliers (Mahalanobis squared over :data:`OUTLIER_CHI2`)
+        removed; otherwise plain least squares over everything.
+
+    Returns
+    -------
+    JointCalibration
+
+    Raises
+    ------
+    CalibrationError
+        No rotation, no translation, one wheel-speed ratio throughout, too few intervals, or
+        radii of opposite signs (an encoder counting backwards): the message names the
+        manoeuvre that would provide what is missing.
+    InputError
+        Arrays of the wrong shape, or no finite interval at all.
+    """
+    vis_raw = np.asarray(vis_motion, dtype=float)
+    if vis_raw.ndim != 2 or vis_raw.shape[1] != 3:
+        raise InputError(f"vis_motion: expected shape (n, 3), got {vis_raw.shape}")
+    n = len(vis_raw)
+    pl = np.asarray(dphi_left_rad, dtype=float).reshape(-1)
+    pr = np.asarray(dphi_right_rad, dtype=float).reshape(-1)
+    if pl.shape != (n,) or pr.shape != (n,):
+        raise InputError(
+            f"wheel increments: expected {n} values each (one per vis_motion row), got "
+            f"{pl.shape[0]} left and {pr.shape[0]} right"
+        )
+    if window is not None:
+        if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+            raise InputError(f"window: expected a positive integer, got {window!r}")
+        window = int(window)
+    if not (math.isfinite(scale_rel_sigma) and scale_rel_sigma >= 0):
+        raise InputError(f"scale_rel_sigma: expected a number >= 0, got {scale_rel_sigma!r}")
+    cov_in: Array | None = None
+    if vis_covariance is not None:
+        c = np.asarray(vis_covariance, dtype=float)
+        if c.shape == (3, 3):
+            c = np.broadcast_to(c, (n, 3, 3)).copy()
+        if c.shape != (n, 3, 3):
+            raise InputError(f"vis_covariance: expected shape (3, 3) or ({n}, 3, 3), got {c.shape}")
+        cov_in = c
+    if wheel_sigma_rad is not None:
+        finite_array("wheel_sigma_rad", [wheel_sigma_rad], (1,))
+        if wheel_sigma_rad < 0:
+            raise InputError(f"wheel_sigma_rad: expected a number >= 0, got {wheel_sigma_rad}")
+    known = cov_in is not None or wheel_sigma_rad is not None
+    good = np.isfinite(pl) & np.isfinite(pr) & np.all(np.isfinite(vis_raw), axis=1)
+    if cov_in is not None:
+        good &= np.all(np.isfinite(cov_in.reshape(n, 9)), axis=1)
+    messages: list[str] = []
+    if not good.any():
+        raise InputError(
+            f"joint calibration: all {n} intervals hold NaN or infinite values; "
+            "expected finite wheel increments and V motions"
+        )
+    if not good.all():
+        bad = np.flatnonzero(~good)
+        messages.append(
+            f"joint calibration: skipped {len(bad)} of {n} intervals with NaN or infinite "
+            f"values (first at index {int(bad[0])})"
+        )
+    if cov_in is None and known:
+        cov_in = np.zeros((n, 3, 3))
+    sigma_w = float(wheel_sigma_rad or 0.0)
+    if window is None:
+        window = auto_window(pl[good], pr[good], sigma_w)
+    data = (
+        np.where(good, pl, 0.0),
+        np.where(good, pr, 0.0),
+        np.where(good[:, None], vis_raw, 0.0),
+        None if cov_in is None else np.where(good[:, None, None], cov_in, 0.0),
+    )
+    groups = _group(*data, good, window)
+    use = np.ones(len(groups.vis), dtype=bool)
+    _excitation(groups, use)
+    x0, _ = _closed_form(groups, use)
+
+    def noise(grp: _Groups, x: Array, sel: npt.NDArray[np.bool_]) -> _Noise:
+        # propagated, or (unknown noise) a robust diagonal estimate from the residuals
+        fallback = None
+        if not known:
+            r = _residuals(grp, x)[sel]
+            fallback = np.diag([max(_robust_sigma(r[:, i]), 1e-12) ** 2 for i in range(3)])
+        return _residual_covariance(grp, x, sigma_w, fallback)
+
+    covs = noise(groups, x0, use)
+    x, _, iters = _optimise(groups, x0, covs, use, robust=robust)
+    screened = np.zeros(n, dtype=bool)
+    if robust and window > 1 and known:
+        # Screen single intervals: a failed exteroceptive motion that hides in the wheel
+        # noise of its group still stands out in the interval's own residual (mostly the
+        # lateral part, which wheels cannot produce). Screened intervals end groups. This
+        # needs the propagated noise model: one diagonal estimate does not fit intervals
+        # of spot rotations and straight runs alike.
+        singles = _group(*data, good, 1)
+        all1 = np.ones(len(singles.vis), dtype=bool)
+        d1 = noise(singles, x, all1).mahalanobis2(_residuals(singles, x))
+        screened[singles.spans[d1 > SCREEN_CHI2, 0]] = True
+        if screened.any():
+            groups = _group(*data, good & ~screened, window)
+            use = np.ones(len(groups.vis), dtype=bool)
+    inlier = use.copy()
+    cov6: Array | None = None
+    for _ in range(6):
+        covs = noise(groups, x, inlier)
+        d2 = covs.mahalanobis2(_residuals(groups, x))
+        new_inlier = d2 <= OUTLIER_CHI2 if robust else use.copy()
+        if np.count_nonzero(new_inlier) < 10:
+            raise CalibrationError(
+                f"joint calibration: only {int(np.count_nonzero(new_inlier))} of {len(d2)} "
+                "residuals agree with the model; the wheel and V data disagree throughout "
+                "(check the time alignment, the wheel signs and the V-frame convention)"
+            )
+        changed = not np.array_equal(new_inlier, inlier)
+        inlier = new_inlier
+        x, cov6, it = _optimise(groups, x, covs, inlier, robust=False)
+        iters += it
+        if not changed:
+            break
+    if not known:
+        # final residual covariance: the unbiased estimate over the inliers
+        r = _residuals(groups, x)
+        dof = max(int(np.count_nonzero(inlier)) - 2, 1)
+        covs = _residual_covariance(
+            groups, x, sigma_w, np.diag(np.sum(r[inlier] ** 2, axis=0) / dof)
+        )
+        x, cov6, it = _optimise(groups, x, covs, inlier, robust=False)
+        iters += it
+    n_screened = int(np.count_nonzero(screened))
+    if n_screened or np.count_nonzero(~inlier):
+        spans = groups.spans[~inlier]
+        listed = [f"{a}-{b - 1}" if b - a > 1 else f"{a}" for a, b in spans]
+        listed = [str(k) for k in np.flatnonzero(screened)] + listed
+        shown = ", ".join(listed[:6]) + ("" if len(listed) <= 6 else f" and {len(listed) - 6} more")
+        parts = []
+        if n_screened:
+            parts.append(f"{n_screened} single intervals")
+        if len(spans):
+            parts.append(f"{len(spans)} of {len(inlier)} residuals")
+        messages.append(
+            f"joint calibration: excluded {' and '.join(parts)} as outliers (intervals "
+            f"{shown}): wheel slip or failed exteroceptive motion"
+        )
+    if x[2] < 0:  # never expected from a positive start, but the mirror is exact
+        x = mirror_solution(x)
+    if cov6 is None:
+        raise CalibrationError("joint calibration: no covariance; the problem is singular")
+    if scale_rel_sigma > 0:
+        p = np.array([x[0], x[1], x[2], x[3], x[4], 0.0])
+        cov6 = cov6 + scale_rel_sigma**2 * np.outer(p, p)
+    messages += _weak(x, cov6)
+    r = _residuals(groups, x)
+    d2 = covs.mahalanobis2(r)
+    ticks, bits = (nominal.ticks_per_rev, nominal.counter_bits) if nominal else (1, 0)
+    wheels = Wheels(
+        radius_left_m=float(x[0]),
+        radius_right_m=float(x[1]),
+        wheelbase_m=float(x[2]),
+        ticks_per_rev=ticks,
+        counter_bits=bits,
+    )
+    for m in messages:
+        warnings.warn(m, CalibrationWarning, stacklevel=2)
+    sig = np.sqrt(np.median(np.diagonal(covs.blocks[inlier], axis1=1, axis2=2), axis=0))
+    return JointCalibration(
+        wheels=wheels,
+        T_robot_vis=np.array([x[3], x[4], se2.wrap_angle(x[5])]),
+        covariance=cov6,
+        initial=x0,
+        groups=groups.spans,
+        residuals=r,
+        mahalanobis2=d2,
+        inlier=inlier,
+        screened=np.flatnonzero(screened).astype(np.int64),
+        window=window,
+        noise_estimated=not known,
+        residual_sigma=sig,
+        scale_rel_sigma=float(scale_rel_sigma),
+        iterations=iters,
+        warnings=tuple(messages),
+    )
