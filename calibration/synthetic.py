@@ -322,19 +322,11 @@ def _command(
     raise InputError(f"calibration drive plan: unknown manoeuvre {kind!r}")
 
 
-def _vis_estimate(
-    cameras: Sequence[Camera], motion: Array, noise_px: Array
-) -> tuple[Array, Array, Array]:
-    """Linearised least-squares V motion from noisy shifts, its covariance, and the shifts.
-
-    The shifts every camera sees under ``motion`` (``Camera.shift_for_motion``, the model
-    the motion solve inverts) get ``noise_px`` added; one Gauss-Newton step from the truth
-    gives the estimate (exact to first order in the noise), ``(J^T J)^-1`` times the shift
-    variance its covariance.
-    """
+def _shift_jacobian(cameras: Sequence[Camera], motion: Array) -> tuple[Array, Array]:
+    """Stacked shifts of all cameras for ``motion`` ``(n, 3)`` and their ``(n, 2c, 3)``
+    Jacobian (central differences of ``Camera.shift_for_motion``)."""
     eps = 1e-7
-    n = len(motion)
-    J = np.zeros((n, 2 * len(cameras), 3))
+    J = np.zeros((len(motion), 2 * len(cameras), 3))
     shifts = np.concatenate([c.shift_for_motion(motion) for c in cameras], axis=-1)
     for a in range(3):
         dm = np.zeros(3)
@@ -342,15 +334,40 @@ def _vis_estimate(
         plus = np.concatenate([c.shift_for_motion(motion + dm) for c in cameras], axis=-1)
         minus = np.concatenate([c.shift_for_motion(motion - dm) for c in cameras], axis=-1)
         J[:, :, a] = (plus - minus) / (2 * eps)
-    JtJ = np.einsum("nki,nkj->nij", J, J)
-    JtJinv = np.linalg.inv(JtJ)
-    est = motion + np.einsum("nij,nkj,nk->ni", JtJinv, J, noise_px)
+    return shifts, J
+
+
+def _vis_estimate(
+    cameras: Sequence[Camera],
+    motion: Array,
+    noise_px: Array,
+    solve_cameras: Sequence[Camera] | None = None,
+) -> tuple[Array, Array]:
+    """Least-squares V motion from noisy shifts, and its covariance (per unit shift variance).
+
+    The shifts the true ``cameras`` see under ``motion`` (``Camera.shift_for_motion``, the
+    model the motion solve inverts) get ``noise_px`` added. With the same cameras one
+    Gauss-Newton step from the truth gives the estimate (exact to first order in the noise);
+    with other ``solve_cameras`` (a calibration's) Gauss-Newton runs to convergence.
+    """
+    n = len(motion)
+    shifts, J = _shift_jacobian(cameras, motion)
+    observed = shifts + noise_px
+    if solve_cameras is None:
+        JtJinv = np.linalg.inv(np.einsum("nki,nkj->nij", J, J))
+        est = motion + np.einsum("nij,nkj,nk->ni", JtJinv, J, noise_px)
+    else:
+        est = motion.copy()
+        for _ in range(6):
+            pred, J = _shift_jacobian(solve_cameras, est)
+            JtJinv = np.linalg.inv(np.einsum("nki,nkj->nij", J, J))
+            est = est + np.einsum("nij,nkj,nk->ni", JtJinv, J, observed - pred)
     # covariance in the estimate's own tangent space (GTSAM's V * Exp(d)): the additive
     # translation error seen from the rotated frame, d_xy = R(theta)^T dt
     B = np.zeros((n, 3, 3))
-    c, s = np.cos(motion[:, 2]), np.sin(motion[:, 2])
+    c, s = np.cos(est[:, 2]), np.sin(est[:, 2])
     B[:, 0, 0], B[:, 0, 1], B[:, 1, 0], B[:, 1, 1], B[:, 2, 2] = c, s, -s, c, 1.0
-    return est, B @ JtJinv @ np.swapaxes(B, -1, -2), shifts
+    return est, B @ JtJinv @ np.swapaxes(B, -1, -2)
 
 
 def calibration_drive(
@@ -366,6 +383,7 @@ def calibration_drive(
     n_shift_failures: int = 4,
     n_slips: int = 2,
     speed_ripple: float = 0.02,
+    solve_cameras: Sequence[Camera] | None = None,
 ) -> SyntheticDrive:
     """Simulate a calibration drive of the robot ``truth``.
 
@@ -377,7 +395,8 @@ def calibration_drive(
     (``truth.cameras``) carry isotropic Gaussian noise of ``shift_noise_px`` and the V
     motion is their least-squares solution. ``n_shift_failures`` intervals get a 3-15 px
     error on one camera's shift, ``n_slips`` intervals a wheel that rolls 5-10 mm further
-    than the ground moved (both are the ``outliers``).
+    than the ground moved (both are the ``outliers``). ``solve_cameras`` (for instance a tape
+    calibration's) are the cameras the V motion is solved with; by default the true ones.
     """
     rng = np.random.default_rng(seed)
     dt = 1.0 / fps
@@ -430,7 +449,7 @@ def calibration_drive(
         noise[k, 2 * cam : 2 * cam + 2] += rng.uniform(3.0, 15.0) * np.array(
             [math.cos(ang), math.sin(ang)]
         )
-    vis, cov_unit, _ = _vis_estimate(truth.cameras, vis_true, noise)
+    vis, cov_unit = _vis_estimate(truth.cameras, vis_true, noise, solve_cameras)
     stamps = (np.arange(n + 1) * (1e9 * dt)).astype(np.int64)
     return SyntheticDrive(
         truth=truth,

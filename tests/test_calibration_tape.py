@@ -2,10 +2,11 @@
 
 Truth comes from ``calibration.synthetic``: marks projected through known cameras with
 0.15 px Gaussian localisation noise (a good sub-pixel detector). Tolerances follow from it:
-about 25 marks over 250 px per camera and placement fix the scale to a few 1e-5, camera 2's
-offset across the 0.48 m baseline to about 0.1 mm (the line's angle from camera 1's 25 mm
-view, times the baseline). Every check is against the truth and within 4 sigma of the
-reported uncertainty.
+about 23 marks over 230 px per camera and placement fix the scale along the tape to
+0.15 / (230 sqrt(23 / 12)) = 0.05 %, six placements to about 0.02 % (so 0.08 % is 4 sigma);
+camera 2's offset across the 0.48 m baseline to about 0.1 mm (the line's angle from camera
+1's 25 mm view, times the baseline; 0.5 mm allowed). Every check is against the truth and
+within 4 sigma of the reported uncertainty.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def _check(
     truth: tuple[Camera, ...],
     unc: dict[str, float],
     *,
-    scale_tol: float = 2e-4,
+    scale_tol: float = 8e-4,
 ) -> None:
     for i, (got, want) in enumerate(zip(result_cams, truth)):
         g, w = got.parameters(), want.parameters()
@@ -163,7 +164,7 @@ def test_aspect_estimated_from_placements_at_different_angles() -> None:
         sd = res.uncertainty[f"cameras[{i}].aspect"]
         assert abs(a - b) < 4 * sd and abs(a / b - 1) < 2e-3, (i, a, b, sd)
     # scale and aspect share the information of the angled placements: the scale's 1-sigma
-    # grows to about 0.03 % (from 0.005 %), so allow 0.15 %
+    # grows to about 0.035 % (from 0.02 %), so allow 0.15 %
     _check(res.cameras, truth, res.uncertainty, scale_tol=1.5e-3)
     # with the nominal PAL aspect (2 % off here) held fixed instead, the fit is visibly worse
     fixed = _quiet(tape.marks, nominal.cameras, reject_outliers=False)
