@@ -1,0 +1,169 @@
+"""Calibration benchmark: tape, mounting and joint calibration on data with known truth.
+
+Run from the repository root: ``python tests/bench/bench_calibration.py [--seeds N]``.
+
+For each seed a "true" robot is drawn around the paper's (``default_rig``): wheel radii and
+wheelbase off nominal by up to 2 %, ``T_robot_vis`` off by up to 20 mm and 3 degrees, the
+second camera's scale, yaw and origin off by up to 1 %, 1 degree and 5 mm. Then:
+
+1. tape: 4 placements across both views and 2 per camera at 45 and 90 degrees, marks with
+   0.15 px localisation noise and 2 misread graduations; ``calibrate_tape``;
+2. drive: the calibration drive of ``calibration.synthetic`` at 25 fps (full spot rotations
+   both ways, 1 m straight runs forward and back, four arcs): 500-tick encoders (1.2 mm per
+   tick), 0.03 px shift noise at 0.1 mm/px with cameras 0.48 m apart, V motions solved with
+   the *tape-calibrated* cameras, 4 failed shifts and 2 slipping intervals;
+   ``calibrate_mounting`` (paper §3.2) and ``calibrate_joint`` (started from nothing but
+   the data);
+3. the real-data check: Censi et al.'s Khepera III ``l90`` tuples against the authors'
+   result, within their 1-sigma (``absent`` where ``../shared/data`` is not there).
+
+The last line reports the worst seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from calibration import synthetic  # noqa: E402
+from calibration.errors import CalibrationWarning  # noqa: E402
+from calibration.joint import calibrate_joint  # noqa: E402
+from calibration.mounting import calibrate_mounting  # noqa: E402
+from calibration.rig import default_rig  # noqa: E402
+from calibration.tape import calibrate_tape  # noqa: E402
+from tests._censi import read_tuples  # noqa: E402
+from tests.conftest import shared_data_dir  # noqa: E402
+
+MARK_SIGMA_PX = 0.15
+
+
+def censi_check() -> tuple[str, str]:
+    """``pass``/``fail``/``absent`` and a one-line comparison."""
+    data = shared_data_dir()
+    folder = data / "censi2013" if data is not None else None
+    if folder is None or not (folder / "l90.tuple").is_file():
+        return "absent", "censi l90: ../shared/data/censi2013 not found"
+    dphi_l, dphi_r, sm = read_tuples(folder / "l90.tuple")
+    ref = json.loads((folder / "l90_results.json").read_text(encoding="utf-8"))
+    want = np.array(
+        [ref["l_diam"] / 2, ref["r_diam"] / 2, ref["axle"], ref["l_x"], ref["l_y"], ref["l_theta"]]
+    )
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        res = calibrate_joint(dphi_l, dphi_r, sm)
+    dt = time.perf_counter() - t0
+    got = res.values
+    sd = np.sqrt(np.diag(ref["covariance"]))
+    z = (got - want) / sd
+    rel = np.abs(got[:3] / want[:3] - 1)
+    ok = (
+        bool(np.all(rel < 0.03))
+        and np.hypot(*(got[3:5] - want[3:5])) < 1.5e-3
+        and abs(got[5] - want[5]) < math.radians(3.0)
+    )
+    print("\ncensi l90 (3295 tuples)   ours          authors       diff     diff/their-sigma")
+    names = ["radius_left_m", "radius_right_m", "wheelbase_m", "x_m", "y_m", "yaw_rad"]
+    for name, g, w, zz in zip(names, got, want, z):
+        print(f"  {name:22s} {g:12.6f}  {w:12.6f}  {g - w:+.2e}  {zz:+.3f}")
+    print(
+        f"  outliers {int(np.count_nonzero(~res.inlier))}, solve {dt:.2f} s; our 1-sigma: "
+        + ", ".join(f"{k.split('.')[-1]} {v:.2g}" for k, v in res.uncertainty.items())
+    )
+    return ("pass" if ok else "fail"), ""
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5, help="number of true robots (default 5)")
+    args = parser.parse_args()
+    nominal = default_rig()
+    rows = []
+    print(
+        "seed  tape_scale%  r_L%     r_R%     b%       ext_mm  ext_deg  | §3.2 ext_mm ext_deg"
+        " | outl found  t_tape  t_joint"
+    )
+    for seed in range(args.seeds):
+        rng = np.random.default_rng(1000 + seed)
+        truth = synthetic.perturbed_rig(nominal, rng)
+        lines = synthetic.tape_lines(truth.cameras, rng)
+        tape_data = synthetic.synthetic_tape(
+            truth.cameras, lines, rng, mark_sigma_px=MARK_SIGMA_PX, n_misread=2
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", CalibrationWarning)
+            t0 = time.perf_counter()
+            tape = calibrate_tape(tape_data.marks, nominal.cameras)
+            t_tape = time.perf_counter() - t0
+            scale_err = max(
+                abs(
+                    float(c.parameters()["scale_m_per_px"])
+                    / float(tc.parameters()["scale_m_per_px"])
+                    - 1
+                )
+                for c, tc in zip(tape.cameras, truth.cameras)
+            )
+            scale_sd = max(
+                tape.uncertainty[f"cameras[{i}].scale_m_per_px"]
+                / float(c.parameters()["scale_m_per_px"])
+                for i, c in enumerate(tape.cameras)
+            )
+            drive = synthetic.calibration_drive(
+                truth, nominal=nominal, seed=seed, solve_cameras=tape.cameras
+            )
+            mount = calibrate_mounting(drive.dphi_left_rad, drive.dphi_right_rad, drive.vis_motion)
+            t0 = time.perf_counter()
+            joint = calibrate_joint(
+                drive.dphi_left_rad,
+                drive.dphi_right_rad,
+                drive.vis_motion,
+                vis_covariance=drive.vis_covariance,
+                wheel_sigma_rad=drive.wheel_sigma_rad,
+                nominal=nominal.wheels,
+                scale_rel_sigma=scale_sd,
+            )
+            t_joint = time.perf_counter() - t0
+        w, tw = joint.wheels, truth.wheels
+        rl = abs(w.radius_left_m / tw.radius_left_m - 1) * 100
+        rr = abs(w.radius_right_m / tw.radius_right_m - 1) * 100
+        b = abs(w.wheelbase_m / tw.wheelbase_m - 1) * 100
+        ext_mm = float(np.hypot(*(joint.T_robot_vis[:2] - truth.T_robot_vis[:2]))) * 1e3
+        ext_deg = abs(math.degrees(joint.T_robot_vis[2] - truth.T_robot_vis[2]))
+        m_mm = float(np.hypot(*(mount.T_robot_vis[:2] - truth.T_robot_vis[:2]))) * 1e3
+        m_deg = abs(math.degrees(mount.T_robot_vis[2] - truth.T_robot_vis[2]))
+        excluded = set(joint.screened.tolist())
+        for a, e in joint.groups[~joint.inlier]:
+            excluded |= set(range(int(a), int(e)))
+        found = len(set(drive.outliers.tolist()) & excluded)
+        rows.append((scale_err * 100, max(rl, rr), b, ext_mm, ext_deg))
+        print(
+            f"{seed:4d}  {scale_err * 100:10.4f}  {rl:7.4f}  {rr:7.4f}  {b:7.4f}  {ext_mm:6.3f}"
+            f"  {ext_deg:7.4f}  | {m_mm:11.3f} {m_deg:7.4f} | {found}/{len(drive.outliers)}"
+            f"        {t_tape:6.3f}  {t_joint:6.3f}"
+        )
+    worst = np.max(np.array(rows), axis=0)
+    censi, _ = censi_check()
+    print(
+        f"\nworst of {args.seeds}: tape scale {worst[0]:.4f} %, radius {worst[1]:.4f} %, "
+        f"wheelbase {worst[2]:.4f} %, extrinsic {worst[3]:.3f} mm / {worst[4]:.4f} deg"
+    )
+    print(
+        f"calibration: radius_err_pct={worst[1]:.4f} wheelbase_err_pct={worst[2]:.4f} "
+        f"extrinsic_err_mm={worst[3]:.4f} extrinsic_err_deg={worst[4]:.4f} "
+        f"tape_scale_err_pct={worst[0]:.4f} censi_l90={censi}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
