@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -117,14 +118,15 @@ def _filtered_noise(
 ) -> FloatImage:
     """Periodic Gaussian noise with amplitude spectrum ``gain(f)`` (f in cycles per metre),
     normalised to zero mean and unit standard deviation."""
-    white = rng.standard_normal((size, size))
-    f = np.fft.fftfreq(size, d=texel_m)
-    fr = np.hypot(f[:, None], f[None, :])
-    spec = np.fft.fft2(white) * gain(fr)
+    white = rng.standard_normal((size, size), dtype=np.float32)
+    fy = np.fft.fftfreq(size, d=texel_m).astype(np.float32)
+    fx = np.fft.rfftfreq(size, d=texel_m).astype(np.float32)
+    spec = np.fft.rfft2(white)  # float32 in, complex64 out (NumPy >= 2), half the spectrum
+    spec *= gain(np.hypot(fy[:, None], fx[None, :])).astype(np.float32)
     spec[0, 0] = 0.0
-    img = np.real(np.fft.ifft2(spec))
+    img = np.fft.irfft2(spec, s=(size, size)).astype(np.float32)
     img /= img.std()
-    return img.astype(np.float32)
+    return img
 
 
 def _band_limit(f: np.ndarray, nyquist_cpm: float) -> np.ndarray:
@@ -168,6 +170,11 @@ def make_sources(kind: str, *, seed: int, texel_m: float) -> tuple[FloatImage, .
     return _sources(kind, int(seed), float(texel_m))
 
 
+#: Standard deviation (texels) of the blur built into the sources: a camera pixel's box
+#: aperture is two texels wide, variance 4/12 texel^2.
+APERTURE_SIGMA_TEXELS = math.sqrt(4.0 / 12.0)
+
+
 @functools.lru_cache(maxsize=8)
 def _sources(kind: str, seed: int, texel_m: float) -> tuple[FloatImage, ...]:
     if GROUND_KINDS[kind].needs_skimage:
@@ -176,12 +183,22 @@ def _sources(kind: str, seed: int, texel_m: float) -> tuple[FloatImage, ...]:
         rng = np.random.default_rng(hash_u64(seed, 0x5EED, len(kind)))
         make = _carpet_source if kind == "carpet" else _concrete_source
         out = [make(rng, 1024, texel_m) for _ in range(3)]
-    for img in out:
-        img.setflags(write=False)
+    for i, img in enumerate(out):
+        # The camera's optics and pixel aperture, applied once to the sources: a Gaussian
+        # with the variance of a one-pixel box (1/12 px^2, two texels to a pixel).
+        blurred = cv2.GaussianBlur(
+            img, (0, 0), APERTURE_SIGMA_TEXELS, borderType=cv2.BORDER_REFLECT
+        )
+        out[i] = np.ascontiguousarray(blurred, dtype=np.float32)
+        out[i].setflags(write=False)
     return tuple(out)
 
 
 # --------------------------------------------------------------------------- the ground
+
+# Turned copies of the sources, shared by all textures of a process (one per camera).
+_TURNED: dict[tuple[str, int, float, int, int, int, bool], FloatImage] = {}
+_TURNED_LOCK = threading.Lock()
 
 
 class GroundTexture:
@@ -200,6 +217,9 @@ class GroundTexture:
         Tile size and the blend width between neighbouring patches.
     cache_tiles
         Number of tiles kept in memory (each ``tile_texels**2`` float32).
+
+    One texture serves one thread: the simulator gives each camera its own (they share
+    the read-only sources).
     """
 
     def __init__(
@@ -209,7 +229,7 @@ class GroundTexture:
         seed: int = 0,
         texel_m: float = 5.0e-5,
         tile_texels: int = 256,
-        overlap_texels: int = 64,
+        overlap_texels: int = 32,
         cache_tiles: int = 192,
     ) -> None:
         if not texel_m > 0:
@@ -227,7 +247,6 @@ class GroundTexture:
         self.overlap = int(overlap_texels)
         self._sources = make_sources(kind, seed=self.seed, texel_m=self.texel_m)
         self._means = [float(s.mean()) for s in self._sources]
-        self._turned: dict[tuple[int, int], FloatImage] = {}
         self.mean = float(np.mean(self._means))
         self._cache: OrderedDict[tuple[int, int], FloatImage] = OrderedDict()
         self._cache_size = int(cache_tiles)
@@ -237,6 +256,7 @@ class GroundTexture:
         self._rise = np.sin(phase).astype(np.float32)
         self._fall = np.cos(phase).astype(np.float32)
         self._layout = self._tile_layout()
+        self._scratch = np.empty((self.tile, self.tile), dtype=np.float32)
         self.tiles_made = 0
 
     # Patch of node (a, b) covers texels [a*T - L, (a+1)*T + L) in each axis: 1 in the middle,
@@ -253,6 +273,7 @@ class GroundTexture:
                 wx = self._weights(da, c0, c1)
                 w = np.ascontiguousarray(np.outer(wy, wx), dtype=np.float32)
                 layout.append((da, db, slice(r0, r1), slice(c0, c1), w))
+        layout.sort(key=lambda e: (e[0], e[1]) != (0, 0))  # the tile's own patch first
         return layout
 
     def _weights(self, offset: int, lo: int, hi: int) -> npt.NDArray[np.float32]:
@@ -266,11 +287,12 @@ class GroundTexture:
         w[last] = self._fall[o[last] - T]
         return w
 
-    def _oriented(self, src_i: int, turn: int) -> FloatImage:
-        """Source ``src_i`` turned by ``turn`` steps of ``2 pi / n_angles``, cropped to the
-        largest axis-aligned square inside it (computed once, then kept)."""
-        key = (src_i, turn)
-        img = self._turned.get(key)
+    def _oriented(self, src_i: int, turn: int, mirror: bool) -> FloatImage:
+        """Source ``src_i`` turned by ``turn`` steps of ``2 pi / n_angles`` (and mirrored),
+        cropped to the largest axis-aligned square inside it, minus the source mean
+        (computed once per process, then shared; contiguous, for fast crops)."""
+        key = (self.kind, self.seed, self.texel_m, self.n_angles, src_i, turn, mirror)
+        img = _TURNED.get(key)
         if img is not None:
             return img
         src = self._sources[src_i]
@@ -292,8 +314,13 @@ class GroundTexture:
             dtype=np.float32,
         )
         img -= np.float32(self._means[src_i])
+        if mirror:
+            img = np.ascontiguousarray(img[:, ::-1])
         img.setflags(write=False)
-        self._turned[key] = img
+        with _TURNED_LOCK:
+            if len(_TURNED) > 256:
+                _TURNED.clear()
+            _TURNED[key] = img
         return img
 
     def patch_params(self, a: int, b: int) -> tuple[int, int, bool, int, int]:
@@ -320,9 +347,7 @@ class GroundTexture:
         ``2 pi / n_angles`` and randomly mirrored: texel copies, no resampling per patch.
         """
         src_i, turn, mirror, ox, oy = self.patch_params(a, b)
-        img = self._oriented(src_i, turn)
-        if mirror:
-            img = img[:, ::-1]
+        img = self._oriented(src_i, turn, mirror)
         T, L = self.tile, self.overlap
         lc = c0 - (a * T - L)
         lr = r0 - (b * T - L)
@@ -330,12 +355,19 @@ class GroundTexture:
 
     def _make_tile(self, ti: int, tj: int) -> FloatImage:
         T = self.tile
-        tile = np.full((T, T), self.mean, dtype=np.float32)
-        for da, db, rows, cols, w in self._layout:
+        tile = np.empty((T, T), dtype=np.float32)
+        for da, db, rows, cols, w in self._layout:  # the tile's own patch first
+            h, wd = w.shape
             piece = self._patch_piece(
-                ti + da, tj + db, ti * T + cols.start, tj * T + rows.start, w.shape[1], w.shape[0]
+                ti + da, tj + db, ti * T + cols.start, tj * T + rows.start, wd, h
             )
-            tile[rows, cols] += piece * w
+            if da == 0 and db == 0:
+                np.multiply(piece, w, out=tile)
+            else:
+                part = self._scratch[:h, :wd]
+                np.multiply(piece, w, out=part)
+                tile[rows, cols] += part
+        tile += np.float32(self.mean)
         self.tiles_made += 1
         return tile
 
