@@ -1,0 +1,158 @@
+"""The command line as a user runs it: outputs, and one-line errors on bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+from calibration.rig import save_rig
+from datasets import open_recording, read_trajectory
+from datasets.simulator.presets import SimConfig
+from datasets.simulator.robot import still, straight, turn
+from datasets.simulator.run import simulate
+from visiodometry import cli
+
+PLAN = (still(0.2), straight(0.15, 0.08), turn(math.pi / 4, 0.3), straight(0.1, 0.08), still(0.2))
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "run"
+    simulate(out, SimConfig("cli", PLAN, ground="gravel", seed=5), format="mcap", quiet=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def true_rig_file(recording: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("rig") / "rig.yaml"
+    with open_recording(recording) as rec:
+        save_rig(rec.truth_rig, path)
+    return path
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str], match: str) -> None:
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    assert match in err, err
+
+
+def test_smooth_writes_trajectories_metrics_and_config(
+    recording: Path, true_rig_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    assert (
+        cli.main(["smooth", str(recording), "--rig", str(true_rig_file), "-o", str(out), "-q"]) == 0
+    )
+    names = {p.name for p in out.iterdir()}
+    assert {
+        "trajectory_fused.tum",
+        "trajectory_fused.csv",
+        "trajectory_vis.tum",
+        "trajectory_wheels.tum",
+        "ground_truth.tum",
+        "metrics.json",
+        "summary.json",
+        "config.yaml",
+        "steps.csv",
+    } <= names
+    fused = read_trajectory(out / "trajectory_fused.csv")
+    assert fused.cov is not None and len(fused) > 100
+    metrics = json.loads((out / "metrics.json").read_text())["methods"]
+    assert metrics["fused"]["end_translation_m"] < 1e-3  # true rig: sub-millimetre
+    config = yaml.safe_load((out / "config.yaml").read_text())["smooth"]
+    assert config["rig"] == str(true_rig_file) and config["max_speed"] == 0.6
+    # the written configuration reproduces the run
+    out2 = tmp_path / "again"
+    assert (
+        cli.main(
+            ["smooth", "--config", str(out / "config.yaml"), str(recording), "-o", str(out2), "-q"]
+        )
+        == 0
+    )
+    assert (out2 / "trajectory_fused.tum").read_text() == (out / "trajectory_fused.tum").read_text()
+    # evaluate reads the files back and agrees with metrics.json
+    capsys.readouterr()
+    assert (
+        cli.main(
+            ["evaluate", str(out / "trajectory_fused.csv"), "--gt", str(out / "ground_truth.tum")]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert f"{metrics['fused']['heading_error_pct']:.3f} %" in text and "NEES" in text
+
+
+def test_track_and_slip_outputs(recording: Path, true_rig_file: Path, tmp_path: Path) -> None:
+    assert (
+        cli.main(
+            ["track", str(recording), "--rig", str(true_rig_file), "-o", str(tmp_path / "t"), "-q"]
+        )
+        == 0
+    )
+    assert (tmp_path / "t" / "trajectory_vis.tum").exists()
+    assert not (tmp_path / "t" / "trajectory_fused.tum").exists()
+    assert (
+        cli.main(
+            ["slip", str(recording), "--rig", str(true_rig_file), "-o", str(tmp_path / "s"), "-q"]
+        )
+        == 0
+    )
+    slip = json.loads((tmp_path / "s" / "slip.json").read_text())
+    assert slip["intervals"] == []  # no slip in this run
+    assert (tmp_path / "s" / "report.html").read_text().startswith("<!DOCTYPE html>")
+
+
+def test_inspect_lists_topics(recording: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["inspect", str(recording)]) == 0
+    out = capsys.readouterr().out
+    assert "/camera/left/image_raw" in out and "frame sets" in out
+
+
+def test_bad_inputs_give_one_line_errors(
+    recording: Path, true_rig_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rig = str(true_rig_file)
+    one_line_error(capsys, ["smooth", str(tmp_path / "nope"), "--rig", rig], "recording not found")
+    one_line_error(
+        capsys, ["smooth", str(recording), "--rig", str(tmp_path / "r.yaml")], "rig file not found"
+    )
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    one_line_error(capsys, ["smooth", str(empty), "--rig", rig], str(empty))
+    one_line_error(
+        capsys,
+        ["smooth", str(recording), "--rig", rig, "--wheel-topic", "/no/such/topic"],
+        "/no/such/topic",
+    )
+    bad_rig = tmp_path / "bad.yaml"
+    bad_rig.write_text(true_rig_file.read_text().replace("wheelbase_m:", "wheelbase:"))
+    one_line_error(capsys, ["smooth", str(recording), "--rig", str(bad_rig)], "wheels.wheelbase")
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(recording, corrupt)
+    for f in corrupt.glob("*.mcap"):
+        f.write_bytes(f.read_bytes()[:5000])
+    one_line_error(capsys, ["smooth", str(corrupt), "--rig", rig], str(corrupt))
+    # nothing was written for the failed runs
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.yaml", "corrupt", "empty"]
+
+
+def test_failed_run_keeps_the_previous_output(
+    recording: Path, true_rig_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    assert (
+        cli.main(["track", str(recording), "--rig", str(true_rig_file), "-o", str(out), "-q"]) == 0
+    )
+    before = (out / "trajectory_vis.tum").read_text()
+    one_line_error(
+        capsys,
+        ["track", str(recording), "--rig", str(true_rig_file), "-o", str(out), "--max-speed", "-1"],
+        "max_speed",
+    )
+    assert (out / "trajectory_vis.tum").read_text() == before

@@ -1,0 +1,101 @@
+"""The pipeline end to end on short simulated recordings with exact ground truth."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.errors import InputError
+from datasets import open_recording
+from datasets.simulator.presets import SimConfig
+from datasets.simulator.robot import SlipEvent, still, straight, turn
+from datasets.simulator.run import simulate
+from visiodometry.pipeline import PipelineOptions, run_pipeline
+
+# A 0.3 m drive, a 90 degree spot turn and 0.2 m more: about 9 s, 230 frames per camera.
+PLAN = (still(0.2), straight(0.3, 0.08), turn(math.pi / 2, 0.3), straight(0.2, 0.08), still(0.2))
+QUIET = PipelineOptions(progress=False)
+
+
+@pytest.fixture(scope="module")
+def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "clean"
+    simulate(out, SimConfig("clean", PLAN, ground="gravel", seed=3), format="mcap", quiet=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def slip_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "slip"
+    # the left wheel spins 20 % for a second of the first straight
+    event = SlipEvent(1.0, 2.0, "left", "spin", 0.20)
+    cfg = SimConfig("slip", PLAN, ground="gravel", seed=4, slip=(event,))
+    simulate(out, cfg, format="mcap", quiet=True)
+    return out
+
+
+def test_visiodometry_recovers_the_true_path(clean_run: Path) -> None:
+    with open_recording(clean_run) as rec:
+        res = run_pipeline(rec, rec.truth_rig, options=QUIET)
+    assert res.counts["frame sets"] == len(res.steps) + 1
+    assert res.steps.valid.all()
+    m = res.metrics()["vis"]
+    # Shift noise ~0.02 px (2 um) per step and camera over ~230 steps, plus a shift-size
+    # bias below 0.1 % of the motion: well under 1 mm and 0.1 degree over 0.5 m and 90 deg.
+    assert m.end_translation_m < 1e-3
+    assert abs(math.degrees(m.end_heading_rad)) < 0.1
+    assert m.heading_error_pct < 0.12
+
+
+def test_fused_is_as_good_as_visiodometry_and_covariances_cover_it(clean_run: Path) -> None:
+    with open_recording(clean_run) as rec:
+        res = run_pipeline(rec, rec.truth_rig, options=QUIET)
+    metrics = res.metrics()
+    assert metrics["fused"].end_translation_m < 1e-3
+    assert metrics["fused"].heading_error_pct < 0.12
+    assert res.fusion is not None and not res.fusion.intervals
+    cov = res.covariances["fused"]
+    assert cov.shape == (len(res.stamps_ns), 3, 3)
+    assert np.all(np.linalg.eigvalsh(cov[1:]) > 0)
+
+
+def test_slip_is_detected_and_does_not_spoil_the_fused_path(slip_run: Path) -> None:
+    with open_recording(slip_run) as rec:
+        res = run_pipeline(rec, rec.truth_rig, options=QUIET)
+        t0 = rec.summary().start_ns
+    assert res.fusion is not None
+    found = [i for i in res.fusion.intervals if "left" in i.wheels and i.kind == "spin"]
+    assert len(found) == 1, [i.to_dict() for i in res.fusion.intervals]
+    start_s = (found[0].start_ns - t0) * 1e-9
+    end_s = (found[0].end_ns - t0) * 1e-9
+    assert abs(start_s - 1.0) < 0.2 and abs(end_s - 2.0) < 0.2
+    m = res.metrics()
+    # 20 % of 8 cm/s for 1 s is 16 mm of false travel on one wheel: the wheel-only path is
+    # off by centimetres (heading error ~16 mm / 0.33 m ~ 2.8 deg), the fused one is not.
+    assert m["wheels"].end_translation_m > 0.01
+    assert m["fused"].end_translation_m < 1e-3
+
+
+def test_camera_order_of_the_rig_is_respected(clean_run: Path) -> None:
+    with open_recording(clean_run) as rec:
+        rig = rec.truth_rig
+        swapped = rig.with_values(cameras=tuple(reversed(rig.cameras)))
+        a = run_pipeline(rec, rig, options=PipelineOptions(progress=False, fuse=False))
+        b = run_pipeline(rec, swapped, options=PipelineOptions(progress=False, fuse=False))
+    np.testing.assert_allclose(a.poses["vis"], b.poses["vis"], atol=1e-9)
+
+
+def test_rig_camera_missing_from_recording_is_named(clean_run: Path) -> None:
+    with open_recording(clean_run) as rec:
+        rig = rec.truth_rig
+        cams = (
+            rig.cameras[0],
+            rig.cameras[1].__class__(
+                "front", 256, 256, rig.cameras[1].pixel_to_ground, rig.cameras[1].origin_m
+            ),
+        )
+        with pytest.raises(InputError, match=r"no camera stream for rig camera\(s\) \['front'\]"):
+            run_pipeline(rec, rig.with_values(cameras=cams), options=QUIET)
