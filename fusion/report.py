@@ -73,6 +73,21 @@ class ReportSection:
     raw_html: str = ""
 
 
+def html_page(title: str, sections: list[ReportSection]) -> str:
+    """One self-contained HTML page (images embedded) of ``sections``."""
+    body = "\n".join(_section_html(s) for s in sections)
+    return (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        f"<title>{html.escape(title)}</title><style>{_CSS}</style></head>"
+        f"<body><h1>{html.escape(title)}</h1>\n{body}\n</body></html>\n"
+    )
+
+
+def pyplot() -> Any:
+    """matplotlib's pyplot on the Agg backend (no display needed)."""
+    return _pyplot()
+
+
 def figure_png(fig: Any, *, dpi: int = 110) -> bytes:
     """PNG bytes of a matplotlib figure (closed afterwards)."""
     import matplotlib.pyplot as plt
@@ -332,12 +347,7 @@ class SlipReport:
                 ],
             ),
         ]
-        body = "\n".join(_section_html(s) for s in [*builtin, *self.sections])
-        return (
-            '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
-            f"<title>{html.escape(self.title)}</title><style>{_CSS}</style></head>"
-            f"<body><h1>{html.escape(self.title)}</h1>\n{body}\n</body></html>\n"
-        )
+        return html_page(self.title, [*builtin, *self.sections])
 
     def write(self, out_dir: str | os.PathLike[str]) -> Path:
         """Write the folder atomically; returns its path."""
