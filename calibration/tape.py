@@ -39,6 +39,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -131,6 +132,41 @@ class TapeMarks:
             v_px=np.concatenate([p.v_px for p in parts]),
             reading_m=np.concatenate([p.reading_m for p in parts]),
         )
+
+
+class MarksLike(Protocol):
+    """Anything with the five columns of the marks CSV (e.g. ``datasets.marks.TapeMarks``)."""
+
+    @property
+    def placement(self) -> Any: ...
+
+    @property
+    def camera(self) -> Any: ...
+
+    @property
+    def u_px(self) -> Any: ...
+
+    @property
+    def v_px(self) -> Any: ...
+
+    @property
+    def reading_m(self) -> Any: ...
+
+
+def as_tape_marks(marks: TapeMarks | MarksLike) -> TapeMarks:
+    """``marks`` as :class:`TapeMarks` (validated), from any object with the five columns."""
+    if isinstance(marks, TapeMarks):
+        return marks
+    try:
+        columns = {
+            k: getattr(marks, k) for k in ("placement", "camera", "u_px", "v_px", "reading_m")
+        }
+    except AttributeError as err:
+        raise InputError(
+            f"tape marks: expected the columns placement, camera, u_px, v_px, reading_m; "
+            f"{type(marks).__name__} has no {err.name!r}"
+        ) from err
+    return TapeMarks(**columns)
 
 
 @dataclass(frozen=True, eq=False)
@@ -531,7 +567,7 @@ def _aspect_observable(problem: _Problem, i: int, n_placements: int) -> tuple[bo
 
 
 def calibrate_tape(
-    marks: TapeMarks,
+    marks: TapeMarks | MarksLike,
     cameras: Sequence[Camera],
     *,
     estimate_aspect: bool = False,
@@ -547,8 +583,9 @@ def calibrate_tape(
     Parameters
     ----------
     marks
-        The graduation marks (one row per mark); ``marks.camera`` must name cameras of
-        ``cameras``.
+        The graduation marks (one row per mark): :class:`TapeMarks` or any object with its
+        five columns (``datasets.marks.read_marks`` gives one); ``marks.camera`` must name
+        cameras of ``cameras``.
     cameras
         The nominal cameras, the first defining V. Their names, image sizes, mirror and
         shear are kept; their aspect is kept unless ``estimate_aspect``; their scale, yaw
@@ -577,6 +614,7 @@ def calibrate_tape(
     InputError
         Unknown camera names, duplicate readings or duplicate pixels in one image.
     """
+    marks = as_tape_marks(marks)
     cameras = tuple(cameras)
     if not cameras:
         raise InputError("tape calibration: expected at least one camera")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -305,3 +306,21 @@ def test_a_camera_with_one_reading_has_no_scale() -> None:
         CalibrationError, match="camera 'right' has no placement with two different readings"
     ):
         calibrate_tape(marks, default_rig().cameras)
+
+
+def test_marks_read_from_a_csv_file_calibrate(tmp_path: Path) -> None:
+    # the marks file of datasets.marks, read back, is accepted as it is
+    from datasets.marks import TapeMarks as FileMarks
+    from datasets.marks import read_marks, write_marks
+
+    truth, rng = _truth(9)
+    tape = synthetic.synthetic_tape(truth, synthetic.tape_lines(truth, rng), rng)
+    m = tape.marks
+    placement = np.array([int(str(p)[1:]) for p in m.placement], dtype=np.int64)
+    write_marks(
+        tmp_path / "marks.csv", FileMarks(placement, tuple(m.camera), m.u_px, m.v_px, m.reading_m)
+    )
+    res = _quiet(read_marks(tmp_path / "marks.csv"), default_rig().cameras)
+    _check(res.cameras, truth, res.uncertainty)
+    with pytest.raises(InputError, match="tape marks: expected the columns placement, camera"):
+        calibrate_tape(object(), default_rig().cameras)  # type: ignore[arg-type]
