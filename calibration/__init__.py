@@ -3,7 +3,8 @@
 ``calibration.rig`` holds the camera and wheel model and the geometry every other layer
 shares; ``calibration.kinematics`` and ``calibration.se2`` the differential-drive and SE(2)
 maths. The solvers take arrays and return rig parameters with uncertainties:
-``calibration.tape`` (cameras from tape marks, paper §3.1), ``calibration.manoeuvres``
+``calibration.tape`` (cameras from tape marks, paper §3.1), ``calibration.tape_detect``
+(the marks found in tape images), ``calibration.manoeuvres``
 and ``calibration.mounting`` (``T_robot_vis`` from spot rotations and straight drives,
 paper §3.2),
 ``calibration.joint`` (wheel radii, wheelbase and ``T_robot_vis`` jointly), and
