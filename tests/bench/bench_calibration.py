@@ -6,8 +6,11 @@ For each seed a "true" robot is drawn around the paper's (``default_rig``): whee
 wheelbase off nominal by up to 2 %, ``T_robot_vis`` off by up to 20 mm and 3 degrees, the
 second camera's scale, yaw and origin off by up to 1 %, 1 degree and 5 mm. Then:
 
-1. tape: 4 placements across both views and 2 per camera at 45 and 90 degrees, marks with
-   0.15 px localisation noise and 2 misread graduations; ``calibrate_tape``;
+1. tape, end to end: the simulator's tape images of the true rig (``datasets.simulator.tape``:
+   6 placements across both views, 2 per camera at 45 and -30 degrees to them), marks found
+   by ``calibration.tape_detect`` from the noted readings, ``calibrate_tape`` with the pixel
+   aspect; for comparison also hand-clicked-quality marks (``calibration.synthetic``, 0.15 px
+   localisation noise, 2 misread graduations);
 2. drive: the calibration drive of ``calibration.synthetic`` at 25 fps (full spot rotations
    both ways, 1 m straight runs forward and back, four arcs): 500-tick encoders (1.2 mm per
    tick), 0.03 px shift noise at 0.1 mm/px with cameras 0.48 m apart, V motions solved with
@@ -39,12 +42,43 @@ from calibration import synthetic  # noqa: E402
 from calibration.errors import CalibrationWarning  # noqa: E402
 from calibration.joint import calibrate_joint  # noqa: E402
 from calibration.mounting import calibrate_mounting  # noqa: E402
-from calibration.rig import default_rig  # noqa: E402
-from calibration.tape import calibrate_tape  # noqa: E402
+from calibration.rig import Rig, default_rig  # noqa: E402
+from calibration.tape import TapeCalibration, calibrate_tape  # noqa: E402
+from calibration.tape_detect import detect_marks  # noqa: E402
+from datasets.simulator.tape import render_tape_views  # noqa: E402
 from tests._censi import read_tuples  # noqa: E402
 from tests.conftest import shared_data_dir  # noqa: E402
 
 MARK_SIGMA_PX = 0.15
+
+
+def scale_error(tape: TapeCalibration, truth: Rig) -> tuple[float, float]:
+    """Worst relative scale error over the cameras, and the largest relative 1-sigma."""
+    err = max(
+        abs(float(c.parameters()["scale_m_per_px"]) / float(t.parameters()["scale_m_per_px"]) - 1)
+        for c, t in zip(tape.cameras, truth.cameras)
+    )
+    sd = max(
+        tape.uncertainty[f"cameras[{i}].scale_m_per_px"] / float(c.parameters()["scale_m_per_px"])
+        for i, c in enumerate(tape.cameras)
+    )
+    return err, sd
+
+
+def detected_tape(truth: Rig, nominal: Rig, seed: int) -> tuple[TapeCalibration, float, int]:
+    """Render the tape images of ``truth``, find the marks, calibrate; with the time taken
+    to detect and the number of marks."""
+    views = render_tape_views(truth, seed=seed)
+    n_p, n_c = views.images.shape[:2]
+    t0 = time.perf_counter()
+    marks, _ = detect_marks(
+        [views.images[p, c] for p in range(n_p) for c in range(n_c)],
+        [nominal.cameras[c] for _ in range(n_p) for c in range(n_c)],
+        [views.centre_reading_m[p, c] for p in range(n_p) for c in range(n_c)],
+        [p for p in range(n_p) for _ in range(n_c)],
+    )
+    t_detect = time.perf_counter() - t0
+    return calibrate_tape(marks, nominal.cameras, estimate_aspect=True), t_detect, len(marks)
 
 
 def censi_check() -> tuple[str, str]:
@@ -90,34 +124,21 @@ def main() -> int:
     nominal = default_rig()
     rows = []
     print(
-        "seed  tape_scale%  r_L%     r_R%     b%       ext_mm  ext_deg  | §3.2 ext_mm ext_deg"
-        " | outl found  t_tape  t_joint"
+        "seed  marks  tape: detected  clicked  sigma_px | r_L%     r_R%     b%       ext_mm"
+        "  ext_deg  | §3.2 ext_mm ext_deg | outl found  t_detect t_joint"
     )
     for seed in range(args.seeds):
         rng = np.random.default_rng(1000 + seed)
         truth = synthetic.perturbed_rig(nominal, rng)
         lines = synthetic.tape_lines(truth.cameras, rng)
-        tape_data = synthetic.synthetic_tape(
+        clicked = synthetic.synthetic_tape(
             truth.cameras, lines, rng, mark_sigma_px=MARK_SIGMA_PX, n_misread=2
         )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", CalibrationWarning)
-            t0 = time.perf_counter()
-            tape = calibrate_tape(tape_data.marks, nominal.cameras)
-            t_tape = time.perf_counter() - t0
-            scale_err = max(
-                abs(
-                    float(c.parameters()["scale_m_per_px"])
-                    / float(tc.parameters()["scale_m_per_px"])
-                    - 1
-                )
-                for c, tc in zip(tape.cameras, truth.cameras)
-            )
-            scale_sd = max(
-                tape.uncertainty[f"cameras[{i}].scale_m_per_px"]
-                / float(c.parameters()["scale_m_per_px"])
-                for i, c in enumerate(tape.cameras)
-            )
+            tape, t_detect, n_marks = detected_tape(truth, nominal, seed)
+            scale_err, scale_sd = scale_error(tape, truth)
+            clicked_err, _ = scale_error(calibrate_tape(clicked.marks, nominal.cameras), truth)
             drive = synthetic.calibration_drive(
                 truth, nominal=nominal, seed=seed, solve_cameras=tape.cameras
             )
@@ -147,14 +168,17 @@ def main() -> int:
         found = len(set(drive.outliers.tolist()) & excluded)
         rows.append((scale_err * 100, max(rl, rr), b, ext_mm, ext_deg))
         print(
-            f"{seed:4d}  {scale_err * 100:10.4f}  {rl:7.4f}  {rr:7.4f}  {b:7.4f}  {ext_mm:6.3f}"
-            f"  {ext_deg:7.4f}  | {m_mm:11.3f} {m_deg:7.4f} | {found}/{len(drive.outliers)}"
-            f"        {t_tape:6.3f}  {t_joint:6.3f}"
+            f"{seed:4d}  {n_marks:5d}  {scale_err * 100:14.4f}  {clicked_err * 100:7.4f}"
+            f"  {tape.sigma_px:8.3f} |"
+            f" {rl:7.4f}  {rr:7.4f}  {b:7.4f}  {ext_mm:6.3f}  {ext_deg:7.4f}  |"
+            f" {m_mm:11.3f} {m_deg:7.4f} | {found}/{len(drive.outliers)}"
+            f"        {t_detect:7.2f} {t_joint:7.3f}"
         )
     worst = np.max(np.array(rows), axis=0)
     censi, _ = censi_check()
     print(
-        f"\nworst of {args.seeds}: tape scale {worst[0]:.4f} %, radius {worst[1]:.4f} %, "
+        f"\nworst of {args.seeds}: tape scale (detected marks) {worst[0]:.4f} %, "
+        f"radius {worst[1]:.4f} %, "
         f"wheelbase {worst[2]:.4f} %, extrinsic {worst[3]:.3f} mm / {worst[4]:.4f} deg"
     )
     print(
