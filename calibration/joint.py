@@ -712,7 +712,9 @@ def calibrate_joint(
         variance of the increments, 2 % at 25 fps with 500-tick encoders), grouping removes
         that bias.
     nominal
-        Encoder description (ticks per revolution, counter width) copied to the result.
+        Encoder description (ticks per revolution, counter width) copied to the result's
+        wheels; without it they say 1 tick per revolution and no counter wrap-around
+        (``export.calibrated_rig`` keeps the rig's own encoder values either way).
     scale_rel_sigma
         Relative 1-sigma of the camera scale (from the tape calibration): radii, wheelbase
         and the position of V scale with it, and the covariance includes it.

@@ -17,7 +17,13 @@ second camera's scale, yaw and origin off by up to 1 %, 1 degree and 5 mm. Then:
    the *tape-calibrated* cameras, 4 failed shifts and 2 slipping intervals;
    ``calibrate_mounting`` (paper §3.2) and ``calibrate_joint`` (started from nothing but
    the data);
-3. the real-data check: Censi et al.'s Khepera III ``l90`` tuples against the authors'
+3. end to end through the toolkit's own front end, once: the simulator's ``calibration``
+   preset (78 s of spot half-turns, straight drives and arcs, rendered images, encoders on
+   their own clock), the tape calibrated from its rendered tape images, the recording run
+   through ``visiodometry.pipeline`` with the tape-calibrated cameras, wheel angles
+   interpolated to the frame stamps, then ``calibrate_joint`` (shown in the table, not in
+   the last line, which the issue defines on the generated data);
+4. the real-data check: Censi et al.'s Khepera III ``l90`` tuples against the authors'
    result, within their 1-sigma (``absent`` where ``../shared/data`` is not there).
 
 The last line reports the worst seed.
@@ -38,7 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from calibration import synthetic  # noqa: E402
+from calibration import se2, synthetic  # noqa: E402
 from calibration.errors import CalibrationWarning  # noqa: E402
 from calibration.joint import calibrate_joint  # noqa: E402
 from calibration.mounting import calibrate_mounting  # noqa: E402
@@ -79,6 +85,65 @@ def detected_tape(truth: Rig, nominal: Rig, seed: int) -> tuple[TapeCalibration,
     )
     t_detect = time.perf_counter() - t0
     return calibrate_tape(marks, nominal.cameras, estimate_aspect=True), t_detect, len(marks)
+
+
+def end_to_end(seed: int) -> None:
+    """The simulator's calibration drive through the visiodometry pipeline (docstring, 3)."""
+    import tempfile
+
+    from datasets import open_recording
+    from datasets.simulator.run import simulate
+    from visiodometry.pipeline import PipelineOptions, run_pipeline
+
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        t0 = time.perf_counter()
+        simulate(Path(tmp) / "cal", "calibration", format="folder", seed=seed, quiet=True)
+        t_sim = time.perf_counter() - t0
+        with open_recording(Path(tmp) / "cal") as rec:
+            nominal, truth = rec.rig, rec.truth_rig
+            tape, _, _ = detected_tape(truth, nominal, seed)
+            rig = nominal.with_values(cameras=tape.cameras)
+            t0 = time.perf_counter()
+            steps = run_pipeline(
+                rec, rig, options=PipelineOptions(fuse=False, progress=False)
+            ).steps
+            t_pipe = time.perf_counter() - t0
+            left, right = rec.wheels.angles(nominal.wheels)
+            t_w = rec.wheels.stamps_ns.astype(float)
+            t_f = steps.stamps_ns.astype(float)
+            dl = np.diff(np.interp(t_f, t_w, left))
+            dr = np.diff(np.interp(t_f, t_w, right))
+        vis = np.where(steps.valid[:, None], steps.vis_motion, np.nan)
+        Ad = se2.adjoint(se2.inverse(rig.T_robot_vis))  # robot-frame covariance back to V
+        cov = Ad @ steps.robot_cov @ Ad.T
+        cov = np.where(steps.valid[:, None, None], cov, np.nan)
+        tick = 2 * math.pi / nominal.wheels.ticks_per_rev
+        _, scale_sd = scale_error(tape, truth)
+        joint = calibrate_joint(
+            dl,
+            dr,
+            vis,
+            vis_covariance=cov,
+            wheel_sigma_rad=tick / math.sqrt(12),
+            scale_rel_sigma=scale_sd,
+        )
+    tv = np.array(
+        [
+            truth.wheels.radius_left_m,
+            truth.wheels.radius_right_m,
+            truth.wheels.wheelbase_m,
+            *truth.T_robot_vis,
+        ]
+    )
+    e = joint.values - tv
+    print(
+        f"\nend to end (simulated 'calibration' run, {len(steps)} steps, visiodometry pipeline,"
+        f" tape from rendered images): r_L {100 * e[0] / tv[0]:+.4f} %, r_R "
+        f"{100 * e[1] / tv[1]:+.4f} %, b {100 * e[2] / tv[2]:+.4f} %, extrinsic "
+        f"{1e3 * np.hypot(e[3], e[4]):.3f} mm / {math.degrees(abs(e[5])):.4f} deg "
+        f"(simulate {t_sim:.1f} s, pipeline {t_pipe:.1f} s)"
+    )
 
 
 def censi_check() -> tuple[str, str]:
@@ -175,6 +240,7 @@ def main() -> int:
             f"        {t_detect:7.2f} {t_joint:7.3f}"
         )
     worst = np.max(np.array(rows), axis=0)
+    end_to_end(args.seeds)
     censi, _ = censi_check()
     print(
         f"\nworst of {args.seeds}: tape scale (detected marks) {worst[0]:.4f} %, "
