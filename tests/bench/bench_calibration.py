@@ -57,6 +57,11 @@ from tests.conftest import shared_data_dir  # noqa: E402
 
 MARK_SIGMA_PX = 0.15
 
+# detection accuracy over every rendered image of the run
+DETECTION_ERRORS_PX: list[float] = []
+DETECTION_WRONG: list[tuple[int, str, int]] = []
+DETECTION_MISSED: list[int] = []
+
 
 def scale_error(tape: TapeCalibration, truth: Rig) -> tuple[float, float]:
     """Worst relative scale error over the cameras, and the largest relative 1-sigma."""
@@ -84,6 +89,20 @@ def detected_tape(truth: Rig, nominal: Rig, seed: int) -> tuple[TapeCalibration,
         [p for p in range(n_p) for _ in range(n_c)],
     )
     t_detect = time.perf_counter() - t0
+    # the detected marks against the simulator's true ones, matched by image and reading
+    truth_at = {
+        (int(p), str(c), round(float(r) * 1e4)): uv
+        for p, c, r, uv in zip(
+            views.marks.placement, views.marks.camera, views.marks.reading_m, views.marks.uv_px
+        )
+    }
+    for p, c, r, uv in zip(marks.placement, marks.camera, marks.reading_m, marks.uv_px):
+        key = (int(p), str(c), round(float(r) * 1e4))
+        if key in truth_at:
+            DETECTION_ERRORS_PX.append(float(np.hypot(*(uv - truth_at[key]))))
+        else:
+            DETECTION_WRONG.append(key)
+    DETECTION_MISSED.append(len(views.marks) - len(marks))
     return calibrate_tape(marks, nominal.cameras, estimate_aspect=True), t_detect, len(marks)
 
 
@@ -240,6 +259,13 @@ def main() -> int:
             f"        {t_detect:7.2f} {t_joint:7.3f}"
         )
     worst = np.max(np.array(rows), axis=0)
+    err = np.array(DETECTION_ERRORS_PX)
+    print(
+        f"\ntape detection on the simulator's images: {len(err)} marks, "
+        f"{np.sqrt(np.mean(err**2)):.3f} px RMS, {np.percentile(err, 99):.3f} px 99th "
+        f"percentile, {err.max():.3f} px max; {len(DETECTION_WRONG)} wrong readings; "
+        f"{sum(DETECTION_MISSED)} true marks not found (at the image border)"
+    )
     end_to_end(args.seeds)
     censi, _ = censi_check()
     print(
