@@ -6,15 +6,24 @@ For each seed a "true" robot is drawn around the paper's (``default_rig``): whee
 wheelbase off nominal by up to 2 %, ``T_robot_vis`` off by up to 20 mm and 3 degrees, the
 second camera's scale, yaw and origin off by up to 1 %, 1 degree and 5 mm. Then:
 
-1. tape: 4 placements across both views and 2 per camera at 45 and 90 degrees, marks with
-   0.15 px localisation noise and 2 misread graduations; ``calibrate_tape``;
+1. tape, end to end: the simulator's tape images of the true rig (``datasets.simulator.tape``:
+   6 placements across both views, 2 per camera at 45 and -30 degrees to them), marks found
+   by ``calibration.tape_detect`` from the noted readings, ``calibrate_tape`` with the pixel
+   aspect; for comparison also hand-clicked-quality marks (``calibration.synthetic``, 0.15 px
+   localisation noise, 2 misread graduations);
 2. drive: the calibration drive of ``calibration.synthetic`` at 25 fps (full spot rotations
    both ways, 1 m straight runs forward and back, four arcs): 500-tick encoders (1.2 mm per
    tick), 0.03 px shift noise at 0.1 mm/px with cameras 0.48 m apart, V motions solved with
    the *tape-calibrated* cameras, 4 failed shifts and 2 slipping intervals;
    ``calibrate_mounting`` (paper §3.2) and ``calibrate_joint`` (started from nothing but
    the data);
-3. the real-data check: Censi et al.'s Khepera III ``l90`` tuples against the authors'
+3. end to end through the toolkit's own front end, once: the simulator's ``calibration``
+   preset (78 s of spot half-turns, straight drives and arcs, rendered images, encoders on
+   their own clock), the tape calibrated from its rendered tape images, the recording run
+   through ``visiodometry.pipeline`` with the tape-calibrated cameras, wheel angles
+   interpolated to the frame stamps, then ``calibrate_joint`` (shown in the table, not in
+   the last line, which the issue defines on the generated data);
+4. the real-data check: Censi et al.'s Khepera III ``l90`` tuples against the authors'
    result, within their 1-sigma (``absent`` where ``../shared/data`` is not there).
 
 The last line reports the worst seed.
@@ -35,16 +44,125 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from calibration import synthetic  # noqa: E402
+from calibration import se2, synthetic  # noqa: E402
 from calibration.errors import CalibrationWarning  # noqa: E402
 from calibration.joint import calibrate_joint  # noqa: E402
 from calibration.mounting import calibrate_mounting  # noqa: E402
-from calibration.rig import default_rig  # noqa: E402
-from calibration.tape import calibrate_tape  # noqa: E402
+from calibration.rig import Rig, default_rig  # noqa: E402
+from calibration.tape import TapeCalibration, calibrate_tape  # noqa: E402
+from calibration.tape_detect import detect_marks  # noqa: E402
+from datasets.simulator.tape import render_tape_views  # noqa: E402
 from tests._censi import read_tuples  # noqa: E402
 from tests.conftest import shared_data_dir  # noqa: E402
 
 MARK_SIGMA_PX = 0.15
+
+# detection accuracy over every rendered image of the run
+DETECTION_ERRORS_PX: list[float] = []
+DETECTION_WRONG: list[tuple[int, str, int]] = []
+DETECTION_MISSED: list[int] = []
+
+
+def scale_error(tape: TapeCalibration, truth: Rig) -> tuple[float, float]:
+    """Worst relative scale error over the cameras, and the largest relative 1-sigma."""
+    err = max(
+        abs(float(c.parameters()["scale_m_per_px"]) / float(t.parameters()["scale_m_per_px"]) - 1)
+        for c, t in zip(tape.cameras, truth.cameras)
+    )
+    sd = max(
+        tape.uncertainty[f"cameras[{i}].scale_m_per_px"] / float(c.parameters()["scale_m_per_px"])
+        for i, c in enumerate(tape.cameras)
+    )
+    return err, sd
+
+
+def detected_tape(truth: Rig, nominal: Rig, seed: int) -> tuple[TapeCalibration, float, int]:
+    """Render the tape images of ``truth``, find the marks, calibrate; with the time taken
+    to detect and the number of marks."""
+    views = render_tape_views(truth, seed=seed)
+    n_p, n_c = views.images.shape[:2]
+    t0 = time.perf_counter()
+    marks, _ = detect_marks(
+        [views.images[p, c] for p in range(n_p) for c in range(n_c)],
+        [nominal.cameras[c] for _ in range(n_p) for c in range(n_c)],
+        [views.centre_reading_m[p, c] for p in range(n_p) for c in range(n_c)],
+        [p for p in range(n_p) for _ in range(n_c)],
+    )
+    t_detect = time.perf_counter() - t0
+    # the detected marks against the simulator's true ones, matched by image and reading
+    truth_at = {
+        (int(p), str(c), round(float(r) * 1e4)): uv
+        for p, c, r, uv in zip(
+            views.marks.placement, views.marks.camera, views.marks.reading_m, views.marks.uv_px
+        )
+    }
+    for p, c, r, uv in zip(marks.placement, marks.camera, marks.reading_m, marks.uv_px):
+        key = (int(p), str(c), round(float(r) * 1e4))
+        if key in truth_at:
+            DETECTION_ERRORS_PX.append(float(np.hypot(*(uv - truth_at[key]))))
+        else:
+            DETECTION_WRONG.append(key)
+    DETECTION_MISSED.append(len(views.marks) - len(marks))
+    return calibrate_tape(marks, nominal.cameras, estimate_aspect=True), t_detect, len(marks)
+
+
+def end_to_end(seed: int) -> None:
+    """The simulator's calibration drive through the visiodometry pipeline (docstring, 3)."""
+    import tempfile
+
+    from datasets import open_recording
+    from datasets.simulator.run import simulate
+    from visiodometry.pipeline import PipelineOptions, run_pipeline
+
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        t0 = time.perf_counter()
+        simulate(Path(tmp) / "cal", "calibration", format="folder", seed=seed, quiet=True)
+        t_sim = time.perf_counter() - t0
+        with open_recording(Path(tmp) / "cal") as rec:
+            nominal, truth = rec.rig, rec.truth_rig
+            tape, _, _ = detected_tape(truth, nominal, seed)
+            rig = nominal.with_values(cameras=tape.cameras)
+            t0 = time.perf_counter()
+            steps = run_pipeline(
+                rec, rig, options=PipelineOptions(fuse=False, progress=False)
+            ).steps
+            t_pipe = time.perf_counter() - t0
+            left, right = rec.wheels.angles(nominal.wheels)
+            t_w = rec.wheels.stamps_ns.astype(float)
+            t_f = steps.stamps_ns.astype(float)
+            dl = np.diff(np.interp(t_f, t_w, left))
+            dr = np.diff(np.interp(t_f, t_w, right))
+        vis = np.where(steps.valid[:, None], steps.vis_motion, np.nan)
+        Ad = se2.adjoint(se2.inverse(rig.T_robot_vis))  # robot-frame covariance back to V
+        cov = Ad @ steps.robot_cov @ Ad.T
+        cov = np.where(steps.valid[:, None, None], cov, np.nan)
+        tick = 2 * math.pi / nominal.wheels.ticks_per_rev
+        _, scale_sd = scale_error(tape, truth)
+        joint = calibrate_joint(
+            dl,
+            dr,
+            vis,
+            vis_covariance=cov,
+            wheel_sigma_rad=tick / math.sqrt(12),
+            scale_rel_sigma=scale_sd,
+        )
+    tv = np.array(
+        [
+            truth.wheels.radius_left_m,
+            truth.wheels.radius_right_m,
+            truth.wheels.wheelbase_m,
+            *truth.T_robot_vis,
+        ]
+    )
+    e = joint.values - tv
+    print(
+        f"\nend to end (simulated 'calibration' run, {len(steps)} steps, visiodometry pipeline,"
+        f" tape from rendered images): r_L {100 * e[0] / tv[0]:+.4f} %, r_R "
+        f"{100 * e[1] / tv[1]:+.4f} %, b {100 * e[2] / tv[2]:+.4f} %, extrinsic "
+        f"{1e3 * np.hypot(e[3], e[4]):.3f} mm / {math.degrees(abs(e[5])):.4f} deg "
+        f"(simulate {t_sim:.1f} s, pipeline {t_pipe:.1f} s)"
+    )
 
 
 def censi_check() -> tuple[str, str]:
@@ -90,34 +208,21 @@ def main() -> int:
     nominal = default_rig()
     rows = []
     print(
-        "seed  tape_scale%  r_L%     r_R%     b%       ext_mm  ext_deg  | §3.2 ext_mm ext_deg"
-        " | outl found  t_tape  t_joint"
+        "seed  marks  tape: detected  clicked  sigma_px | r_L%     r_R%     b%       ext_mm"
+        "  ext_deg  | §3.2 ext_mm ext_deg | outl found  t_detect t_joint"
     )
     for seed in range(args.seeds):
         rng = np.random.default_rng(1000 + seed)
         truth = synthetic.perturbed_rig(nominal, rng)
         lines = synthetic.tape_lines(truth.cameras, rng)
-        tape_data = synthetic.synthetic_tape(
+        clicked = synthetic.synthetic_tape(
             truth.cameras, lines, rng, mark_sigma_px=MARK_SIGMA_PX, n_misread=2
         )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", CalibrationWarning)
-            t0 = time.perf_counter()
-            tape = calibrate_tape(tape_data.marks, nominal.cameras)
-            t_tape = time.perf_counter() - t0
-            scale_err = max(
-                abs(
-                    float(c.parameters()["scale_m_per_px"])
-                    / float(tc.parameters()["scale_m_per_px"])
-                    - 1
-                )
-                for c, tc in zip(tape.cameras, truth.cameras)
-            )
-            scale_sd = max(
-                tape.uncertainty[f"cameras[{i}].scale_m_per_px"]
-                / float(c.parameters()["scale_m_per_px"])
-                for i, c in enumerate(tape.cameras)
-            )
+            tape, t_detect, n_marks = detected_tape(truth, nominal, seed)
+            scale_err, scale_sd = scale_error(tape, truth)
+            clicked_err, _ = scale_error(calibrate_tape(clicked.marks, nominal.cameras), truth)
             drive = synthetic.calibration_drive(
                 truth, nominal=nominal, seed=seed, solve_cameras=tape.cameras
             )
@@ -147,14 +252,25 @@ def main() -> int:
         found = len(set(drive.outliers.tolist()) & excluded)
         rows.append((scale_err * 100, max(rl, rr), b, ext_mm, ext_deg))
         print(
-            f"{seed:4d}  {scale_err * 100:10.4f}  {rl:7.4f}  {rr:7.4f}  {b:7.4f}  {ext_mm:6.3f}"
-            f"  {ext_deg:7.4f}  | {m_mm:11.3f} {m_deg:7.4f} | {found}/{len(drive.outliers)}"
-            f"        {t_tape:6.3f}  {t_joint:6.3f}"
+            f"{seed:4d}  {n_marks:5d}  {scale_err * 100:14.4f}  {clicked_err * 100:7.4f}"
+            f"  {tape.sigma_px:8.3f} |"
+            f" {rl:7.4f}  {rr:7.4f}  {b:7.4f}  {ext_mm:6.3f}  {ext_deg:7.4f}  |"
+            f" {m_mm:11.3f} {m_deg:7.4f} | {found}/{len(drive.outliers)}"
+            f"        {t_detect:7.2f} {t_joint:7.3f}"
         )
     worst = np.max(np.array(rows), axis=0)
+    err = np.array(DETECTION_ERRORS_PX)
+    print(
+        f"\ntape detection on the simulator's images: {len(err)} marks, "
+        f"{np.sqrt(np.mean(err**2)):.3f} px RMS, {np.percentile(err, 99):.3f} px 99th "
+        f"percentile, {err.max():.3f} px max; {len(DETECTION_WRONG)} wrong readings; "
+        f"{sum(DETECTION_MISSED)} true marks not found (at the image border)"
+    )
+    end_to_end(args.seeds)
     censi, _ = censi_check()
     print(
-        f"\nworst of {args.seeds}: tape scale {worst[0]:.4f} %, radius {worst[1]:.4f} %, "
+        f"\nworst of {args.seeds}: tape scale (detected marks) {worst[0]:.4f} %, "
+        f"radius {worst[1]:.4f} %, "
         f"wheelbase {worst[2]:.4f} %, extrinsic {worst[3]:.3f} mm / {worst[4]:.4f} deg"
     )
     print(
