@@ -19,7 +19,14 @@ from datasets.errors import DataError
 from datasets.marks import TapeMarks, read_marks, write_marks
 from datasets.metadata import RecordingMetadata
 from datasets.model import FrameSet, PoseSeries, SlipLabel, TapeNote, WarningCounter, WheelSamples
-from datasets.recording import Recording, RecordingSummary, Stream, detect_format, open_recording
+from datasets.recording import (
+    FramePlan,
+    Recording,
+    RecordingSummary,
+    Stream,
+    detect_format,
+    open_recording,
+)
 from datasets.survey import SurveyLengths, SurveyResult, read_survey, survey_end_pose, write_survey
 from datasets.trajectory import (
     Trajectory,
@@ -34,6 +41,7 @@ from datasets.writers import FORMATS, RecordingWriter, camera_topic
 __all__ = [
     "FORMATS",
     "DataError",
+    "FramePlan",
     "FrameSet",
     "PoseSeries",
     "Recording",

@@ -248,6 +248,34 @@ class _Plan:
     tolerance_ns: int
 
 
+@dataclass(frozen=True)
+class FramePlan:
+    """Which frame of each camera belongs to which synchronised set (small arrays).
+
+    ``set_stamps[k]`` is set ``k``'s stamp (the mean of its members), ``member_stamps[k, c]``
+    the stamp of camera ``cameras[c]``'s frame in it; ``period_ns`` the cameras' frame
+    period and ``tolerance_ns`` the largest stamp difference within a set. Computed once
+    by :meth:`Recording.frame_plan`; another process can iterate its camera's part with
+    :meth:`Recording.set_frames` without computing it again.
+    """
+
+    cameras: tuple[str, ...]
+    set_stamps: npt.NDArray[np.int64]
+    member_stamps: npt.NDArray[np.int64]
+    period_ns: int
+    tolerance_ns: int
+
+    def __len__(self) -> int:
+        return int(self.set_stamps.size)
+
+    def skipped(self) -> npt.NDArray[np.int64]:
+        """Camera periods missing before each set (0 for consecutive frames; 0 first)."""
+        if self.set_stamps.size == 0 or self.period_ns <= 0:
+            return np.zeros(self.set_stamps.size, dtype=np.int64)
+        gaps = np.diff(self.set_stamps) / self.period_ns
+        return np.concatenate([[0], np.maximum(np.rint(gaps) - 1, 0)]).astype(np.int64)
+
+
 class Recording:
     """A recording opened by :func:`open_recording` (a context manager).
 
@@ -680,6 +708,49 @@ class Recording:
 
     def __iter__(self) -> Iterator[FrameSet]:
         return self.frame_sets()
+
+    def frame_plan(self) -> FramePlan:
+        """The synchronisation of the cameras into frame sets (what :meth:`frame_sets` uses)."""
+        plan = self._ensure_plan()
+        return FramePlan(
+            cameras=tuple(self.camera_names),
+            set_stamps=plan.set_stamps,
+            member_stamps=plan.member_stamps,
+            period_ns=plan.period_ns,
+            tolerance_ns=plan.tolerance_ns,
+        )
+
+    def set_frames(
+        self, camera: str, *, plan: FramePlan | None = None
+    ) -> Iterator[tuple[int, int, Frame]]:
+        """One camera's part of the frame sets: ``(set index, stamp_ns, frame)`` in order.
+
+        Exactly the frames :meth:`frame_sets` would yield for ``camera``, decoded lazily, so
+        that each camera can be processed on its own (in its own process). ``plan`` is the
+        :meth:`frame_plan` of this recording (computed here when not given).
+        """
+        plan = plan or self.frame_plan()
+        if camera not in plan.cameras or camera not in self.camera_topics:
+            raise DataError(f"{self.path}: no camera {camera!r}; cameras are {list(plan.cameras)}")
+        ci = plan.cameras.index(camera)
+        members = {int(t): k for k, t in enumerate(plan.member_stamps[:, ci])}
+        topic = self._cameras[camera]
+        shapes: dict[int, tuple[tuple[int, ...], str]] = {}
+        for _, msg_i, stamp, payload in self._camera_payloads([camera]):
+            pos = members.pop(stamp, None)
+            if pos is None:
+                continue
+            where = f"{self.path}: {topic} message {msg_i} (t={_secs(stamp)})"
+            frame = self._decode(camera, payload, where)
+            self._check_shape(shapes, 0, frame, where)
+            yield pos, stamp, frame
+        if members:
+            first = min(members.values())
+            when = _secs(int(plan.set_stamps[first]))
+            raise DataError(
+                f"{self.path}: {topic}: frame of set {first} (t={when}) could not be read "
+                "back: the file changed or its messages are out of order"
+            )
 
     @staticmethod
     def _check_shape(

@@ -157,25 +157,48 @@ def test_covariance_is_honest_on_held_out_pairs() -> None:
     assert 1.2 < float(np.mean(nees)) < 3.2
 
 
-def test_streaming_reuses_each_frames_spectrum(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("windows", ["fixed", "aligned"])
+def test_streaming_transforms_per_frame(monkeypatch: pytest.MonkeyPatch, windows: str) -> None:
+    # fixed windows: each frame's spectrum once, reused for both its pairs; aligned
+    # windows: once per pair it is in (twice), plus one refinement pair when the first
+    # prediction (zero shift) was off by more than realign_px.
     frames = list(synthetic.frame_sequence("gravel", 5, step_px=(2.5, -1.25)))
     calls = []
     real = shifts._spectrum
 
-    def counting(img: np.ndarray, geom: object) -> object:
+    def counting(img: np.ndarray, geom: object, window: object = None, **kw: object) -> object:
         calls.append(1)
-        return real(img, geom)  # type: ignore[arg-type]
+        return real(img, geom, window, **kw)  # type: ignore[arg-type]
 
     monkeypatch.setattr(shifts, "_spectrum", counting)
-    tracker = ShiftTracker()
+    tracker = ShiftTracker(windows=windows)
     assert tracker.push(frames[0]) is None
     for f in frames[1:]:
         est = tracker.push(f)
         assert est is not None and est.valid
         assert np.allclose(est.shift_px, (2.5, -1.25), atol=0.05)
-    assert len(calls) == len(frames)
+    pairs = len(frames) - 1
+    assert len(calls) == (len(frames) if windows == "fixed" else 2 * pairs + 2)
     tracker.reset()
     assert tracker.push(frames[0]) is None
+
+
+def test_aligned_windows_remove_the_pull_towards_zero() -> None:
+    # A fixed centred window weights content that moved by d by w(x) w(x + d) and pulls the
+    # peak towards zero (modelled and removed only approximately); aligned windows weight
+    # the same ground in both frames. Noise-free pairs of 30 px: the mean along-shift error
+    # over 8 directions must be below 0.002 px (0.007 % of the shift) with aligned windows.
+    errs = {"aligned": [], "fixed": []}
+    for k in range(8):
+        ang = k * math.pi / 4 + 0.2
+        spec = PairSpec("gravel", (30 * math.cos(ang), 30 * math.sin(ang)), noise_dn=0.0, seed=k)
+        a, b = render_pair(spec)
+        for mode in errs:
+            e = estimate_shift(a, b, windows=mode, max_shift_px=40)
+            t = synthetic.true_shift_at(spec, e.point_px)
+            errs[mode].append(float(np.dot(e.shift_px - t, t) / np.linalg.norm(t)))
+    assert abs(np.mean(errs["aligned"])) < 0.002, errs
+    assert np.std(errs["aligned"]) < np.std(errs["fixed"])
 
 
 def test_dtypes_give_the_same_shift() -> None:

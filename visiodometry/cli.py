@@ -30,6 +30,12 @@ VERBS: dict[str, tuple[str, str, str]] = {
         "simulate a recording with exact ground truth",
         "visiodometry simulate run1 --preset paper-run1 --format mcap --seed 0",
     ),
+    "calibrate": (
+        "visiodometry.commands.calibrate",
+        "calibrate the cameras (tape) or wheels and mounting (joint)",
+        "visiodometry calibrate tape tape_images -o camera.yaml\n"
+        "  visiodometry calibrate joint calib_drive --rig camera.yaml -o rig.yaml",
+    ),
     "track": (
         "visiodometry.commands.track",
         "visiodometry alone: the robot's path from the two ground cameras",

@@ -23,7 +23,13 @@ def add_config_option(parser: argparse.ArgumentParser) -> None:
 
     Call after all of a verb's options are added: each option's default is recorded and
     replaced by ``SUPPRESS``, so that after parsing only the flags actually given are set.
+    A verb with sub-commands (``calibrate tape``) gets the option on each sub-command.
     """
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if subs:
+        for choice in subs[0].choices.values():
+            add_config_option(choice)
+        return
     parser.add_argument(
         "--config",
         metavar="FILE",

@@ -22,9 +22,9 @@ from __future__ import annotations
 import math
 import sys
 import time
+import traceback
 from collections import Counter
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,10 +32,11 @@ import numpy as np
 import numpy.typing as npt
 
 from calibration import se2
-from calibration.errors import InputError
+from calibration.errors import ConfigError, InputError, VisiodometryError
 from calibration.rig import Rig
-from datasets.model import FrameSet, PoseSeries
-from datasets.recording import Recording, RecordingSummary
+from datasets.errors import DataError
+from datasets.model import Frame, PoseSeries
+from datasets.recording import FramePlan, Recording, RecordingSummary
 from fusion.fuse import Fuser, FusionResult
 from fusion.metrics import TrajectoryMetrics, trajectory_metrics
 from fusion.steps import MotionSteps
@@ -68,7 +69,10 @@ class PipelineOptions:
         ``fixed_lag`` (bounded memory, any length) or ``full`` (the whole graph; needed for
         absolute factors such as a surveyed end pose).
     threads
-        Shift trackers run in this many threads (one per camera at most).
+        Cameras tracked in parallel, each in a process of its own (1: all in this one).
+    windows
+        Shift tracker windows (:class:`visiodometry.shifts.ShiftTracker`): ``aligned``
+        (most accurate) or ``fixed`` (fastest).
     block_steps
         Steps solved and fused together (vectorised); memory is bounded by it.
     progress
@@ -80,6 +84,7 @@ class PipelineOptions:
     fuse: bool = True
     mode: str = "fixed_lag"
     threads: int = 2
+    windows: str = "aligned"
     block_steps: int = 128
     progress: bool = True
 
@@ -113,6 +118,7 @@ class Steps:
     shift_valid: BoolArray  # (n, c)
     quality: Array  # (n, c)
     vis_motion: Array  # (n, 3) V frame
+    vis_cov: Array  # (n, 3, 3) V frame, GTSAM tangent convention
     robot_motion: Array  # (n, 3)
     robot_cov: Array  # (n, 3, 3)
     rigidity_residual_m: Array  # (n,)
@@ -178,17 +184,234 @@ def max_shift_px(rig: Rig, frame_period_s: float, max_speed_m_s: float) -> float
     return float(min(max(bound, 4.0), 0.4 * side))
 
 
-def _track_sets(
-    sets: Iterator[FrameSet], trackers: list[ShiftTracker], threads: int
-) -> Iterator[tuple[FrameSet, list[ShiftEstimate | None]]]:
-    """Push every set's frames into the cameras' trackers (in parallel threads)."""
-    if threads > 1 and len(trackers) > 1:
-        with ThreadPoolExecutor(max_workers=min(threads, len(trackers))) as pool:
-            for fs in sets:
-                yield fs, list(pool.map(ShiftTracker.push, trackers, fs.frames))
-    else:
-        for fs in sets:
-            yield fs, [t.push(f) for t, f in zip(trackers, fs.frames)]
+class _Estimates:
+    """Per-set shift estimates of every camera (a few numbers per set, never frames)."""
+
+    def __init__(self, n_sets: int, n_cameras: int) -> None:
+        self.shift = np.full((n_sets, n_cameras, 2), np.nan)
+        self.cov = np.tile(np.eye(2), (n_sets, n_cameras, 1, 1))
+        self.valid = np.zeros((n_sets, n_cameras), dtype=bool)
+        self.quality = np.full((n_sets, n_cameras), np.nan)
+        self.point = np.zeros((n_sets, n_cameras, 2))
+        self.reason: dict[tuple[int, int], str] = {}
+        self.filled = np.zeros(n_cameras, dtype=np.int64)  # sets done, per camera
+
+    def put(self, c: int, batch: dict[str, Any]) -> None:
+        k = batch["index"]
+        self.shift[k, c] = batch["shift"]
+        self.cov[k, c] = batch["cov"]
+        self.valid[k, c] = batch["valid"]
+        self.quality[k, c] = batch["quality"]
+        self.point[k, c] = batch["point"]
+        for i, r in batch["reason"].items():
+            self.reason[(i, c)] = r
+        if len(k):
+            self.filled[c] = max(int(self.filled[c]), int(k[-1]) + 1)
+
+
+class _Batch:
+    """One camera's estimates, collected to be stored or sent together."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, ShiftEstimate | None]] = []
+
+    def add(self, k: int, est: ShiftEstimate | None) -> None:
+        self.rows.append((k, est))
+
+    def take(self) -> dict[str, Any]:
+        rows, self.rows = self.rows, []
+        n = len(rows)
+        out: dict[str, Any] = {
+            "index": np.array([k for k, _ in rows], dtype=np.int64),
+            "shift": np.full((n, 2), np.nan),
+            "cov": np.tile(np.eye(2), (n, 1, 1)),
+            "valid": np.zeros(n, dtype=bool),
+            "quality": np.full(n, np.nan),
+            "point": np.zeros((n, 2)),
+            "reason": {},
+        }
+        for i, (k, est) in enumerate(rows):
+            if est is None:
+                continue
+            out["quality"][i] = est.quality
+            if est.valid:
+                out["shift"][i] = est.shift_px
+                out["cov"][i] = est.cov_px2
+                out["valid"][i] = True
+                out["point"][i] = est.point_px
+            else:
+                out["reason"][k] = est.reason
+        return out
+
+
+def _camera_worker(
+    path: str,
+    camera_topics: dict[str, str],
+    plan: FramePlan,
+    camera: str,
+    tracker: dict[str, Any],
+    conn: Any,
+    batch: int,
+) -> None:
+    """Track one camera's frames of every set in a process of its own; send estimates."""
+    try:
+        from datasets import open_recording
+
+        with open_recording(path, camera_topics=camera_topics) as rec:
+            t = ShiftTracker(**tracker)
+            buf = _Batch()
+            for k, _, frame in rec.set_frames(camera, plan=plan):
+                buf.add(k, t.push(frame))
+                if len(buf.rows) >= batch:
+                    conn.send(("data", buf.take()))
+            conn.send(("data", buf.take()))
+            conn.send(("done", None))
+    except VisiodometryError as err:
+        conn.send(("error", type(err).__name__, str(err)))
+    except BaseException:
+        conn.send(("bug", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+def _raise_from_worker(msg: tuple[Any, ...], camera: str) -> None:
+    if msg[0] == "error":
+        classes: dict[str, type[VisiodometryError]] = {
+            c.__name__: c for c in (DataError, InputError, ConfigError)
+        }
+        raise classes.get(msg[1], InputError)(msg[2])
+    raise RuntimeError(f"shift tracking of camera {camera!r} failed:\n{msg[1]}")
+
+
+class _Workers:
+    """Processes tracking one camera each; their estimates go into ``est``."""
+
+    def __init__(
+        self,
+        recording: Recording,
+        plan: FramePlan,
+        names: list[str],
+        tracker: dict[str, Any],
+        count: int,
+        batch: int,
+    ) -> None:
+        import multiprocessing as mp
+
+        ctx: Any = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        topics = {n: recording.camera_topics[n] for n in names}
+        self.procs: list[tuple[Any, Any, int, str]] = []
+        for c in range(len(names) - count, len(names)):  # the last ``count`` cameras
+            parent, child = ctx.Pipe(duplex=False)
+            proc = ctx.Process(
+                target=_camera_worker,
+                args=(str(recording.path), topics, plan, names[c], tracker, child, batch),
+                daemon=True,
+            )
+            proc.start()
+            child.close()
+            self.procs.append((proc, parent, c, names[c]))
+        self.open = set(range(len(self.procs)))
+
+    def cameras(self) -> set[int]:
+        return {c for _, _, c, _ in self.procs}
+
+    def poll(self, est: _Estimates, *, wait: bool, block_once: bool = False) -> None:
+        """Take what the workers sent: with ``wait`` until all are done, with
+        ``block_once`` at least one message (waiting for it), else what is there."""
+        if block_once and self.open:
+            from multiprocessing.connection import wait as wait_any
+
+            conns = {self.procs[i][1]: i for i in self.open}
+            for conn in wait_any(list(conns)):
+                self._take(conns[conn], est)  # type: ignore[index]
+        for i in sorted(self.open):
+            while i in self.open and (wait or self.procs[i][1].poll()):
+                self._take(i, est)
+
+    def _take(self, i: int, est: _Estimates) -> None:
+        _, conn, c, name = self.procs[i]
+        try:
+            msg = conn.recv()
+        except EOFError:
+            raise RuntimeError(f"shift tracking of camera {name!r} stopped") from None
+        if msg[0] == "data":
+            est.put(c, msg[1])
+        elif msg[0] == "done":
+            self.open.discard(i)
+        else:
+            _raise_from_worker(msg, name)
+
+    def close(self) -> None:
+        for proc, conn, _, _ in self.procs:
+            conn.close()
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
+
+
+def _track(
+    recording: Recording,
+    plan: FramePlan,
+    names: list[str],
+    tracker: dict[str, Any],
+    opts: PipelineOptions,
+) -> Iterator[_Estimates]:
+    """Track every camera; yields the shared estimates each time more sets are complete.
+
+    With ``opts.threads > 1`` the cameras are tracked in processes of their own, each
+    reading only its own camera's frames (no frame crosses a process boundary), while this
+    process solves and fuses what they send; with fewer processes than cameras, this
+    process tracks the first cameras itself. Python threads would not help: the tracker's
+    many small array operations hold the interpreter lock (measured here: two threads ran
+    at 0.85x the speed of one).
+    """
+    est = _Estimates(len(plan), len(names))
+    count = min(opts.threads, len(names)) if opts.threads > 1 else 0
+    workers = _Workers(recording, plan, names, tracker, count, opts.block_steps) if count else None
+    remote = workers.cameras() if workers else set()
+    local = [c for c in range(len(names)) if c not in remote]
+    try:
+        if not local:
+            assert workers is not None
+            while workers.open:
+                workers.poll(est, wait=False, block_once=True)
+                yield est
+            return
+        trackers = {c: ShiftTracker(**tracker) for c in local}
+        bufs = {c: _Batch() for c in local}
+        if len(local) == 1:
+            source: Iterator[tuple[int, list[Frame]]] = (
+                (k, [f]) for k, _, f in recording.set_frames(names[local[0]], plan=plan)
+            )
+        else:
+            source = _sets_in_rig_order(recording, names, local)
+        for k, frames in source:
+            for c, frame in zip(local, frames):
+                bufs[c].add(k, trackers[c].push(frame))
+            if len(bufs[local[0]].rows) >= opts.block_steps:
+                for c in local:
+                    est.put(c, bufs[c].take())
+                if workers:
+                    workers.poll(est, wait=False)
+                yield est
+        for c in local:
+            est.put(c, bufs[c].take())
+        if workers:
+            workers.poll(est, wait=True)
+        yield est
+    finally:
+        if workers:
+            workers.close()
+
+
+def _sets_in_rig_order(
+    recording: Recording, names: list[str], cams: list[int]
+) -> Iterator[tuple[int, list[Frame]]]:
+    """Frame sets (index, frames of cameras ``cams`` in rig order) from one reader."""
+    order = [list(recording.camera_names).index(names[c]) for c in cams]
+    for fs in recording.frame_sets():
+        yield fs.index, [fs.frames[i] for i in order]
 
 
 def run_pipeline(
@@ -224,11 +447,9 @@ def run_pipeline(
             f"has {list(recording.camera_names)} (rename the cameras in the rig file or "
             "choose the camera topics)"
         )
-    order = [list(recording.camera_names).index(n) for n in names]
     summary = recording.summary()
     period_s = _frame_period_s(summary, recording.camera_topics[names[0]])
     bound = max_shift_px(rig, period_s, opts.max_speed_m_s)
-    trackers = [ShiftTracker(max_shift_px=bound) for _ in names]
 
     wheels = recording.wheels if opts.fuse else None
     fuser: Fuser | None = None
@@ -244,49 +465,46 @@ def run_pipeline(
 
     cols = _Columns()
     reasons: list[str] = []
-    stamps: list[int] = []
-    pending: list[tuple[int, int, list[ShiftEstimate | None], int]] = []
     counts: Counter[str] = Counter()
-
-    def flush() -> None:
-        if not pending:
-            return
-        _solve_block(rig, pending, opts, cols, reasons, fuser, counts)
-        pending.clear()
-
-    bar = _progress(opts.progress, summary.frame_sets)
-    prev: int | None = None
+    plan = recording.frame_plan()
+    if len(plan) < 2:
+        raise InputError(
+            f"{recording.path}: {len(plan)} synchronised frame set(s); at least two are "
+            "needed for one motion step"
+        )
+    stamps = plan.set_stamps
+    skipped = plan.skipped()
+    counts["frame sets"] = len(plan)
+    if int(skipped.sum()):
+        counts["frame periods skipped"] = int(skipped.sum())
+    tracker = {"max_shift_px": bound, "windows": opts.windows}
+    bar = _progress(opts.progress, len(plan))
+    solved = 0  # steps solved so far; step k ends at set k + 1
+    last = len(plan) - 1
     try:
-        for fs, ests in _track_sets(_reordered(recording, order), trackers, opts.threads):
-            counts["frame sets"] += 1
+        for est in _track(recording, plan, names, tracker, opts):
+            ready = int(est.filled.min()) - 1
             if bar is not None:
-                bar.update(1)
-            if prev is None:
-                prev = fs.stamp_ns
-                stamps.append(prev)
-                continue
-            pending.append((prev, fs.stamp_ns, ests, fs.skipped))
-            stamps.append(fs.stamp_ns)
-            prev = fs.stamp_ns
-            if len(pending) >= opts.block_steps:
-                flush()
-        flush()
+                bar.update(max(ready + 1 - bar.n, 0))
+            while ready - solved >= opts.block_steps or (ready == last and ready > solved):
+                k1 = min(ready, solved + opts.block_steps)
+                _solve_steps(
+                    rig, est, solved, k1, stamps, skipped, opts, cols, reasons, fuser, counts
+                )
+                solved = k1
     finally:
         if bar is not None:
             bar.close()
     t_tracked = time.perf_counter()
-    if len(stamps) < 2:
-        raise InputError(
-            f"{recording.path}: {len(stamps)} synchronised frame set(s); at least two are "
-            "needed for one motion step"
-        )
+    nc = len(names)
     steps = Steps(
         stamps_ns=np.asarray(stamps, dtype=np.int64),
-        shift_px=cols.get("shift_px", (len(names), 2)),
-        shift_cov_px2=cols.get("shift_cov_px2", (len(names), 2, 2)),
-        shift_valid=cols.get("shift_valid", (len(names),), bool),
-        quality=cols.get("quality", (len(names),)),
+        shift_px=cols.get("shift_px", (nc, 2)),
+        shift_cov_px2=cols.get("shift_cov_px2", (nc, 2, 2)),
+        shift_valid=cols.get("shift_valid", (nc,), bool),
+        quality=cols.get("quality", (nc,)),
         vis_motion=cols.get("vis_motion", (3,)),
+        vis_cov=cols.get("vis_cov", (3, 3)),
         robot_motion=cols.get("robot_motion", (3,)),
         robot_cov=cols.get("robot_cov", (3, 3)),
         rigidity_residual_m=cols.get("rigidity_residual_m", ()),
@@ -295,6 +513,8 @@ def run_pipeline(
         reason=reasons,
         skipped_frames=cols.get("skipped", (), np.int64),
     )
+    if len(steps) != last:
+        raise RuntimeError(f"pipeline: {len(steps)} steps for {len(plan)} frame sets")
 
     truth = _truth_at(recording.ground_truth, steps.stamps_ns)
     start = truth[0] if truth is not None else np.zeros(3)
@@ -327,70 +547,44 @@ def run_pipeline(
     )
 
 
-def _reordered(recording: Recording, order: list[int]) -> Iterator[FrameSet]:
-    """Frame sets with the frames in the rig's camera order."""
-    identity = order == list(range(len(order)))
-    for fs in recording.frame_sets():
-        if identity:
-            yield fs
-        else:
-            yield FrameSet(
-                index=fs.index,
-                stamp_ns=fs.stamp_ns,
-                cameras=tuple(fs.cameras[i] for i in order),
-                stamps_ns=tuple(fs.stamps_ns[i] for i in order),
-                frames=tuple(fs.frames[i] for i in order),
-                wheels=fs.wheels,
-                skipped=fs.skipped,
-            )
-
-
-def _solve_block(
+def _solve_steps(
     rig: Rig,
-    pending: list[tuple[int, int, list[ShiftEstimate | None], int]],
+    est: _Estimates,
+    k0: int,
+    k1: int,
+    stamps: IntArray,
+    skipped: IntArray,
     opts: PipelineOptions,
     cols: _Columns,
     reasons: list[str],
     fuser: Fuser | None,
     counts: Counter[str],
 ) -> None:
-    n, nc = len(pending), len(rig.cameras)
-    shift = np.full((n, nc, 2), np.nan)
-    cov = np.tile(np.eye(2), (n, nc, 1, 1))
-    valid = np.zeros((n, nc), dtype=bool)
-    point = np.zeros((n, nc, 2))
-    quality = np.full((n, nc), np.nan)
-    cam_reason: list[str] = [""] * n
-    for k, (_, _, ests, _) in enumerate(pending):
-        for c, est in enumerate(ests):
-            if est is None:
-                continue
-            quality[k, c] = est.quality
-            if est.valid:
-                shift[k, c], cov[k, c], valid[k, c], point[k, c] = (
-                    est.shift_px,
-                    est.cov_px2,
-                    True,
-                    est.point_px,
-                )
-            elif not cam_reason[k]:
-                cam_reason[k] = f"{rig.cameras[c].name}: {est.reason}"
+    """Steps ``k0 .. k1 - 1`` (step k: from set k to set k + 1), vectorised."""
+    sl = slice(k0 + 1, k1 + 1)  # the estimate of step k is stored with its end set k + 1
+    shift, cov, valid, point = est.shift[sl], est.cov[sl], est.valid[sl], est.point[sl]
     batch = solve_vis_motion_batch(rig, shift, cov, valid=valid, points_px=point)
     motion, mcov = robot_motion_batch(rig, batch)
     ok = batch.valid.copy()
     rig_res = batch.rigidity_residual_m
     rig_std = batch.rigidity_std_m
     bad_rigid = ok & np.isfinite(rig_res) & (np.abs(rig_res) > opts.rigidity_sigma * rig_std)
+    names = [c.name for c in rig.cameras]
     why = []
-    for k in range(n):
-        if bad_rigid[k]:
-            ok[k] = False
+    for j in range(k1 - k0):
+        if bad_rigid[j]:
+            ok[j] = False
             why.append(
-                f"rigidity: camera points moved {abs(rig_res[k]) * 1e6:.1f} um apart "
-                f"({abs(rig_res[k]) / rig_std[k]:.0f} sigma)"
+                f"rigidity: camera points moved {abs(rig_res[j]) * 1e6:.1f} um apart "
+                f"({abs(rig_res[j]) / rig_std[j]:.0f} sigma)"
             )
-        elif not ok[k]:
-            why.append(cam_reason[k] or batch.reason[k] or "not solvable")
+        elif not ok[j]:
+            cams = [
+                f"{names[c]}: {est.reason[(k0 + j + 1, c)]}"
+                for c in range(len(names))
+                if (k0 + j + 1, c) in est.reason
+            ]
+            why.append(cams[0] if cams else batch.reason[j] or "not solvable")
         else:
             why.append("")
     for r in why:
@@ -399,26 +593,27 @@ def _solve_block(
             counts["invalid: " + r.split(":")[0]] += 1
     motion = np.where(ok[:, None], motion, np.nan)
     mcov = np.where(ok[:, None, None], mcov, np.nan)
-    starts = np.array([p[0] for p in pending], dtype=np.int64)
-    ends = np.array([p[1] for p in pending], dtype=np.int64)
     cols.add(
         shift_px=shift,
         shift_cov_px2=cov,
         shift_valid=valid,
-        quality=quality,
+        quality=est.quality[sl],
         vis_motion=np.where(ok[:, None], batch.motion, np.nan),
+        vis_cov=np.where(ok[:, None, None], batch.cov, np.nan),
         robot_motion=motion,
         robot_cov=mcov,
         rigidity_residual_m=rig_res,
         rigidity_std_m=rig_std,
         valid=ok,
-        skipped=np.array([p[3] for p in pending], dtype=np.int64),
+        skipped=skipped[sl],
     )
     reasons.extend(why)
     if fuser is not None:
         safe_cov = np.where(ok[:, None, None], mcov, np.eye(3))
         safe_motion = np.where(ok[:, None], motion, 0.0)
-        fuser.add_steps(MotionSteps(starts, ends, safe_motion, safe_cov, ok))
+        fuser.add_steps(
+            MotionSteps(stamps[k0:k1], stamps[k0 + 1 : k1 + 1], safe_motion, safe_cov, ok)
+        )
 
 
 def _integrate_vis(start: Array, steps: Steps, counts: Counter[str]) -> Array:

@@ -128,6 +128,68 @@ def _window(kind: str, h: int, w: int) -> npt.NDArray[np.float32]:
     return np.outer(one(h), one(w)).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class _Window:
+    """A separable window ``w2 = v[:, None] * u[None, :]``."""
+
+    w2: npt.NDArray[np.float32]
+    sq_sum: float
+
+
+def _hann_on(n: int, lo: int, hi: int) -> npt.NDArray[np.float32]:
+    """A Hann window over pixels ``lo .. hi - 1`` of ``n`` (zero elsewhere)."""
+    out = np.zeros(n, dtype=np.float32)
+    x = (np.arange(hi - lo) + 0.5) / (hi - lo)
+    out[lo:hi] = np.sin(np.pi * x) ** 2
+    return out
+
+
+def _aligned_pair(geom: _Geometry, p: tuple[int, int]) -> tuple[_Window, _Window, float]:
+    """Windows for a pair whose content moved by about ``p = (pu, pv)`` pixels.
+
+    Frame a's window covers the part of the image whose content is still in view in frame
+    b, and frame b's the same ground, ``p`` further on: both weight the same ground points
+    alike, so the correlation has no pull towards zero shift (a fixed, centred window
+    weights content that moved by ``d`` by ``w(x) w(x + d)``, which biases the peak by
+    0.03-0.15 % of the shift, depending on the texture). Returns the two windows and the
+    covariance inflation of their spectral leakage (:func:`_window_inflation`).
+    """
+    hit = geom.aligned.pop(p, None)
+    if hit is not None:
+        geom.aligned[p] = hit  # most recently used last
+        return hit
+
+    def span(n: int, d: int) -> tuple[tuple[int, int], tuple[int, int]]:
+        lo, hi = max(0, -d), n - max(0, d)
+        return (lo, hi), (lo + d, hi + d)
+
+    (au, bu), (av, bv) = span(geom.w, p[0]), span(geom.h, p[1])
+    wa_u, wb_u = _hann_on(geom.w, *au), _hann_on(geom.w, *bu)
+    wa_v, wb_v = _hann_on(geom.h, *av), _hann_on(geom.h, *bv)
+
+    def win(v: npt.NDArray[np.float32], u: npt.NDArray[np.float32]) -> _Window:
+        return _Window(
+            np.outer(v, u).astype(np.float32),
+            float(np.square(v, dtype=np.float64).sum())
+            * float(np.square(u, dtype=np.float64).sum()),
+        )
+
+    def enbw(x: npt.NDArray[np.float32]) -> float:
+        x64 = np.asarray(x, dtype=np.float64)
+        return float(len(x64) * np.sum(x64 * x64) / np.sum(x64) ** 2)
+
+    out = (
+        win(wa_v, wa_u),
+        win(wb_v, wb_u),
+        enbw(wa_u) * enbw(wa_v) * _COVARIANCE_SCALE,
+    )
+    # A few recent offsets cover steady driving (each pair of windows is 0.5 MB at 256 px).
+    while len(geom.aligned) >= 32:
+        geom.aligned.pop(next(iter(geom.aligned)))
+    geom.aligned[p] = out
+    return out
+
+
 #: Calibration of the sandwich covariance, measured on pairs (seeds 11-14 of
 #: ``synthetic.random_specs``) disjoint from the benchmark's and the tests': the factor that
 #: brings the mean normalised squared error to 2. The residual phases also carry what is not
@@ -218,6 +280,7 @@ class _Geometry:
     col0_sign: npt.NDArray[np.float32]  # 0 where Im is zero, -1 for conj (v > h/2)
     fast_dft: bool  # even sizes: unpack the band from cv2's real (CCS) transform
     candidates: dict[float, tuple[npt.NDArray[np.intp], ...]] = field(default_factory=dict)
+    aligned: dict[tuple[int, int], tuple[_Window, _Window, float]] = field(default_factory=dict)
 
 
 def _ccs_column0(h: int, rows: npt.NDArray[np.intp]) -> dict[str, Any]:
@@ -317,6 +380,19 @@ class ShiftTracker:
     max_std_px : float
         Largest accepted standard deviation (square root of the larger eigenvalue of the
         covariance) for a valid estimate.
+    windows : {'aligned', 'fixed'}
+        ``aligned`` (default): each pair is windowed so that both frames weight the same
+        ground (frame a where its content stays in view, frame b the same ground one
+        predicted shift on; the prediction is ``predicted_shift_px``, else the previous
+        shift, and is refined once when it was more than ``realign_px`` off). There is
+        then no pull of the window towards zero shift, and no model of it is needed: the
+        remaining bias is about 0.002 % of the shift, and the scatter on textured ground
+        drops about fivefold. Each frame is transformed once per pair it is in.
+        ``fixed``: one centred window and one transform per frame, reused for both pairs
+        (faster), with the pull removed by a model (:func:`_unshrink`) that leaves a
+        texture-dependent bias of up to 0.15 % of the shift.
+    realign_px : float
+        Largest accepted difference between the aligned windows' offset and the shift.
 
     References
     ----------
@@ -334,6 +410,8 @@ class ShiftTracker:
         weight_sigma: float = 0.07,
         min_quality: float = 10.0,
         max_std_px: float = 0.5,
+        windows: str = "aligned",
+        realign_px: float = 2.0,
     ) -> None:
         if max_shift_px is not None and not (
             isinstance(max_shift_px, (int, float))
@@ -354,6 +432,14 @@ class ShiftTracker:
         if not (math.isfinite(max_std_px) and max_std_px > 0):
             raise InputError(f"max_std_px: expected a positive number, got {max_std_px!r}")
         _window(window, 2, 2)  # validates the name
+        if windows not in ("aligned", "fixed"):
+            raise InputError(f"windows: expected 'aligned' or 'fixed', got {windows!r}")
+        if windows == "aligned" and window != "hann":
+            raise InputError("windows='aligned' uses Hann windows; use windows='fixed' for others")
+        if not (math.isfinite(realign_px) and realign_px >= 0.5):
+            raise InputError(f"realign_px: expected a number >= 0.5 px, got {realign_px!r}")
+        self.windows = windows
+        self.realign_px = float(realign_px)
         self.max_shift_px = None if max_shift_px is None else float(max_shift_px)
         self.search_radius_px = float(search_radius_px)
         self.window = window
@@ -364,11 +450,17 @@ class ShiftTracker:
         self._lock = threading.Lock()
         self._geom: _Geometry | None = None
         self._prev: _Spectrum | None = None
+        self._prev_img: tuple[npt.NDArray[np.float32], float] | None = None
+        self._last_shift: Array | None = None
+        self._last_change: Array = np.zeros(2)
 
     def reset(self) -> None:
         """Forget the previous frame; the next :meth:`push` returns ``None``."""
         with self._lock:
             self._prev = None
+            self._prev_img = None
+            self._last_shift = None
+            self._last_change = np.zeros(2)
 
     def push(
         self, frame: npt.ArrayLike, *, predicted_shift_px: npt.ArrayLike | None = None
@@ -405,21 +497,74 @@ class ShiftTracker:
                     f"got {predicted_shift_px!r}"
                 )
         with self._lock:
-            if self._prev is not None and self._prev.shape != img.shape:
+            prev_shape = (
+                self._prev.shape
+                if self._prev is not None
+                else None
+                if self._prev_img is None
+                else self._prev_img[0].shape
+            )
+            if prev_shape is not None and prev_shape != img.shape:
                 raise InputError(
                     f"frame: size {img.shape[1]}x{img.shape[0]} differs from the previous "
-                    f"frame's {self._prev.shape[1]}x{self._prev.shape[0]}; call reset() "
+                    f"frame's {prev_shape[1]}x{prev_shape[0]}; call reset() "
                     "before changing the frame size"
                 )
             geom = self._geom
             if geom is None or (geom.h, geom.w) != img.shape:
                 geom = _geometry(img.shape[0], img.shape[1], self.window, self.weight_sigma)
                 self._geom = geom
-            spec = _spectrum(img, geom)
-            prev, self._prev = self._prev, spec
-        if prev is None:
-            return None
-        return _estimate(prev, spec, geom, self, pred)
+            if self.windows == "fixed":
+                spec = _spectrum(img, geom)
+                prev, self._prev = self._prev, spec
+                if prev is None:
+                    return None
+                return _estimate(prev, spec, geom, self, pred)
+            # Aligned windows: keep the frame (float, mean removed) for the next pair.
+            prev_img, self._prev_img = self._prev_img, _centred(img)
+            if prev_img is None:
+                return None
+            # The windows follow the shift's recent trend (constant acceleration of the
+            # robot), which keeps them within realign_px through starts and stops.
+            last = self._last_shift
+            guess = pred if pred is not None else None if last is None else last + self._last_change
+            est = _estimate_aligned(prev_img, self._prev_img, geom, self, pred, guess)
+            if est.valid:
+                if last is not None:
+                    self._last_change = est.shift_px - last
+                self._last_shift = est.shift_px.copy()
+            else:
+                self._last_shift, self._last_change = None, np.zeros(2)
+            return est
+
+
+def _estimate_aligned(
+    a: tuple[npt.NDArray[np.float32], float],
+    b: tuple[npt.NDArray[np.float32], float],
+    geom: _Geometry,
+    opts: ShiftTracker,
+    pred: Array | None,
+    guess: Array | None,
+) -> ShiftEstimate:
+    """:func:`_estimate` with windows aligned on ``guess`` (refined once if far off).
+
+    ``a`` and ``b`` are :func:`_centred` frames. Both windows see the same ground, so frame
+    b's information moments are frame a's displaced by the offset: only a's are computed.
+    """
+    p = (0, 0) if guess is None else (round(float(guess[0])), round(float(guess[1])))
+    est = _invalid("no estimate")
+    for _ in range(2):
+        wa, wb, inflation = _aligned_pair(geom, p)
+        sa = _spectrum(a[0], geom, wa, centred=a)
+        sb = _spectrum(b[0], geom, wb, centred=b)
+        est = _estimate(sa, sb, geom, opts, pred, inflation=inflation)
+        d = est.shift_px
+        if not np.all(np.isfinite(d)):
+            return est
+        if max(abs(d[0] - p[0]), abs(d[1] - p[1])) <= opts.realign_px:
+            return est
+        p = (round(float(d[0])), round(float(d[1])))
+    return est
 
 
 def _check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
@@ -497,8 +642,8 @@ def _matmul_1t(a: npt.NDArray[Any], b: npt.NDArray[Any]) -> npt.NDArray[Any]:
     return out
 
 
-def _spectrum(img: npt.NDArray[Any], geom: _Geometry) -> _Spectrum:
-    """Window, transform and whiten one frame, and measure where its information lies."""
+def _centred(img: npt.NDArray[Any]) -> tuple[npt.NDArray[np.float32], float]:
+    """The frame as float32 minus its mean, and the mean."""
     import cv2
 
     # The plain mean is enough: what the window leaks of the remaining mean lands within
@@ -506,8 +651,33 @@ def _spectrum(img: npt.NDArray[Any], geom: _Geometry) -> _Spectrum:
     mean = float(cv2.mean(img)[0])
     # Subtract a scalar and convert to float32 in one pass (the stubs miss scalar operands).
     subtract: Any = cv2.subtract
-    g = subtract(img, (mean, 0.0, 0.0, 0.0), dtype=cv2.CV_32F)
-    np.multiply(g, geom.window, out=g)
+    return subtract(img, (mean, 0.0, 0.0, 0.0), dtype=cv2.CV_32F), mean
+
+
+def _spectrum(
+    img: npt.NDArray[Any],
+    geom: _Geometry,
+    window: _Window | None = None,
+    *,
+    centred: tuple[npt.NDArray[np.float32], float] | None = None,
+) -> _Spectrum:
+    """Window, transform and whiten one frame, and measure where its information lies.
+
+    ``window`` is a window for this frame (aligned windows); default the geometry's fixed,
+    centred one. ``centred`` is :func:`_centred` of ``img`` when already computed (a frame in
+    two pairs).
+    """
+    import cv2
+
+    g0, mean = centred if centred is not None else _centred(img)
+    if window is None:
+        g = np.multiply(g0, geom.window) if centred is not None else g0
+        if centred is None:
+            np.multiply(g, geom.window, out=g)
+        window_sq_sum = geom.window_sq_sum
+    else:
+        g = np.multiply(g0, window.w2)
+        window_sq_sum = window.sq_sum
     if geom.fast_dft:
         F = _band_spectrum(g, geom)
     else:
@@ -519,8 +689,8 @@ def _spectrum(img: npt.NDArray[Any], geom: _Geometry) -> _Spectrum:
     np.maximum(mag, np.float32(1e-30), out=mag)
     np.divide(geom.sqrt_weight, mag, out=mag)
     X = F * mag
-    # Gradient of the whitened frame, d/du in the real part and d/dv in the imaginary part
-    # (both spectra are Hermitian): its outer product is the local shift information.
+    # Gradient of the whitened frame, d/du in the real part and d/dv in the imaginary
+    # part (both spectra are Hermitian): its outer product is the local shift information.
     G = cv2.idft(np.ascontiguousarray(X * geom.grad).view(np.float32).reshape(*X.shape, 2))
     c = np.asarray(G, dtype=np.float32).view(np.complex64)[..., 0]  # gu + i gv
     p = np.empty((3, *c.shape), dtype=np.float32)
@@ -535,7 +705,7 @@ def _spectrum(img: npt.NDArray[Any], geom: _Geometry) -> _Spectrum:
         dtype=np.float64,
     )
     # Parseval: a frame whose windowed deviations stay below 1e-6 of its grey level.
-    floor = geom.h * geom.w * geom.window_sq_sum * (1e-6 * (1.0 + abs(mean))) ** 2
+    floor = geom.h * geom.w * window_sq_sum * (1e-6 * (1.0 + abs(mean))) ** 2
     return _Spectrum(
         X=X,
         energy=energy,
@@ -578,7 +748,11 @@ def _estimate(
     geom: _Geometry,
     opts: ShiftTracker,
     pred: Array | None,
+    *,
+    inflation: float | None = None,
 ) -> ShiftEstimate:
+    """The shift between two frames' spectra. ``inflation`` is given for aligned windows,
+    which need no correction for the window's pull (:func:`_unshrink`)."""
     import cv2
 
     h, w = geom.h, geom.w
@@ -622,8 +796,9 @@ def _estimate(
     if not converged:
         est = _invalid("sub-pixel fit did not converge at the correlation peak", quality)
         return est
-    cov = _sandwich(wsin, geom, H)
-    d = _unshrink(d, H, peak, geom)
+    cov = _sandwich(wsin, geom, H, inflation)
+    if inflation is None:
+        d = _unshrink(d, H, peak, geom)
     point = _info_point(a.info + b.info)
 
     def result(valid: bool, reason: str) -> ShiftEstimate:
@@ -834,7 +1009,9 @@ def _newton_constants(
     )
 
 
-def _sandwich(s: npt.NDArray[np.float32], geom: _Geometry, H: Array) -> Array:
+def _sandwich(
+    s: npt.NDArray[np.float32], geom: _Geometry, H: Array, inflation: float | None = None
+) -> Array:
     """Sandwich covariance ``H^-1 B H^-1`` of the shift from the residual phases.
 
     With residual phases ``r_f = arg P(f) + 2 pi f.d`` the estimate solves
@@ -850,7 +1027,7 @@ def _sandwich(s: npt.NDArray[np.float32], geom: _Geometry, H: Array) -> Array:
     buu = float(y[:, 0].sum())
     buv = float(y[:, 1] @ c.tfv32)
     bvv = float(y[:, 2] @ c.tfv2)
-    k = 2.0 * geom.inflation
+    k = 2.0 * (geom.inflation if inflation is None else inflation)
     b00, b01, b11 = k * buu, k * buv, k * bvv
     det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
     i00, i01, i11 = H[1, 1] / det, -H[0, 1] / det, H[0, 0] / det
