@@ -187,6 +187,16 @@ class SlipLabel:
         if not np.isfinite(self.slip_ratio):
             raise InputError("slip label: slip_ratio must be finite")
 
+    @property
+    def duration_s(self) -> float:
+        """Length of the interval in seconds."""
+        return (self.end_ns - self.start_ns) * 1e-9
+
+    @property
+    def wheels(self) -> tuple[str, ...]:
+        """The wheels involved, as slip intervals name them (``both``: left and right)."""
+        return ("left", "right") if self.wheel == "both" else (self.wheel,)
+
 
 @dataclass(frozen=True)
 class TapeNote:

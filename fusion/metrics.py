@@ -266,7 +266,8 @@ def slip_scores(
     min_duration_s: float = 0.2,
 ) -> SlipScores:
     """Score detections against labelled events (objects with ``start_ns``, ``end_ns``,
-    ``wheels``, ``kind``, ``ratio``, ``duration_s``, like :class:`fusion.synthetic.SlipEvent`)."""
+    ``wheels``, ``kind``, ``slip_ratio``, ``duration_s``, like
+    :class:`datasets.model.SlipLabel`)."""
     tol = int(tolerance_s * 1e9)
     taken: set[int] = set()
     matched = good = duplicates = false_alarms = 0
@@ -293,7 +294,7 @@ def slip_scores(
     eligible = [
         i
         for i, ev in enumerate(events)
-        if abs(ev.ratio) >= min_ratio and ev.duration_s >= min_duration_s
+        if abs(ev.slip_ratio) >= min_ratio and ev.duration_s >= min_duration_s
     ]
     found = sum(1 for i in eligible if i in taken)
     n_det = len(intervals)

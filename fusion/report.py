@@ -212,7 +212,7 @@ class SlipReport:
         r = self.result
         xy = r.trajectory.poses[:, :2]
         t = r.steps
-        ratio = np.fmax(np.abs(_window_ratio(t, "left")), np.abs(_window_ratio(t, "right")))
+        ratio = np.fmax(np.abs(windowed_ratio(t, "left")), np.abs(windowed_ratio(t, "right")))
         fig, ax = plt.subplots(figsize=(7, 6))
         if xy.shape[0] > 1:
             segs = np.stack([xy[:-1], xy[1:]], axis=1)
@@ -246,9 +246,9 @@ class SlipReport:
         fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
         path = np.where(t["path_m"] > 1e-4, t["path_m"], np.nan)
         series = [
-            ("left wheel slip ratio", t["ratio_left"], _window_ratio(t, "left")),
-            ("right wheel slip ratio", t["ratio_right"], _window_ratio(t, "right")),
-            ("lateral skid per metre", t["skid_m"] / path, _window_ratio(t, "lateral")),
+            ("left wheel slip ratio", t["ratio_left"], windowed_ratio(t, "left")),
+            ("right wheel slip ratio", t["ratio_right"], windowed_ratio(t, "right")),
+            ("lateral skid per metre", t["skid_m"] / path, windowed_ratio(t, "lateral")),
         ]
         for ax, (label, raw, win) in zip(axes, series):
             ax.plot(ts, raw, ".", ms=1.5, color="0.75", label="per step")
@@ -388,7 +388,7 @@ def write_slip_report(
     return report.write(out_dir)
 
 
-def _window_ratio(t: dict[str, Any], which: str, n: int = 5, min_m: float = 3e-3) -> Array:
+def windowed_ratio(t: dict[str, Any], which: str, n: int = 5, min_m: float = 3e-3) -> Array:
     """Slip ratio of centred ``n``-step sums (``slip_ratio`` of the summed distances; for
     ``lateral`` summed skid over summed path); NaN where less than ``min_m`` was travelled,
     since the ratio of two quantisation-sized numbers means nothing."""

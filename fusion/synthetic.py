@@ -38,6 +38,7 @@ import numpy.typing as npt
 from calibration import se2
 from calibration.errors import InputError
 from calibration.rig import Wheels, default_rig
+from datasets.model import SlipLabel
 from fusion.steps import MotionSteps
 from fusion.wheels import WheelNoise, WheelSamples
 
@@ -47,27 +48,6 @@ IntArray = npt.NDArray[np.int64]
 KINDS = ("spin", "slide", "lateral")
 
 _DRIVE, _SPIN, _PAUSE = 1, 2, 0
-
-
-@dataclass(frozen=True)
-class SlipEvent:
-    """A labelled slip event.
-
-    ``ratio`` is the slip ratio (:func:`calibration.kinematics.slip_ratio`: positive spin,
-    negative slide) or, for ``lateral``, sideways skid per metre travelled (signed, left
-    positive).
-    """
-
-    start_ns: int
-    end_ns: int
-    wheels: tuple[str, ...]
-    kind: str
-    ratio: float
-
-    @property
-    def duration_s(self) -> float:
-        """Length of the event in seconds."""
-        return (self.end_ns - self.start_ns) * 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,7 +67,7 @@ class LabelledRun:
     true_wheels: Wheels
     truth_stamps_ns: IntArray
     truth_poses: Array
-    events: tuple[SlipEvent, ...]
+    events: tuple[SlipLabel, ...]
 
     @property
     def duration_s(self) -> float:
@@ -239,7 +219,7 @@ def generate_run(
     factor = np.ones((n, 2))
     lateral = np.zeros(n)
 
-    events: list[SlipEvent] = []
+    events: list[SlipLabel] = []
     if slip and events_per_minute > 0:
         n_events = round(events_per_minute * duration_s / 60.0)
         busy = np.zeros(n, dtype=bool)
@@ -274,7 +254,13 @@ def generate_run(
                     factor[sl, cols] = f
                 busy[sl] = True
                 events.append(
-                    SlipEvent(int(start_ns + t_ns[i0]), int(start_ns + t_ns[i0 + m]), whs, k, ratio)
+                    SlipLabel(
+                        int(start_ns + t_ns[i0]),
+                        int(start_ns + t_ns[i0 + m]),
+                        "both" if len(whs) == 2 else whs[0],
+                        k,
+                        ratio,
+                    )
                 )
                 break
         events.sort(key=lambda e: e.start_ns)

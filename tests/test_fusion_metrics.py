@@ -9,6 +9,7 @@ import pytest
 
 from calibration import se2
 from calibration.errors import InputError
+from datasets.model import SlipLabel
 from fusion.metrics import (
     align,
     ate_rmse,
@@ -22,7 +23,6 @@ from fusion.metrics import (
     trajectory_metrics,
 )
 from fusion.slip import SlipInterval
-from fusion.synthetic import SlipEvent
 
 
 def _square(n_side: int = 100, turn_scale: float = 1.0) -> np.ndarray:
@@ -95,9 +95,9 @@ def _iv(a: float, b: float, wheels: tuple[str, ...], kind: str, det: float) -> S
 
 def test_slip_scores() -> None:
     events = [
-        SlipEvent(int(1e9), int(2e9), ("left",), "spin", 0.2),
-        SlipEvent(int(5e9), int(6e9), ("right",), "slide", -0.1),
-        SlipEvent(int(9e9), int(9.5e9), ("left", "right"), "lateral", 0.1),
+        SlipLabel(int(1e9), int(2e9), "left", "spin", 0.2),
+        SlipLabel(int(5e9), int(6e9), "right", "slide", -0.1),
+        SlipLabel(int(9e9), int(9.5e9), "both", "lateral", 0.1),
     ]
     intervals = [
         _iv(1.05, 2.0, ("left",), "spin", 1.15),

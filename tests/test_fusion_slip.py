@@ -139,7 +139,7 @@ def test_intervals_report_wheels_kinds_ratios_and_loss() -> None:
         # matched labels: mean ratio within 0.03 of the injected one, loss consistent
         for ev in run.events:
             if ev.start_ns <= iv.end_ns and iv.start_ns <= ev.end_ns:
-                assert iv.mean_ratio == pytest.approx(ev.ratio, abs=0.03)
+                assert iv.mean_ratio == pytest.approx(ev.slip_ratio, abs=0.03)
         assert iv.displacement_lost_m >= 0
 
 

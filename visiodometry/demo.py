@@ -1,64 +1,332 @@
-"""``visiodometry demo``: shift estimation on a small built-in set of pairs (for now).
+"""``visiodometry demo``: the paper's experiment, reproduced and beaten, on built-in data.
 
-Renders pairs from the texture photographs scikit-image ships (or procedural textures
-where it is missing) with known sub-pixel shifts, rotation, blur, noise and a lighting
-change, and prints our tracker's accuracy beside ``cv2.phaseCorrelate`` and the paper's
-integer-peak method. Writes the per-pair errors (CSV) and a summary (JSON) to ``-o DIR``.
+The whole workflow on simulated recordings with exact ground truth, which nothing but the
+report's comparisons uses:
+
+1. simulate the paper's robot and its two runs (``paper-run1``, ``paper-run2``: squares of
+   four 1 m legs, counter-clockwise and clockwise), a run with wheel slip (``slip``), a
+   calibration drive (``calibration``) and tape-measure images (``tape``);
+2. calibrate the cameras from the tape images (marks found automatically, paper §3.1) and
+   the wheels and the cameras' mounting from the calibration drive (joint calibration);
+3. run visiodometry alone, wheel odometry alone and the fused smoother on each run;
+4. write a report folder: ``report.html`` (the paper's table beside ours, the paper's fig. 7
+   ground plots, heading error over time, the slip timeline, the calibration against the
+   truth), ``summary.json`` with every figure in it, the calibrated ``rig.yaml``, and one
+   output folder per run (trajectories, metrics; the slip run's slip report).
+
+The recordings are deleted at the end unless ``--keep-recordings``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import shutil
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+#: The paper's percentage heading errors (§4.2): visiodometry and wheel odometry.
+PAPER_HEADING_PCT = {
+    "paper-run1": {"vis": 4.1, "wheels": 2.1},
+    "paper-run2": {"vis": 2.1, "wheels": 0.5},
+}
+RUNS = ("paper-run1", "paper-run2", "slip")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", default="visiodometry-demo", help="report folder")
-    parser.add_argument("--pairs", type=int, default=6, help="pairs per texture and condition")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every simulated run")
+    parser.add_argument(
+        "--keep-recordings",
+        action="store_true",
+        help="keep the simulated recordings (about 1.2 GB) in OUTPUT/recordings",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+
+
+@dataclass
+class DemoResults:
+    """Everything the report shows."""
+
+    seed: int
+    nominal: Any = None
+    truth: Any = None
+    rig: Any = None
+    tape: Any = None
+    joint: Any = None
+    runs: dict[str, Any] = field(default_factory=dict)  # name -> PipelineResult
+    labels: dict[str, Any] = field(default_factory=dict)
+    slip_scores: Any = None
+    shifts: dict[str, dict[str, float]] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+class _Stages:
+    """Numbered progress lines with their timing."""
+
+    def __init__(self, total: int, quiet: bool) -> None:
+        self.total, self.quiet, self.n = total, quiet, 0
+        self.t0 = time.perf_counter()
+        self.timings: dict[str, float] = {}
+
+    def run(self, name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        self.n += 1
+        if not self.quiet:
+            print(f"[{self.n}/{self.total}] {name} ...", end="", flush=True, file=sys.stderr)
+        t = time.perf_counter()
+        out = fn(*args, **kwargs)
+        dt = time.perf_counter() - t
+        self.timings[name] = dt
+        if not self.quiet:
+            print(f" {dt:.1f} s", file=sys.stderr)
+        return out
 
 
 def run(args: argparse.Namespace) -> int:
-    from calibration.atomic import write_text_atomic
-    from calibration.errors import InputError
+    from calibration.atomic import atomic_dir
+
+    out = Path(args.output)
+    stages = _Stages(12, args.quiet)
+    res = DemoResults(seed=args.seed)
+    with atomic_dir(out) as tmp:
+        rec_dir = tmp / "recordings"
+        rec_dir.mkdir()
+        _calibrate(res, rec_dir, stages)
+        for name in RUNS:
+            path = stages.run(f"simulating {name}", _simulate, rec_dir / name, name, args.seed)
+            stages.run(f"processing {name}", _process, res, path, name, tmp)
+            if not args.keep_recordings:
+                shutil.rmtree(path)
+        stages.run("shift estimation: ours, cv2 and the paper's method", _shifts, res)
+        res.timings_s = dict(stages.timings)
+        res.timings_s["total"] = time.perf_counter() - stages.t0
+        stages.run("writing the report", _report, res, tmp)
+        if not args.keep_recordings:
+            shutil.rmtree(rec_dir, ignore_errors=True)
+    _print_table(res)
+    print(f"report: {(out / 'report.html').resolve()}")
+    return 0
+
+
+def _simulate(path: Path, name: str, seed: int) -> Path:
+    from dataclasses import replace
+
+    from datasets.simulator.ground import GROUND_KINDS
+    from datasets.simulator.presets import preset
+    from datasets.simulator.run import simulate
+    from visiodometry.synthetic import have_photo_textures
+
+    cfg = preset(name, seed=seed)
+    if GROUND_KINDS[cfg.ground].needs_skimage and not have_photo_textures():
+        print(
+            f"\nnote: scikit-image is not installed (pip install 'visiodometry[sim]'): the "
+            f"{name} run is on procedural concrete instead of the {cfg.ground} photograph",
+            file=sys.stderr,
+        )
+        cfg = replace(cfg, ground="concrete")
+    simulate(path, cfg, format="mcap", quiet=True)
+    return path
+
+
+def _calibrate(res: DemoResults, rec_dir: Path, stages: _Stages) -> None:
+    from calibration.errors import CalibrationWarning
+    from datasets import open_recording
+    from visiodometry.calibrate import calibrate_joint_recording, calibrate_tape_source
+
+    tape = stages.run(
+        "simulating tape-measure images", _simulate, rec_dir / "tape", "tape", res.seed
+    )
+    with open_recording(tape) as rec:
+        res.nominal, res.truth = rec.rig, rec.truth_rig
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        res.tape = stages.run(
+            "calibrating the cameras from the tape images",
+            calibrate_tape_source,
+            tape,
+            res.nominal,
+        )
+    drive = stages.run(
+        "simulating a calibration drive",
+        _simulate,
+        rec_dir / "calibration",
+        "calibration",
+        res.seed,
+    )
+
+    def joint() -> Any:
+        with open_recording(drive, rig=res.tape.rig) as rec:
+            return calibrate_joint_recording(rec, res.tape.rig)
+
+    res.joint = stages.run("calibrating wheels and mounting from the drive", joint)
+    res.rig = res.joint.rig
+
+
+def _process(res: DemoResults, path: Path, name: str, tmp: Path) -> None:
+    from datasets import open_recording
+    from visiodometry.pipeline import PipelineOptions, run_pipeline
+
+    with open_recording(path, rig=res.rig) as rec:
+        result = run_pipeline(rec, res.rig, options=PipelineOptions(progress=False))
+        res.labels[name] = rec.labels
+        t0 = int(rec.frame_plan().set_stamps[0])
+    res.runs[name] = result
+    from visiodometry.outputs import write_run_folder
+
+    report = None
+    if name == "slip" and result.fusion is not None:
+        from fusion.metrics import slip_scores
+        from fusion.report import SlipReport
+
+        labels = res.labels[name]
+        duration = (result.stamps_ns[-1] - result.stamps_ns[0]) * 1e-9
+        slipping = sum((lab.end_ns - lab.start_ns) * 1e-9 for lab in labels)
+        res.slip_scores = slip_scores(
+            result.fusion.intervals, labels, slip_free_s=max(duration - slipping, 0.0)
+        )
+        report = SlipReport(result.fusion, title="Slip report: the demo's slip run")
+    write_run_folder(
+        tmp / name,
+        result,
+        methods=("vis", "wheels", "fused"),
+        command="demo",
+        recording=f"simulated {name} (seed {res.seed})",
+        config_yaml=f"# visiodometry demo: {name}, seed {res.seed}, start {t0} ns\n",
+        slip_report=report,
+    )
+
+
+def _shifts(res: DemoResults) -> None:
     from visiodometry import shift_bench, synthetic
 
-    if args.pairs < 1:
-        raise InputError(f"--pairs: expected a positive number, got {args.pairs}")
     if synthetic.have_photo_textures():
         textured: tuple[str, ...] = ("grass", "gravel", "brick")
         carpet = "carpet"
     else:
-        print(
-            "note: scikit-image is not installed (pip install 'visiodometry[sim]'), so the "
-            "demo uses procedural textures instead of the photographs"
-        )
         textured, carpet = ("procedural",), "procedural-carpet"
     textures = (*textured, carpet)
-    res = shift_bench.evaluate(textures, args.pairs, seed=7, quiet=args.quiet)
-    print(shift_bench.table(res, textures))
+    pairs = shift_bench.evaluate(textures, 4, seed=7, quiet=True, with_skimage=False)
     conds = tuple(shift_bench.CONDITIONS)
-    summary: dict[str, dict[str, float]] = {}
-    print()
-    print(f"{'method':<12} {'textured rms px':>16} {'carpet rms px':>14} {'outliers %':>11}")
     for m in ("ours", "cv2", "paper"):
-        row = {
-            "textured_rms_px": shift_bench.rms(res.select(m, textured, conds)),
-            "carpet_rms_px": shift_bench.rms(res.select(m, (carpet,), conds)),
-            "outliers_pct": shift_bench.outlier_pct(res.select(m, textures, conds)),
+        res.shifts[m] = {
+            "textured_rms_px": shift_bench.rms(pairs.select(m, textured, conds)),
+            "carpet_rms_px": shift_bench.rms(pairs.select(m, (carpet,), conds)),
+            "outliers_pct": shift_bench.outlier_pct(pairs.select(m, textures, conds)),
         }
-        summary[m] = row
+
+
+def summary(res: DemoResults) -> dict[str, Any]:
+    """Every figure of the report as plain data (``summary.json``)."""
+    from calibration.rig import rig_to_dict
+
+    runs: dict[str, Any] = {}
+    for name, result in res.runs.items():
+        metrics = {m: v.to_dict() for m, v in result.metrics().items()}
+        runs[name] = {
+            "steps": len(result.steps),
+            "invalid_visiodometry_steps": int((~result.steps.valid).sum()),
+            "metrics": metrics,
+            "paper_heading_pct": PAPER_HEADING_PCT.get(name),
+        }
+        if name == "slip" and result.fusion is not None:
+            runs[name]["slip_intervals"] = [i.to_dict() for i in result.fusion.intervals]
+            runs[name]["slip_labels"] = [
+                {
+                    "start_ns": lab.start_ns,
+                    "end_ns": lab.end_ns,
+                    "wheel": lab.wheel,
+                    "kind": lab.kind,
+                    "slip_ratio": lab.slip_ratio,
+                }
+                for lab in res.labels[name]
+            ]
+            if res.slip_scores is not None:
+                runs[name]["slip_scores"] = res.slip_scores.to_dict()
+    return {
+        "format": "visiodometry-demo/1",
+        "seed": res.seed,
+        "targets": targets(res),
+        "runs": runs,
+        "calibration": {
+            "nominal": rig_to_dict(res.nominal),
+            "calibrated": rig_to_dict(res.rig),
+            "true": rig_to_dict(res.truth),
+            "tape_residuals": res.tape.calibration.residual_stats(),
+            "joint_residuals": res.joint.joint.residual_stats(),
+        },
+        "shift_estimation": res.shifts,
+        "timings_s": res.timings_s,
+    }
+
+
+def targets(res: DemoResults) -> dict[str, Any]:
+    """The demo's targets (visiodometry <= 0.25 % heading error on both paper runs, fused
+    no worse than the better of visiodometry and wheels, every slip event found, no false
+    one) and whether they were met."""
+    out: dict[str, Any] = {}
+    for name in ("paper-run1", "paper-run2"):
+        if name not in res.runs:
+            continue
+        m = res.runs[name].metrics()
+        vis, wheels, fused = (m[k].heading_error_pct for k in ("vis", "wheels", "fused"))
+        out[name] = {
+            "vis_heading_pct": vis,
+            "vis_within_0.25pct": bool(vis <= 0.25),
+            "fused_heading_pct": fused,
+            # equal to within the rounding of the table (0.001 percentage points)
+            "fused_no_worse_than_best": bool(fused <= min(vis, wheels) + 1e-3),
+        }
+    if res.slip_scores is not None:
+        s = res.slip_scores
+        out["slip"] = {
+            "events": s.n_events,
+            "found": s.matched,
+            "false_alarms": s.false_alarms,
+            "all_found_none_false": bool(s.matched == s.n_events and s.false_alarms == 0),
+            "right_wheel_and_kind": s.attribution,
+        }
+    return out
+
+
+def _report(res: DemoResults, tmp: Path) -> None:
+    from calibration.rig import save_rig
+    from visiodometry.demo_report import report_html
+    from visiodometry.outputs import json_text
+
+    save_rig(res.rig, tmp / "rig.yaml")
+    (tmp / "summary.json").write_text(json_text(summary(res)), encoding="utf-8")
+    (tmp / "report.html").write_text(report_html(res), encoding="utf-8")
+
+
+def _print_table(res: DemoResults) -> None:
+    print()
+    print("percentage heading error (error / total angle turned), paper vs ours:")
+    print(f"  {'run':<11} {'method':<15} {'paper':>7} {'ours':>8} {'end pose':>10}")
+    for name in ("paper-run1", "paper-run2"):
+        m = res.runs[name].metrics()
+        for key, label in (
+            ("vis", "visiodometry"),
+            ("wheels", "wheel odometry"),
+            ("fused", "fused"),
+        ):
+            paper = PAPER_HEADING_PCT[name].get(key)
+            p = f"{paper:.1f} %" if paper is not None else "-"
+            print(
+                f"  {name:<11} {label:<15} {p:>7} {m[key].heading_error_pct:>6.3f} % "
+                f"{m[key].end_translation_m * 1e3:>7.1f} mm"
+            )
+    if res.slip_scores is not None:
+        s = res.slip_scores
         print(
-            f"{m:<12} {row['textured_rms_px']:>16.3f} {row['carpet_rms_px']:>14.3f} "
-            f"{row['outliers_pct']:>11.1f}"
+            f"slip run: {s.matched} of {s.n_events} slip events found, {s.false_alarms} false, "
+            f"right wheel and kind for {s.attribution * 100:.0f} %"
         )
-    out = Path(args.output)
-    out.mkdir(parents=True, exist_ok=True)
-    lines = ["texture,condition," + ",".join(f"err_{m}_px" for m in shift_bench.METHODS)]
-    for i, (t, c) in enumerate(zip(res.texture, res.condition)):
-        lines.append(f"{t},{c}," + ",".join(f"{res.errors[m][i]:.6f}" for m in shift_bench.METHODS))
-    write_text_atomic(out / "shift_errors.csv", "\n".join(lines) + "\n")
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    print(f"\nwrote {out / 'shift_errors.csv'} and {out / 'summary.json'}")
-    return 0
+    t = targets(res)
+    ok = all(v for r in t.values() for k, v in r.items() if isinstance(v, bool))
+    print(f"targets {'met' if ok else 'NOT met'}: {json.dumps(t, default=float)}")
+    print(f"total {res.timings_s.get('total', math.nan):.0f} s")

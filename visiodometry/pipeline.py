@@ -62,7 +62,11 @@ class PipelineOptions:
     rigidity_sigma
         Steps whose rigidity residual (change of the distance between the cameras' ground
         points) exceeds this many of its standard deviations are invalid: one camera's
-        shift is wrong.
+        shift is wrong. The standard deviation is the one propagated from the shift
+        covariances plus ``rigidity_rel`` of the step's ground motion (what calibration
+        errors of the camera scales leave) in quadrature.
+    rigidity_rel
+        Relative model error of the rigidity residual (see ``rigidity_sigma``).
     fuse
         Run the fusion layer (needs wheel data); ``False`` for visiodometry alone.
     mode
@@ -81,6 +85,7 @@ class PipelineOptions:
 
     max_speed_m_s: float = 0.6
     rigidity_sigma: float = 6.0
+    rigidity_rel: float = 1e-3
     fuse: bool = True
     mode: str = "fixed_lag"
     threads: int = 2
@@ -567,7 +572,12 @@ def _solve_steps(
     motion, mcov = robot_motion_batch(rig, batch)
     ok = batch.valid.copy()
     rig_res = batch.rigidity_residual_m
-    rig_std = batch.rigidity_std_m
+    # Calibration errors of the cameras' scales leave a residual proportional to the motion.
+    metric = np.stack([cam.shift_to_metric(shift[:, c]) for c, cam in enumerate(rig.cameras)], 1)
+    norms = np.linalg.norm(metric, axis=2)
+    seen = np.isfinite(norms)
+    motion_m = np.where(seen, norms, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
+    rig_std = np.hypot(batch.rigidity_std_m, opts.rigidity_rel * motion_m)
     bad_rigid = ok & np.isfinite(rig_res) & (np.abs(rig_res) > opts.rigidity_sigma * rig_std)
     names = [c.name for c in rig.cameras]
     why = []
