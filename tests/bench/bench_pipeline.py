@@ -1,0 +1,121 @@
+"""End-to-end benchmark of ``visiodometry smooth`` on the paper's two runs.
+
+Untimed set-up: simulate tape images and a calibration drive and calibrate the rig from
+them (``visiodometry calibrate tape`` then ``calibrate joint``, as a user would), and
+simulate ``paper-run1`` and ``paper-run2`` as mcap rosbag2 recordings. Timed: ``visiodometry
+smooth`` on each, end to end in a fresh process (start-up, reading, tracking, fusion,
+writing the outputs). Prints a table and ends with exactly one line::
+
+    pipeline: run1_vis_heading_pct=<f> run2_vis_heading_pct=<f> run1_fused_heading_pct=<f>
+    run2_fused_heading_pct=<f> realtime_factor=<f> peak_rss_mb=<f>
+
+(one line). ``realtime_factor`` is paper-run2's duration over the wall time of its
+``smooth``; ``peak_rss_mb`` the largest resident set of any process of the two ``smooth``
+runs. Targets (issue 6): both visiodometry heading errors <= 0.25 %, realtime_factor >= 30,
+peak_rss_mb <= 1000.
+
+Run from the repository root: ``python tests/bench/bench_pipeline.py [--keep DIR]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+
+def cli(*args: str, quiet: bool = True) -> tuple[float, float]:
+    """Run ``visiodometry`` in a fresh process; wall seconds and peak RSS (MB) of its tree."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = [sys.executable, "-m", "visiodometry.cli", *args]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t = time.perf_counter()
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if out.returncode != 0:
+        sys.exit(f"bench_pipeline: {' '.join(args[:2])} failed:\n{out.stderr}")
+    if not quiet:
+        print(out.stdout.rstrip())
+    peak_kb = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
+    return wall, peak_kb / 1024.0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--keep", metavar="DIR", help="work in DIR and keep it")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_pipeline."))
+    work.mkdir(parents=True, exist_ok=True)
+    seed = str(args.seed)
+    print(f"work folder: {work}")
+    t0 = time.perf_counter()
+    for preset in ("tape", "calibration", "paper-run1", "paper-run2"):
+        target = work / preset
+        if not target.exists():
+            cli("simulate", str(target), "--preset", preset, "--seed", seed, "-q")
+    cli("calibrate", "tape", str(work / "tape"), "-o", str(work / "camera.yaml"))
+    cli(
+        "calibrate",
+        "joint",
+        str(work / "calibration"),
+        "--rig",
+        str(work / "camera.yaml"),
+        "-o",
+        str(work / "rig.yaml"),
+        "-q",
+    )
+    print(f"set-up (simulation and calibration, untimed): {time.perf_counter() - t0:.1f} s")
+
+    results = {}
+    peak = 0.0
+    for run in ("paper-run1", "paper-run2"):
+        out = work / f"{run}.smooth"
+        wall, rss = cli(
+            "smooth", str(work / run), "--rig", str(work / "rig.yaml"), "-o", str(out), "-q"
+        )
+        peak = max(peak, rss)
+        metrics = json.loads((out / "metrics.json").read_text())["methods"]
+        summary = json.loads((out / "summary.json").read_text())
+        results[run] = (metrics, summary["duration_s"], wall)
+    print()
+    print(f"{'run':<11} {'method':<8} {'heading %':>10} {'end mm':>8} {'ATE mm':>8}")
+    for run, (metrics, _, _) in results.items():
+        for m in ("vis", "wheels", "fused"):
+            d = metrics[m]
+            print(
+                f"{run:<11} {m:<8} {d['heading_error_pct']:>10.4f} "
+                f"{d['end_translation_m'] * 1e3:>8.2f} {d['ate_rmse_m'] * 1e3:>8.2f}"
+            )
+    for run, (_, duration, wall) in results.items():
+        print(
+            f"{run}: {duration:.1f} s recording, smooth took {wall:.2f} s "
+            f"({duration / wall:.1f}x realtime)"
+        )
+    m1, m2 = results["paper-run1"][0], results["paper-run2"][0]
+    duration2, wall2 = results["paper-run2"][1], results["paper-run2"][2]
+    print(
+        f"pipeline: run1_vis_heading_pct={m1['vis']['heading_error_pct']:.4f} "
+        f"run2_vis_heading_pct={m2['vis']['heading_error_pct']:.4f} "
+        f"run1_fused_heading_pct={m1['fused']['heading_error_pct']:.4f} "
+        f"run2_fused_heading_pct={m2['fused']['heading_error_pct']:.4f} "
+        f"realtime_factor={duration2 / wall2:.2f} peak_rss_mb={peak:.1f}"
+    )
+    if not args.keep:
+        import shutil
+
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
