@@ -230,12 +230,17 @@ def _window_curvature(window: npt.NDArray[np.float32]) -> tuple[float, float]:
     return one(w[w.shape[0] // 2, :]), one(w[:, w.shape[1] // 2])
 
 
-def _band(n: int, sigma: float) -> npt.NDArray[np.intp]:
-    """FFT-order indices of the frequencies kept: ``|f| <= 3.5 sigma`` (where the Gaussian
-    weight has fallen to 2e-3 of its peak), rounded up to a fast transform size."""
+def _band(n: int, sigma: float, *, reach: float = 3.5) -> npt.NDArray[np.intp]:
+    """FFT-order indices of the frequencies kept: ``|f| <= reach sigma`` (3.5: where the
+    Gaussian weight has fallen to 2e-3 of its peak), rounded up to a fast transform size.
+
+    The information image (where a frame's shift information lies, for ``point_px``) needs
+    less: 2.5 sigma, where the weight is 4 % of its peak, gives the same accuracy (measured
+    on the benchmark pairs; 1.8 sigma does not) at about half the cost.
+    """
     import cv2
 
-    k = math.ceil(3.5 * sigma * n)
+    k = math.ceil(reach * sigma * n)
     m = int(cv2.getOptimalDFTSize(2 * k))
     if m >= n:
         return np.arange(n)
@@ -267,10 +272,6 @@ class _Geometry:
     tfu32: npt.NDArray[np.float32]
     au: CArray  # (mw,) 2 pi i fu
     av: CArray
-    xu: Array  # (mw,) band-grid sample offsets from the image centre, pixels
-    xv: Array  # (mh,)
-    xu1: npt.NDArray[np.float32]  # (mw, 2): columns 1, xu
-    xv1: npt.NDArray[np.float32]  # (2, mh): rows 1, xv
     inflation: float
     window_curvature: tuple[float, float]  # -d^2/ds^2 log R_w at 0 along u and v, px^-2
     newton: _NewtonConstants
@@ -279,6 +280,7 @@ class _Geometry:
     col0_im: npt.NDArray[np.intp]  # ... of Im F(v, 0) (any row where it is zero)
     col0_sign: npt.NDArray[np.float32]  # 0 where Im is zero, -1 for conj (v > h/2)
     fast_dft: bool  # even sizes: unpack the band from cv2's real (CCS) transform
+    info_band: tuple[int, int]  # rows and columns of the band the information image uses
     candidates: dict[float, tuple[npt.NDArray[np.intp], ...]] = field(default_factory=dict)
     aligned: dict[tuple[int, int], tuple[_Window, _Window, float]] = field(default_factory=dict)
 
@@ -337,10 +339,6 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
         tfu32=(tp * fu).astype(np.float32),
         au=(1j * tp * fu).astype(np.complex64),
         av=(1j * tp * fv).astype(np.complex64),
-        xu=np.asarray(np.arange(mw) * (w / mw) - (w - 1) / 2.0, dtype=np.float64),
-        xv=np.asarray(np.arange(mh) * (h / mh) - (h - 1) / 2.0, dtype=np.float64),
-        xu1=np.stack([np.ones(mw), np.arange(mw) * (w / mw) - (w - 1) / 2.0], 1).astype(np.float32),
-        xv1=np.stack([np.ones(mh), np.arange(mh) * (h / mh) - (h - 1) / 2.0], 0).astype(np.float32),
         inflation=_window_inflation(win),
         window_curvature=_window_curvature(win),
         newton=_newton_constants(
@@ -349,6 +347,7 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
         mirror_rows=np.asarray((-rows) % h, dtype=np.intp),
         **_ccs_column0(h, rows),
         fast_dft=(h % 2 == 0 and w % 2 == 0 and len(cols) // 2 < w // 2),
+        info_band=(len(_band(h, weight_sigma, reach=2.5)), len(_band(w, weight_sigma, reach=2.5))),
     )
 
 
@@ -591,6 +590,18 @@ def _check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
     return frame
 
 
+def _crop_to(F: CArray, mh: int, mw: int) -> CArray:
+    """The central ``mh`` x ``mw`` frequencies of a band spectrum (FFT order)."""
+    h, w = F.shape
+    th, tw = mh - mh // 2, mw - mw // 2
+    out = np.empty((mh, mw), dtype=np.complex64)
+    out[:th, :tw] = F[:th, :tw]
+    out[:th, tw:] = F[:th, w - mw // 2 :]
+    out[th:, :tw] = F[h - mh // 2 :, :tw]
+    out[th:, tw:] = F[h - mh // 2 :, w - mw // 2 :]
+    return out
+
+
 def _crop(F: CArray, geom: _Geometry) -> CArray:
     """The band of ``F`` (FFT order): low rows and columns from both ends, by slicing."""
     mh, mw = len(geom.rows), len(geom.cols)
@@ -663,9 +674,8 @@ def _spectrum(
 ) -> _Spectrum:
     """Window, transform and whiten one frame, and measure where its information lies.
 
-    ``window`` is a window for this frame (aligned windows); default the geometry's fixed,
-    centred one. ``centred`` is :func:`_centred` of ``img`` when already computed (a frame in
-    two pairs).
+    ``window`` is a window for this frame; default the geometry's fixed, centred one.
+    ``centred`` is :func:`_centred` of ``img`` when already computed.
     """
     import cv2
 
@@ -682,6 +692,15 @@ def _spectrum(
         F = _band_spectrum(g, geom)
     else:
         F = _crop(cv2.dft(g, flags=cv2.DFT_COMPLEX_OUTPUT).view(np.complex64)[..., 0], geom)
+    return _finish(F, geom, window_sq_sum, mean, (img.shape[0], img.shape[1]))
+
+
+def _finish(
+    F: CArray, geom: _Geometry, window_sq_sum: float, mean: float, shape: tuple[int, int]
+) -> _Spectrum:
+    """Whiten a windowed frame's band spectrum and measure where its information lies."""
+    import cv2
+
     # Phase normalisation of the cross-power spectrum is separable: whiten each frame once.
     mag = np.abs(F)
     # Energy of the frame's texture in the band (a constant frame has none).
@@ -691,28 +710,40 @@ def _spectrum(
     X = F * mag
     # Gradient of the whitened frame, d/du in the real part and d/dv in the imaginary
     # part (both spectra are Hermitian): its outer product is the local shift information.
-    G = cv2.idft(np.ascontiguousarray(X * geom.grad).view(np.float32).reshape(*X.shape, 2))
+    XG = X * geom.grad
+    ih, iw = geom.info_band
+    if ih < XG.shape[0] or iw < XG.shape[1]:
+        XG = _crop_to(XG, ih, iw)
+    G = cv2.idft(np.ascontiguousarray(XG).view(np.float32).reshape(*XG.shape, 2))
     c = np.asarray(G, dtype=np.float32).view(np.complex64)[..., 0]  # gu + i gv
-    p = np.empty((3, *c.shape), dtype=np.float32)
-    np.square(c.real, out=p[0])
-    np.square(c.imag, out=p[1])
-    np.multiply(c.real, c.imag, out=p[2])
-    # Moments sum_x I(x) (1, x_u) per row, then against (1, x_v): (3, 2, 2).
-    m = geom.xv1 @ _matmul_1t(p.reshape(-1, p.shape[2]), geom.xu1).reshape(3, -1, 2)
-    # m[k] = [[sum, sum x_u], [sum x_v, sum x_u x_v]] of p[k] = (Iuu, Ivv, Iuv)
+    gu, gv = np.ascontiguousarray(c.real), np.ascontiguousarray(c.imag)
+    # Moments sum I, sum I x_u, sum I x_v of I = (gu^2, gv^2, gu gv) on the info grid.
+    mu = cv2.moments(np.square(gu))
+    mv = cv2.moments(np.square(gv))
+    muv = cv2.moments(np.multiply(gu, gv))
+    su, sv = geom.w / XG.shape[1], geom.h / XG.shape[0]  # info grid spacing, px
+    cu, cv_ = (geom.w - 1) / 2.0, (geom.h - 1) / 2.0
+
+    def first(m: dict[str, float], axis: str) -> float:
+        # sum I x about the image centre, x = index * spacing - centre
+        if axis == "u":
+            return float(su * m["m10"] - cu * m["m00"])
+        return float(sv * m["m01"] - cv_ * m["m00"])
+
     info = np.array(
-        [m[0, 0, 0], m[2, 0, 0], m[1, 0, 0], m[0, 1, 0], m[2, 0, 1], m[2, 1, 0], m[1, 0, 1]],
-        dtype=np.float64,
+        [
+            mu["m00"],
+            muv["m00"],
+            mv["m00"],
+            first(mu, "v"),
+            first(muv, "u"),
+            first(muv, "v"),
+            first(mv, "u"),
+        ]
     )
     # Parseval: a frame whose windowed deviations stay below 1e-6 of its grey level.
     floor = geom.h * geom.w * window_sq_sum * (1e-6 * (1.0 + abs(mean))) ** 2
-    return _Spectrum(
-        X=X,
-        energy=energy,
-        textureless=energy <= floor,
-        shape=(img.shape[0], img.shape[1]),
-        info=info,
-    )
+    return _Spectrum(X=X, energy=energy, textureless=energy <= floor, shape=shape, info=info)
 
 
 def _info_point(info: Array) -> Array:
