@@ -169,7 +169,7 @@ def _calibrate(res: DemoResults, rec_dir: Path, stages: _Stages) -> None:
 
 def _process(res: DemoResults, path: Path, name: str, tmp: Path) -> None:
     from datasets import open_recording
-    from visiodometry.pipeline import PipelineOptions, run_pipeline
+    from visiodometry.pipeline import METHODS, PipelineOptions, run_pipeline
 
     with open_recording(path, rig=res.rig) as rec:
         result = run_pipeline(rec, res.rig, options=PipelineOptions(progress=False))
@@ -193,7 +193,7 @@ def _process(res: DemoResults, path: Path, name: str, tmp: Path) -> None:
     write_run_folder(
         tmp / name,
         result,
-        methods=("vis", "wheels", "fused"),
+        methods=METHODS,
         command="demo",
         recording=f"simulated {name} (seed {res.seed})",
         config_yaml=f"# visiodometry demo: {name}, seed {res.seed}, start {t0} ns\n",

@@ -9,6 +9,7 @@ import numpy as np
 
 from calibration import se2
 from fusion.report import ReportSection, figure_png, html_page, pyplot, windowed_ratio
+from visiodometry.pipeline import METHODS
 
 COLOURS = {"truth": "black", "vis": "#1f77b4", "wheels": "#d62728", "fused": "#2ca02c"}
 LABELS = {
@@ -125,7 +126,7 @@ def _run_rows(res: Any) -> list[list[Any]]:
         if name not in res.runs:
             continue
         m = res.runs[name].metrics()
-        for key in ("vis", "wheels", "fused"):
+        for key in METHODS:
             paper = PAPER_HEADING_PCT.get(name, {}).get(key)
             rows.append(
                 [

@@ -47,6 +47,7 @@ Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
+#: The trajectories a run produces: visiodometry alone, wheel odometry alone, fused.
 METHODS = ("vis", "wheels", "fused")
 
 

@@ -51,7 +51,7 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
 
 def run_process(args: argparse.Namespace, verb: str) -> int:
     from calibration.errors import ConfigError
-    from visiodometry.pipeline import PipelineOptions, run_pipeline
+    from visiodometry.pipeline import METHODS, PipelineOptions, run_pipeline
 
     if not (isinstance(args.max_speed, float) and math.isfinite(args.max_speed)):
         raise ConfigError(f"--max-speed: expected a speed in m/s, got {args.max_speed!r}")
@@ -78,7 +78,7 @@ def run_process(args: argparse.Namespace, verb: str) -> int:
             )
         result = run_pipeline(rec, rig, options=options, absolute=absolute)
         labels = rec.labels
-    methods = ("vis",) if verb == "track" else ("vis", "wheels", "fused")
+    methods = ("vis",) if verb == "track" else METHODS
     from visiodometry.outputs import write_run_folder
 
     report = None
