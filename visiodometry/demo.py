@@ -212,7 +212,7 @@ def _shifts(res: DemoResults) -> None:
     textures = (*textured, carpet)
     pairs = shift_bench.evaluate(textures, 4, seed=7, quiet=True, with_skimage=False)
     conds = tuple(shift_bench.CONDITIONS)
-    for m in ("ours", "cv2", "paper"):
+    for m in ("ours", "ours-fixed", "cv2", "paper"):
         res.shifts[m] = {
             "textured_rms_px": shift_bench.rms(pairs.select(m, textured, conds)),
             "carpet_rms_px": shift_bench.rms(pairs.select(m, (carpet,), conds)),

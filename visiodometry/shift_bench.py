@@ -39,7 +39,7 @@ CONDITIONS: dict[str, dict[str, Any]] = {
     "all": {},  # rotation, blur and a 3% lighting change with a gradient
 }
 
-METHODS = ("ours", "ours@centre", "cv2", "paper", "skimage")
+METHODS = ("ours", "ours@centre", "ours-fixed", "cv2", "paper", "skimage")
 
 
 @dataclass
@@ -102,6 +102,9 @@ def evaluate(
             res.errors["ours"].append(float(np.hypot(*e)))
             res.errors["ours@centre"].append(float(np.hypot(*(est.shift_px - truth_c))))
             res.valid.append(est.valid)
+            fixed = estimate_shift(a, b, windows="fixed")
+            e_fixed = fixed.shift_px - synthetic.true_shift_at(spec, fixed.point_px)
+            res.errors["ours-fixed"].append(float(np.hypot(*e_fixed)))
             if np.all(np.isfinite(est.cov_px2)) and np.all(np.isfinite(e)):
                 res.nees.append(float(e @ np.linalg.solve(est.cov_px2, e)))
             (cu, cv), _ = cv2.phaseCorrelate(a.astype(np.float32), b.astype(np.float32), win)
@@ -162,10 +165,11 @@ def covariance_calibration(res: PairResults) -> tuple[float, float, int]:
     return float(n.mean()), float(np.mean(n <= 5.991)), len(n)
 
 
-def speed(texture: str, *, n_frames: int = 60, repeats: int = 20) -> tuple[float, float]:
-    """Single-thread throughput: our streaming tracker (frames/s) and ``cv2.phaseCorrelate``
-    (pairs/s) on the same frames, in short alternating rounds, best round of each (the
-    least disturbed by other load on the machine).
+def speed(texture: str, *, n_frames: int = 60, repeats: int = 20) -> tuple[float, float, float]:
+    """Single-thread throughput: our streaming tracker (frames/s) with its default aligned
+    windows and with fixed windows, and ``cv2.phaseCorrelate`` (pairs/s) on the same frames,
+    in short alternating rounds, best round of each (the least disturbed by other load on
+    the machine).
 
     cv2 gets its frames already converted to float32 and its window made once (it rejects
     uint8); ours gets the raw uint8 frames and converts them itself.
@@ -178,17 +182,19 @@ def speed(texture: str, *, n_frames: int = 60, repeats: int = 20) -> tuple[float
         frames = list(synthetic.frame_sequence(texture, n_frames))
         frames32 = [f.astype(np.float32) for f in frames]
         win = cv2.createHanningWindow(frames[0].shape[::-1], cv2.CV_32F)
-        best_ours, best_cv2 = math.inf, math.inf
+        best = {"aligned": math.inf, "fixed": math.inf, "cv2": math.inf}
         for _ in range(repeats):
-            tracker = ShiftTracker()
-            t0 = time.perf_counter()
-            for f in frames:
-                tracker.push(f)
-            best_ours = min(best_ours, time.perf_counter() - t0)
+            for mode in ("aligned", "fixed"):
+                tracker = ShiftTracker(windows=mode)
+                t0 = time.perf_counter()
+                for f in frames:
+                    tracker.push(f)
+                best[mode] = min(best[mode], time.perf_counter() - t0)
             t0 = time.perf_counter()
             for i in range(len(frames32) - 1):
                 cv2.phaseCorrelate(frames32[i], frames32[i + 1], win)
-            best_cv2 = min(best_cv2, time.perf_counter() - t0)
+            best["cv2"] = min(best["cv2"], time.perf_counter() - t0)
     finally:
         cv2.setNumThreads(threads)
-    return len(frames) / best_ours, (len(frames) - 1) / best_cv2
+    n = len(frames)
+    return n / best["aligned"], n / best["fixed"], (n - 1) / best["cv2"]

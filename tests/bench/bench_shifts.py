@@ -6,7 +6,8 @@ Pairs are rendered from the texture photographs scikit-image ships (grass, grave
 and a plain low-texture carpet (gravel low-pass filtered to 2.5 grey levels of standard
 deviation), with shifts up to 20 px, rotations up to 1 degree, motion blur up to 5 px,
 0.5-1.5 grey levels of noise and a 3% lighting change (``visiodometry.synthetic``). Our
-tracker, cv2.phaseCorrelate and the paper's integer method run on the same pairs. The last
+tracker (its default aligned windows, and fixed windows), cv2.phaseCorrelate, skimage's
+phase_cross_correlation and the paper's integer method run on the same pairs. The last
 line is the summary the issue asks for.
 """
 
@@ -55,8 +56,12 @@ def main() -> int:
     )
     n_invalid = sum(not v for v in res.valid)
     print(f"flagged invalid (ours): {n_invalid} of {len(res.valid)}")
-    fps, cv2_pps = shift_bench.speed("gravel")
-    print(f"speed, single thread: ours {fps:.0f} frames/s, cv2 {cv2_pps:.0f} pairs/s")
+    fps, fps_fixed, cv2_pps = shift_bench.speed("gravel")
+    print(
+        f"speed, single thread: ours {fps:.0f} frames/s (aligned windows, the default; "
+        f"{fps_fixed:.0f} frames/s with fixed windows, {fps_fixed / cv2_pps:.2f}x cv2), "
+        f"cv2 {cv2_pps:.0f} pairs/s"
+    )
     print(f"wall time {time.perf_counter() - t0:.1f} s")
     print(
         f"shifts: textured_rms_px={shift_bench.rms(textured):.4f} "
