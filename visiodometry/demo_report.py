@@ -415,7 +415,8 @@ def report_html(res: Any) -> str:
                         [
                             [
                                 {
-                                    "ours": "ours",
+                                    "ours": "ours (aligned windows)",
+                                    "ours-fixed": "ours (fixed window)",
                                     "cv2": "cv2.phaseCorrelate",
                                     "paper": "paper (integer peak)",
                                 }[m],
