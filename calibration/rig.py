@@ -35,6 +35,7 @@ import numpy.typing as npt
 from calibration import kinematics, se2
 from calibration.atomic import write_text_atomic
 from calibration.errors import ConfigError
+from calibration.plain import plain
 
 Array = npt.NDArray[np.float64]
 
@@ -542,21 +543,8 @@ def rig_to_dict(rig: Rig) -> dict[str, Any]:
     if rig.uncertainty:
         out["uncertainty"] = {k: float(v) for k, v in rig.uncertainty.items()}
     if rig.residuals:
-        out["residuals"] = _plain(rig.residuals)
+        out["residuals"] = plain(rig.residuals)
     return out
-
-
-def _plain(value: Any) -> Any:
-    """Numpy scalars and arrays to plain Python for YAML."""
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def _camera_comment(cam: Camera) -> str:

@@ -203,3 +203,13 @@ def test_shift_for_pure_translation_is_content_moving_backwards() -> None:
     np.testing.assert_allclose(cam.shift_for_motion([1e-3, 0.0, 0.0]), [-10.0, 0.0], atol=1e-12)
     # V moves 1 mm left (+y): content moves towards -y on the ground, +v (down) in the image
     np.testing.assert_allclose(cam.shift_for_motion([0.0, 1e-3, 0.0]), [0.0, 10.0], atol=1e-12)
+
+
+def test_plain_data_for_yaml_and_json() -> None:
+    import json
+
+    from calibration.plain import plain
+
+    data = {"a": np.float32(1.5), 2: np.arange(3), "b": [np.int64(4), (float("nan"),)]}
+    assert plain(data) == {"a": 1.5, "2": [0, 1, 2], "b": [4, [data["b"][1][0]]]}
+    assert json.dumps(plain(data, finite=True)) == '{"a": 1.5, "2": [0, 1, 2], "b": [4, [null]]}'

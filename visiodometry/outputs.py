@@ -28,25 +28,13 @@ from typing import Any
 import numpy as np
 
 from calibration.atomic import atomic_dir
+from calibration.plain import plain
 from datasets.trajectory import Trajectory, csv_text, tum_text
 from visiodometry.pipeline import PipelineResult
 
 
-def _finite(value: Any) -> Any:
-    """JSON-safe numbers (NaN and infinity as null)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Mapping):
-        return {str(k): _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    if isinstance(value, np.generic):
-        return _finite(value.item())
-    return value
-
-
 def json_text(data: Any) -> str:
-    return json.dumps(_finite(data), indent=2) + "\n"
+    return json.dumps(plain(data, finite=True), indent=2) + "\n"
 
 
 def steps_csv(result: PipelineResult) -> str:
