@@ -326,6 +326,49 @@ class _Store:
         return self.arrays[key][: self.n]
 
 
+class _RowLists:
+    """Columns of detector rows ``lo .. hi - 1`` as Python lists, for the sequential walk
+    (indexing a list costs a fraction of indexing an array element)."""
+
+    def __init__(self, st: _Store, lo: int, hi: int) -> None:
+        self.lo = lo
+        sl = slice(lo, hi)
+        self.starts: list[int] = st["start"][sl].tolist()
+        self.ends: list[int] = st["end"][sl].tolist()
+        self.usable: list[bool] = st["usable"][sl].tolist()
+        enc, gnd, slip = st["enc"][sl], st["ground"][sl], st["slip"][sl]
+        self.enc0, self.enc1 = enc[:, 0].tolist(), enc[:, 1].tolist()
+        self.gnd0, self.gnd1 = gnd[:, 0].tolist(), gnd[:, 1].tolist()
+        self.slip0, self.slip1 = slip[:, 0].tolist(), slip[:, 1].tolist()
+        self.skid: list[float] = st["skid"][sl].tolist()
+        var, qs, qe = st["var"][sl], st["qs"][sl], st["qe"][sl]
+        self.var0, self.var1, self.var2 = (var[:, c].tolist() for c in range(3))
+        self.qs0, self.qs1 = qs[:, 0].tolist(), qs[:, 1].tolist()
+        self.qe0, self.qe1 = qe[:, 0].tolist(), qe[:, 1].tolist()
+        zl = st["z2long"][sl]
+        self.z2long: list[list[float]] = [zl[:, c].tolist() for c in range(3)]
+
+    def store_back(self, st: _Store, base: int, z2: Array) -> None:
+        """Write what the walk computed for rows ``base ..`` (slip, z2, z2long) back."""
+        i = base - self.lo
+        st.arrays["slip"][base : st.n, 0] = self.slip0[i:]
+        st.arrays["slip"][base : st.n, 1] = self.slip1[i:]
+        st.arrays["z2"][base : st.n] = z2
+        for c in range(3):
+            st.arrays["z2long"][base : st.n, c] = self.z2long[c][i:]
+
+
+def _window_starts(starts: IntArray, ends: IntArray, scales_ns: list[int]) -> IntArray | None:
+    """``(m, n_scales)`` index into ``starts`` of the first step of each window: the first
+    step starting at or after ``end - scale - 1`` (``None`` if ``starts`` is not sorted, when
+    the windows are searched one by one)."""
+    if starts.size > 1 and bool(np.any(starts[1:] < starts[:-1])):
+        return None
+    bound = ends[:, None] - np.asarray(scales_ns, dtype=np.int64)[None, :] - 1
+    out: IntArray = np.searchsorted(starts, bound, side="left").astype(np.int64)
+    return out
+
+
 class SlipDetector:
     """Streaming slip detector with windowed accumulation and hysteresis.
 
@@ -373,7 +416,7 @@ class SlipDetector:
     def add(self, meas: SlipMeasurements) -> list[tuple[int, list[Trigger], tuple[bool, ...]]]:
         """Process steps in order; per step its index, new triggers and channels on after it."""
         base = self._store.n
-        z2 = np.full((len(meas), 3), np.nan)
+        m = len(meas)
         self._store.extend(
             start=meas.stamp_ns_start,
             end=meas.stamp_ns_end,
@@ -388,82 +431,108 @@ class SlipDetector:
             d2=meas.d2,
             p=meas.p_value,
             usable=meas.usable,
-            z2=z2,
-            z2long=np.full((len(meas), 3), np.nan),
+            z2=np.full((m, 3), np.nan),
+            z2long=np.full((m, 3), np.nan),
         )
-        out: list[tuple[int, list[Trigger], tuple[bool, ...]]] = []
+        if m == 0:
+            return []
+        # The steps are walked one by one (hysteresis and the slow adaptations are
+        # sequential) on plain Python lists of the rows they read: the block's own and the
+        # few before it that its windows and the adaptation still reach. Same arithmetic in
+        # the same order as on the arrays, so the same numbers, at a fraction of the cost.
+        lo = max(0, min(base - len(self._cum_s), self._run_start, self._adapt_next))
         st = self._store
-        starts, ends = st["start"], st["end"]
-        slip, skid, var = st["slip"], st["skid"], st["var"]
-        qs, qe, usable, z2all = st["qs"], st["qe"], st["usable"], st["z2"]
-        enc, ground = st["enc"], st["ground"]
-        z2long = st["z2long"]
-        for k in range(base, base + len(meas)):
+        hi = base + m
+        rows = _RowLists(st, lo, hi)
+        starts, ends, usable = rows.starts, rows.ends, rows.usable
+        enc0, enc1, gnd0, gnd1 = rows.enc0, rows.enc1, rows.gnd0, rows.gnd1
+        slip0, slip1, skid = rows.slip0, rows.slip1, rows.skid
+        var0, var1, var2 = rows.var0, rows.var1, rows.var2
+        qs0, qs1, qe0, qe1 = rows.qs0, rows.qs1, rows.qe0, rows.qe1
+        zl = rows.z2long
+        # Window starts of every step and scale: the first step of the run that starts
+        # later than ``end - scale - 1`` (one vectorised search; clipped per step below).
+        first = _window_starts(st["start"][lo:hi], st["end"][base:hi], self._scale_ns)
+        first_rows = None if first is None else (first + lo).tolist()
+        all_starts = st["start"]
+        z2_out: list[list[float]] = []
+        out: list[tuple[int, list[Trigger], tuple[bool, ...]]] = []
+        scales = self._scale_ns
+        longest = self._longest_ns
+        cum_s, cum_v = self._cum_s, self._cum_v
+        noise = self._noise
+        for k in range(base, hi):
+            i = k - lo
             triggers: list[Trigger] = []
             stat = [math.nan, math.nan, math.nan]
             best_w = [1, 1, 1]
-            if not usable[k]:
-                self._cum_s.clear()
-                self._cum_v.clear()
+            if not usable[i]:
+                cum_s.clear()
+                cum_v.clear()
                 self._run_start = k + 1
             else:
-                s0, s1, s2 = self._cum_s[-1] if self._cum_s else (0.0, 0.0, 0.0)
-                v0, v1, v2 = self._cum_v[-1] if self._cum_v else (0.0, 0.0, 0.0)
+                s0, s1, s2 = cum_s[-1] if cum_s else (0.0, 0.0, 0.0)
+                v0, v1, v2 = cum_v[-1] if cum_v else (0.0, 0.0, 0.0)
                 # Encoder scale adapted to the recent slip-free driving (a small wheel radius
                 # error would otherwise look like sustained slip over the long windows).
-                slip[k, 0] = self._scale[0] * enc[k, 0] - ground[k, 0]
-                slip[k, 1] = self._scale[1] * enc[k, 1] - ground[k, 1]
-                self._cum_s.append((s0 + slip[k, 0], s1 + slip[k, 1], s2 + skid[k]))
-                self._cum_v.append((v0 + var[k, 0], v1 + var[k, 1], v2 + var[k, 2]))
+                a0 = self._scale[0] * enc0[i] - gnd0[i]
+                a1 = self._scale[1] * enc1[i] - gnd1[i]
+                slip0[i], slip1[i] = a0, a1
+                cum_s.append((s0 + a0, s1 + a1, s2 + skid[i]))
+                cum_v.append((v0 + var0[i], v1 + var1[i], v2 + var2[i]))
                 # Drop sums older than the longest window (one spare entry as the base).
-                n_run = k - self._run_start + 1
-                max_keep = int(max(self._scale_ns) / max(1, ends[k] - starts[k])) + 64
-                if len(self._cum_s) > 2 * max_keep:
-                    drop = len(self._cum_s) - max_keep
-                    del self._cum_s[:drop]
-                    del self._cum_v[:drop]
-                offset = k - len(self._cum_s) + 1  # step index of _cum_s[0]
-                end_k = int(ends[k])
-                longest = self._longest_ns
-                full_long = int(0.9 * longest / max(1, int(ends[k] - starts[k])))
-                for scale in self._scale_ns:
-                    a = int(
-                        np.searchsorted(
-                            starts[max(self._run_start, offset) : k + 1], end_k - scale - 1
+                run_start = self._run_start
+                n_run = k - run_start + 1
+                dt = max(1, ends[i] - starts[i])
+                max_keep = int(longest / dt) + 64
+                if len(cum_s) > 2 * max_keep:
+                    drop = len(cum_s) - max_keep
+                    del cum_s[:drop]
+                    del cum_v[:drop]
+                offset = k - len(cum_s) + 1  # step index of cum_s[0]
+                full_long = int(0.9 * longest / dt)
+                floor = max(run_start, offset)
+                cs_hi, cv_hi = cum_s[k - offset], cum_v[k - offset]
+                qe_k = (qe0[i], qe1[i])
+                for si, scale in enumerate(scales):
+                    if first_rows is not None:
+                        a = min(max(first_rows[k - base][si], floor), k)
+                    else:
+                        a = floor + int(
+                            np.searchsorted(all_starts[floor : k + 1], ends[i] - scale - 1)
                         )
-                    )
-                    a += max(self._run_start, offset)
-                    a = min(a, k)
+                        a = min(a, k)
                     w = k - a + 1
                     if w > n_run:
                         continue
-                    cs_hi, cv_hi = self._cum_s[k - offset], self._cum_v[k - offset]
-                    if a - 1 - offset >= 0 and a > self._run_start:
-                        cs_lo, cv_lo = self._cum_s[a - 1 - offset], self._cum_v[a - 1 - offset]
+                    if a - 1 - offset >= 0 and a > run_start:
+                        cs_lo, cv_lo = cum_s[a - 1 - offset], cum_v[a - 1 - offset]
                     else:
                         cs_lo, cv_lo = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+                    ia = a - lo
+                    qs_a = (qs0[ia], qs1[ia])
                     for c in range(3):
                         num = cs_hi[c] - cs_lo[c]
                         den = cv_hi[c] - cv_lo[c]
                         if c < 2:
-                            den += qs[a, c] + qe[k, c]
+                            den += qs_a[c] + qe_k[c]
                         z = num * num / den if den > 0 else 0.0
                         if scale == longest and w >= full_long:
-                            z2long[k, c] = z
-                        z /= self._noise[c]
+                            zl[c][i] = z
+                        z /= noise[c]
                         if not (z <= stat[c]):  # also replaces NaN
                             stat[c] = z
                             best_w[c] = w
-                z2all[k] = stat
+            z2_out.append(stat)
             for c in range(3):
                 sc = stat[c]
                 if not self._on[c]:
                     if sc == sc and sc > self.z2_on:
                         self._on[c] = True
                         self._below_since[c] = None
-                        first = k - best_w[c] + 1
-                        self._open[c] = _Raw(c, first, k, k, sc)
-                        triggers.append(Trigger(c, first, k))
+                        first_step = k - best_w[c] + 1
+                        self._open[c] = _Raw(c, first_step, k, k, sc)
+                        triggers.append(Trigger(c, first_step, k))
                 else:
                     raw = assert_raw(self._open[c])
                     if sc == sc and sc > self.z2_off:
@@ -473,14 +542,15 @@ class SlipDetector:
                     else:
                         since = self._below_since[c]
                         if since is None:
-                            self._below_since[c] = int(starts[k])
-                        elif int(ends[k]) - since >= self._hold_ns:
+                            self._below_since[c] = starts[i]
+                        elif ends[i] - since >= self._hold_ns:
                             self._close(c)
-            self._adapt_scale(k)
+            self._adapt_scale(k, rows)
             out.append((k, triggers, (self._on[0], self._on[1], self._on[2])))
+        rows.store_back(st, base, np.array(z2_out, dtype=float).reshape(m, 3))
         return out
 
-    def _adapt_scale(self, k: int) -> None:
+    def _adapt_scale(self, k: int, rows: _RowLists) -> None:
         """Fold step ``k - delay`` into the encoder scales and noise levels if slip-free.
 
         Ratio ``c_w = sum |g| / sum(sign(g) e)`` with exponential forgetting over
@@ -489,20 +559,24 @@ class SlipDetector:
         ``sum(g e) / sum(e^2)`` would), from steps old enough that every window containing
         them has been tested, outside any interval (open or closed) of that wheel.
         """
-        if self.config.scale_memory_m <= 0 and self.config.noise_memory_steps <= 0:
+        cfg = self.config
+        if cfg.scale_memory_m <= 0 and cfg.noise_memory_steps <= 0:
             return
-        st = self._store
-        delay_ns = max(self._scale_ns) + self._hold_ns
-        while self._adapt_next <= k and st["end"][k] - st["end"][self._adapt_next] > delay_ns:
+        lo = rows.lo
+        ends = rows.ends
+        delay_ns = self._longest_ns + self._hold_ns
+        end_k = ends[k - lo]
+        while self._adapt_next <= k and end_k - ends[self._adapt_next - lo] > delay_ns:
             j = self._adapt_next
+            i = j - lo
             self._adapt_next += 1
-            if not st["usable"][j]:
+            if not rows.usable[i]:
                 continue
-            n_long = int(max(self._scale_ns) / max(1, int(st["end"][j] - st["start"][j]))) + 1
-            if self.config.noise_memory_steps > 0:
-                beta = 1.0 / self.config.noise_memory_steps
+            n_long = int(self._longest_ns / max(1, ends[i] - rows.starts[i])) + 1
+            if cfg.noise_memory_steps > 0:
+                beta = 1.0 / cfg.noise_memory_steps
                 for c in (0, 1, 2):
-                    z = float(st["z2long"][j, c])
+                    z = rows.z2long[c][i]
                     if (
                         z == z
                         and not self._in_interval(c, j)
@@ -510,12 +584,13 @@ class SlipDetector:
                     ):
                         self._noise_mean[c] += beta * (z - self._noise_mean[c])
                         self._noise[c] = max(1.0, self._noise_mean[c])
-            for w in (0, 1):
-                if self.config.scale_memory_m <= 0 or self._in_interval(w, j):
+            if cfg.scale_memory_m <= 0:
+                continue
+            for w, e, g in ((0, rows.enc0[i], rows.gnd0[i]), (1, rows.enc1[i], rows.gnd1[i])):
+                if self._in_interval(w, j):
                     continue
-                e, g = float(st["enc"][j, w]), float(st["ground"][j, w])
                 sign = 1.0 if g >= 0 else -1.0
-                forget = math.exp(-abs(g) / self.config.scale_memory_m)
+                forget = math.exp(-abs(g) / cfg.scale_memory_m)
                 self._sg[w] = forget * self._sg[w] + abs(g)
                 self._se[w] = forget * self._se[w] + sign * e
                 if self._se[w] > 0:

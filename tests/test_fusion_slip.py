@@ -171,6 +171,23 @@ def test_streaming_in_blocks_equals_batch() -> None:
         assert x.mean_ratio == pytest.approx(y.mean_ratio, abs=1e-12)
 
 
+def test_vectorised_window_search_equals_the_step_by_step_one(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The detector finds every window's first step with one search per block; with stamps
+    # out of order it searches window by window instead. On ordered stamps both must give
+    # the very same statistics (same arithmetic), so force the second and compare.
+    import fusion.slip as slip_module
+
+    run, res = _detect(2, 60.0, True)
+    monkeypatch.setattr(slip_module, "_window_starts", lambda *args: None)
+    slow = detect_slip(run.steps, _wheel_steps(run), B)
+    assert len(res.intervals) > 0
+    assert slow.intervals == res.intervals
+    for key in ("z2_left", "z2_right", "z2_lateral", "slip_left_m", "slip_right_m"):
+        np.testing.assert_array_equal(slow.table[key], res.table[key])
+
+
 def test_small_sustained_slip_needs_the_long_windows() -> None:
     # 6 % slip over 1.2 s at low speed: invisible step by step under 1.2 mm ticks, found
     # once accumulated; with only the one-step window it is missed
