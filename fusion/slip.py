@@ -47,7 +47,7 @@ import numpy.typing as npt
 
 from calibration import kinematics, se2
 from calibration.errors import InputError
-from fusion.stats import chi2_isf, chi2_sf
+from fusion.stats import chi2_isf, chi2_sf_array
 from fusion.steps import MotionSteps, covariances_ok
 from fusion.wheels import WheelSteps
 
@@ -142,31 +142,40 @@ def contact_jacobian(motion: Array, wheelbase_m: float, *, h: float = 1e-6) -> A
     """``(n, 3, 3)`` Jacobian of ``(g_left, g_right, skid)`` in local coordinates of ``motion``.
 
     Central differences of :func:`calibration.kinematics.contact_distances` along
-    ``motion * Exp(+-h e_i)``: the foundation's definition, differentiated, not re-derived.
+    ``motion * Exp(+-h e_i)``: the foundation's definition, differentiated, not re-derived
+    (the six evaluations in one vectorised pass).
     """
     n = motion.shape[0]
-    J = np.empty((n, 3, 3))
+    d = np.zeros((6, n, 3))
     for i in range(3):
-        d = np.zeros((n, 3))
-        d[:, i] = h
-        plus = kinematics.contact_distances(se2.compose(motion, se2.expmap(d)), wheelbase_m)
-        minus = kinematics.contact_distances(se2.compose(motion, se2.expmap(-d)), wheelbase_m)
-        for r in range(3):
-            J[:, r, i] = (plus[r] - minus[r]) / (2.0 * h)
+        d[i, :, i] = h
+        d[3 + i, :, i] = -h
+    m = np.broadcast_to(motion[None], (6, n, 3)).reshape(-1, 3)
+    dist = kinematics.contact_distances(se2.compose(m, se2.expmap(d.reshape(-1, 3))), wheelbase_m)
+    J = np.empty((n, 3, 3))
+    for r in range(3):
+        v = np.asarray(dist[r]).reshape(6, n)
+        for i in range(3):
+            J[:, r, i] = (v[i] - v[3 + i]) / (2.0 * h)
     return J
 
 
-def measure(ext: MotionSteps, wheel: WheelSteps, wheelbase_m: float) -> SlipMeasurements:
+def measure(
+    ext: MotionSteps, wheel: WheelSteps, wheelbase_m: float, *, checked: bool = False
+) -> SlipMeasurements:
     """Per-step slip, skid, their variances and the joint Mahalanobis test (vectorised).
 
     A step is usable when it is valid, its motion and covariance are finite and the
-    covariance positive definite, and the wheels have data for it.
+    covariance positive definite, and the wheels have data for it. ``checked=True`` says
+    that every valid step of ``ext`` is known to pass those checks (screened input), so they
+    are not repeated.
     """
     n = len(ext)
     if len(wheel) != n:
         raise InputError(f"slip: {n} exteroceptive steps but {len(wheel)} wheel steps")
-    ok = ext.valid & wheel.has_data & np.all(np.isfinite(ext.motion), axis=1)
-    ok &= covariances_ok(ext.cov)
+    ok = ext.valid & wheel.has_data
+    if not checked:
+        ok &= np.all(np.isfinite(ext.motion), axis=1) & covariances_ok(ext.cov)
     nan2 = np.full((n, 2), np.nan)
     ground, slip, enc = nan2.copy(), nan2.copy(), nan2.copy()
     skid, path = np.full(n, np.nan), np.full(n, np.nan)
@@ -196,7 +205,7 @@ def measure(ext: MotionSteps, wheel: WheelSteps, wheelbase_m: float) -> SlipMeas
         C[:, 2, 2] += wheel.lateral_var_m2[idx]
         e = np.stack([slip[idx, 0], slip[idx, 1], -lat], axis=1)
         d2[idx] = np.einsum("ni,ni->n", e, np.linalg.solve(C, e[:, :, None])[:, :, 0])
-    p = np.array([chi2_sf(float(x), 3) if math.isfinite(x) else math.nan for x in d2])
+    p = chi2_sf_array(np.where(np.isfinite(d2), d2, np.nan), 3)
     return SlipMeasurements(
         ext.stamp_ns_start,
         ext.stamp_ns_end,
@@ -492,11 +501,18 @@ class SlipDetector:
                 offset = k - len(cum_s) + 1  # step index of cum_s[0]
                 full_long = int(0.9 * longest / dt)
                 floor = max(run_start, offset)
-                cs_hi, cv_hi = cum_s[k - offset], cum_v[k - offset]
-                qe_k = (qe0[i], qe1[i])
+                hs0, hs1, hs2 = cum_s[k - offset]
+                hv0, hv1, hv2 = cum_v[k - offset]
+                qe_0, qe_1 = qe0[i], qe1[i]
+                n0, n1, n2 = noise
+                st0 = st1 = st2 = math.nan
+                bw0 = bw1 = bw2 = 1
+                row = first_rows[k - base] if first_rows is not None else None
+                # the three channels written out (same operations, in the same order, as
+                # the definition in the module docstring)
                 for si, scale in enumerate(scales):
-                    if first_rows is not None:
-                        a = min(max(first_rows[k - base][si], floor), k)
+                    if row is not None:
+                        a = min(max(row[si], floor), k)
                     else:
                         a = floor + int(
                             np.searchsorted(all_starts[floor : k + 1], ends[i] - scale - 1)
@@ -506,23 +522,33 @@ class SlipDetector:
                     if w > n_run:
                         continue
                     if a - 1 - offset >= 0 and a > run_start:
-                        cs_lo, cv_lo = cum_s[a - 1 - offset], cum_v[a - 1 - offset]
+                        ls0, ls1, ls2 = cum_s[a - 1 - offset]
+                        lv0, lv1, lv2 = cum_v[a - 1 - offset]
                     else:
-                        cs_lo, cv_lo = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+                        ls0 = ls1 = ls2 = lv0 = lv1 = lv2 = 0.0
                     ia = a - lo
-                    qs_a = (qs0[ia], qs1[ia])
-                    for c in range(3):
-                        num = cs_hi[c] - cs_lo[c]
-                        den = cv_hi[c] - cv_lo[c]
-                        if c < 2:
-                            den += qs_a[c] + qe_k[c]
-                        z = num * num / den if den > 0 else 0.0
-                        if scale == longest and w >= full_long:
-                            zl[c][i] = z
-                        z /= noise[c]
-                        if not (z <= stat[c]):  # also replaces NaN
-                            stat[c] = z
-                            best_w[c] = w
+                    num = hs0 - ls0
+                    den = (hv0 - lv0) + (qs0[ia] + qe_0)
+                    z0 = num * num / den if den > 0 else 0.0
+                    num = hs1 - ls1
+                    den = (hv1 - lv1) + (qs1[ia] + qe_1)
+                    z1 = num * num / den if den > 0 else 0.0
+                    num = hs2 - ls2
+                    den = hv2 - lv2
+                    z2 = num * num / den if den > 0 else 0.0
+                    if scale == longest and w >= full_long:
+                        zl[0][i], zl[1][i], zl[2][i] = z0, z1, z2
+                    z0 /= n0
+                    z1 /= n1
+                    z2 /= n2
+                    if not (z0 <= st0):  # also replaces NaN
+                        st0, bw0 = z0, w
+                    if not (z1 <= st1):
+                        st1, bw1 = z1, w
+                    if not (z2 <= st2):
+                        st2, bw2 = z2, w
+                stat = [st0, st1, st2]
+                best_w = [bw0, bw1, bw2]
             z2_out.append(stat)
             for c in range(3):
                 sc = stat[c]
@@ -600,6 +626,8 @@ class SlipDetector:
         raw = self._open[channel]
         if raw is not None and step >= raw.first:
             return True
+        if not self._raw:
+            return False
         for r in reversed(self._raw):
             if r.channel == channel and r.first <= step <= r.last:
                 return True

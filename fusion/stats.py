@@ -33,6 +33,11 @@ def chi2_sf(x: float, dof: int) -> float:
     Exact closed form for integer ``dof`` (module docstring); ``1.0`` for ``x <= 0``.
     """
     _check_dof(dof)
+    return _sf(x, dof)
+
+
+def _sf(x: float, dof: int) -> float:
+    """:func:`chi2_sf` without the argument check."""
     if not x > 0.0:
         return 1.0
     if math.isinf(x):
@@ -57,13 +62,10 @@ def chi2_sf(x: float, dof: int) -> float:
 
 def chi2_sf_array(x: npt.ArrayLike, dof: int) -> Array:
     """:func:`chi2_sf` element-wise; NaN where ``x`` is NaN."""
+    _check_dof(dof)
     a = np.asarray(x, dtype=float)
-    out = np.full(a.shape, np.nan)
-    flat_in, flat_out = a.reshape(-1), out.reshape(-1)
-    for i, v in enumerate(flat_in):
-        if not math.isnan(v):
-            flat_out[i] = chi2_sf(float(v), dof)
-    return out
+    values = [math.nan if v != v else _sf(v, dof) for v in a.reshape(-1).tolist()]
+    return np.array(values, dtype=float).reshape(a.shape)
 
 
 def chi2_isf(p: float, dof: int) -> float:
