@@ -40,7 +40,7 @@ from datasets.trajectory import Trajectory
 from fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
 from fusion.smoother import Smoother
 from fusion.steps import InputProblems, MotionSteps, covariances_ok, motion_problem
-from fusion.wheels import WheelNoise, WheelOdometry, WheelSteps, wheel_motion_covariance
+from fusion.wheels import WheelNoise, WheelOdometry, wheel_motion_covariance
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -85,6 +85,41 @@ class _Rows:
         if not parts:
             return np.zeros((0, *shape), dtype=dtype)
         return np.concatenate(parts)
+
+
+class _RecentSteps:
+    """Per-step columns of the most recent steps, by step index (older ones dropped)."""
+
+    def __init__(self) -> None:
+        self.first = 0
+        self.cols: dict[str, npt.NDArray[Any]] = {}
+
+    def extend(self, start: int, **cols: npt.NDArray[Any]) -> None:
+        n = len(next(iter(self.cols.values()))) if self.cols else 0
+        if not self.cols:
+            self.first = start
+        elif start != self.first + n:
+            raise RuntimeError(f"fuser: step {start} does not follow step {self.first + n - 1}")
+        for k, v in cols.items():
+            old = self.cols.get(k)
+            self.cols[k] = v.copy() if old is None else np.concatenate([old, v])
+
+    def holds(self, step: int) -> bool:
+        n = len(next(iter(self.cols.values()))) if self.cols else 0
+        return self.first <= step < self.first + n
+
+    def get(self, key: str, step: int) -> Any:
+        return self.cols[key][step - self.first]
+
+    def take(self, key: str, steps: IntArray) -> npt.NDArray[Any]:
+        return self.cols[key][steps - self.first]
+
+    def keep_last(self, keep: int, *, longer_than: int) -> None:
+        n = len(next(iter(self.cols.values()))) if self.cols else 0
+        if n > longer_than:
+            for k, v in self.cols.items():
+                self.cols[k] = v[n - keep :].copy()
+            self.first += n - keep
 
 
 class Fuser:
@@ -161,9 +196,8 @@ class Fuser:
         self._rows = _Rows()
         self._n_input = 0
         self._last_end: int | None = None
-        # Recent wheel steps (for re-building down-weighted factors): step -> data.
-        self._wheel_data: dict[int, tuple[Array, Array, float, Array]] = {}
-        self._inflated: dict[int, set[int]] = {}
+        # Recent wheel steps (for re-building down-weighted factors), by step index.
+        self._recent = _RecentSteps()
         self.downweighted_steps = 0
         self._config = {
             "mode": mode,
@@ -250,6 +284,19 @@ class Fuser:
         eye = np.eye(3)
         last = self._last_end
         fine = np.isfinite(steps.motion).all(axis=1) & covariances_ok(steps.cov)
+        t0, t1 = steps.stamp_ns_start, steps.stamp_ns_end
+        if (
+            len(steps)
+            and (last is None or int(t0[0]) == last)
+            and bool(np.all(t1 > t0))
+            and bool(np.all(t0[1:] == t1[:-1]))
+            and bool(np.all(fine | ~steps.valid))
+        ):
+            # the usual block: contiguous, ordered, every valid step usable
+            self._block_index = np.arange(self._n_input, self._n_input + len(steps))
+            self._n_input += len(steps)
+            self._last_end = int(t1[-1])
+            return steps
         for i in range(len(steps)):
             k = self._n_input + i
             a, b = int(steps.stamp_ns_start[i]), int(steps.stamp_ns_end[i])
@@ -332,101 +379,102 @@ class Fuser:
                 f"step {k}: no wheel readings around {int(block.stamp_ns_start[j])}-"
                 f"{int(block.stamp_ns_end[j])} ns; exteroceptive factor only",
             )
-        meas = measure(block, wheel, self.wheels.wheelbase_m)
+        meas = measure(block, wheel, self.wheels.wheelbase_m, checked=True)
         decisions = self.detector.add(meas)
         if self.smoother.n_poses == 0:
             self.smoother.start(int(block.stamp_ns_start[0]), self._start_pose, self._start_cov)
-        iterator: Iterable[int] = range(n)
-        if self.progress and n > 2000:
+        has = wheel.has_data
+        # Channels slipping in each step of the block: on when the step was tested, or
+        # switched on by a later step of the block whose windows reach back over it. Earlier
+        # steps reached by a switch-on have their factors replaced (they are in the graph).
+        chans = np.zeros((n, 3), dtype=bool)
+        earlier: dict[int, set[int]] = {}
+        if self.reweight:
+            chans[:] = np.array([d[2] for d in decisions], dtype=bool).reshape(n, 3)
+            for _, triggers, _ in decisions:
+                for trig in triggers:
+                    lo = max(trig.first, base)
+                    if trig.last > lo:
+                        chans[lo - base : trig.last - base, trig.channel] = True
+                    for s in range(trig.first, min(trig.last, base)):
+                        earlier.setdefault(s, set()).add(trig.channel)
+            chans &= has[:, None]
+        wvar = wheel.var_m2
+        wm, wc = wheel.motion, wheel.cov
+        hit = np.flatnonzero(chans.any(axis=1))
+        if hit.size:
+            wm, wc = wm.copy(), wc.copy()
+            wm[hit], wc[hit] = self._wheel_cov(
+                wheel.ds_m[hit], wvar[hit], wheel.lateral_var_m2[hit], chans[hit]
+            )
+            self.downweighted_steps += int(hit.size)
+        if earlier:
+            self._inflate_earlier(earlier)
+        self._recent.extend(
+            base, ds=wheel.ds_m, var=wvar, lat=wheel.lateral_var_m2, chans=chans, has=has
+        )
+        # one call for the block (the smoother splits it into updates); in pieces behind a
+        # progress bar for large batch runs
+        piece = 1000 if self.progress and n > 2000 else n
+        starts: Iterable[int] = range(0, n, piece)
+        if piece < n:
             from tqdm import tqdm
 
-            iterator = tqdm(iterator, total=n, desc="fusion", unit="step", file=sys.stderr)
-        wvar = wheel.var_m2
-        for j in iterator:
-            step, triggers, on = decisions[j]
-            self._insert(step, j, block, wheel, wvar, on)
-            if self.reweight:
-                for trig in triggers:
-                    for s in range(trig.first, trig.last):
-                        self._inflate(s, trig.channel)
+            starts = tqdm(starts, desc="fusion", unit="kstep", file=sys.stderr)
+        for i0 in starts:
+            sl = slice(i0, min(n, i0 + piece))
+            self.smoother.add_steps(
+                block.stamp_ns_end[sl],
+                ext_motion=block.motion[sl],
+                ext_cov=block.cov[sl],
+                ext_valid=block.valid[sl],
+                wheel_motion=wm[sl],
+                wheel_cov=wc[sl],
+                wheel_valid=has[sl],
+                validated=True,
+            )
         self._rows.add(
             input_index=self._block_index,
             wheel_motion=wheel.motion,
             ext_motion=np.where(block.valid[:, None], block.motion, np.nan),
         )
-        self._prune_wheel_data()
+        self._recent.keep_last(4096, longer_than=8192)
         if self._last_end is not None:
             # readings before the newest stamp are no longer needed: memory stays bounded
             self.odometry.forget_before(self._last_end)
 
-    def _wheel_cov(self, step: int) -> tuple[Array, Array]:
-        ds, var, lat, _ = self._wheel_data[step]
-        var = var.copy()
+    def _wheel_cov(
+        self, ds: Array, var: Array, lat: Array, chans: npt.NDArray[np.bool_]
+    ) -> tuple[Array, Array]:
+        """Wheel motions and covariances of steps with the slipping ``chans`` down-weighted:
+        a slipping wheel's distance variance (channels 0, 1) or the skid allowance (2)
+        multiplied by ``slip_variance_scale``."""
         scale = self.slip_variance_scale
-        for c in self._inflated.get(step, ()):
-            if c < 2:
-                var[c] *= scale
-            else:
-                lat = lat * scale
-        m, c_ = wheel_motion_covariance(
-            ds[None], var[None], np.array([lat]), self.wheels.wheelbase_m
-        )
-        return m[0], c_[0]
+        v = var * np.where(chans[:, :2], scale, 1.0)
+        la = lat * np.where(chans[:, 2], scale, 1.0)
+        return wheel_motion_covariance(ds, v, la, self.wheels.wheelbase_m)
 
-    def _insert(
-        self,
-        step: int,
-        j: int,
-        block: MotionSteps,
-        wheel: WheelSteps,
-        wvar: Array,
-        on: tuple[bool, ...],
-    ) -> None:
-        wm = wc = None
-        if wheel.has_data[j]:
-            self._wheel_data[step] = (
-                wheel.ds_m[j].copy(),
-                wvar[j].copy(),
-                float(wheel.lateral_var_m2[j]),
-                wheel.motion[j],
-            )
-            channels = {c for c in range(3) if on[c]} if self.reweight else set()
-            if channels:
-                self._inflated[step] = channels
+    def _inflate_earlier(self, earlier: dict[int, set[int]]) -> None:
+        """Down-weight the wheel factors of steps before the block on newly slipping channels."""
+        rec = self._recent
+        steps = [s for s in sorted(earlier) if rec.holds(s) and bool(rec.get("has", s))]
+        rows = []
+        for s in steps:
+            chans = rec.get("chans", s)
+            new = [c for c in earlier[s] if not chans[c]]
+            if not new:
+                continue
+            if not chans.any():
                 self.downweighted_steps += 1
-                wm, wc = self._wheel_cov(step)
-            else:
-                wm, wc = wheel.motion[j], wheel.cov[j]
-        em = ec = None
-        if block.valid[j]:
-            em, ec = block.motion[j], block.cov[j]
-        self.smoother.add_step(
-            int(block.stamp_ns_end[j]),
-            ext_motion=em,
-            ext_cov=ec,
-            wheel_motion=wm,
-            wheel_cov=wc,
-            validated=True,
+            chans[new] = True
+            rows.append(s)
+        if not rows:
+            return
+        idx = np.array(rows, dtype=np.int64)
+        m, c = self._wheel_cov(
+            rec.take("ds", idx), rec.take("var", idx), rec.take("lat", idx), rec.take("chans", idx)
         )
-
-    def _inflate(self, step: int, channel: int) -> None:
-        if step not in self._wheel_data:
-            return
-        chans = self._inflated.setdefault(step, set())
-        if channel in chans:
-            return
-        if not chans:
-            self.downweighted_steps += 1
-        chans.add(channel)
-        m, c = self._wheel_cov(step)
-        self.smoother.replace_wheel_factor(step, m, c)
-
-    def _prune_wheel_data(self) -> None:
-        keep_from = self.detector.n_steps - 4096
-        if len(self._wheel_data) > 8192:
-            for s in [s for s in self._wheel_data if s < keep_from]:
-                self._wheel_data.pop(s, None)
-                self._inflated.pop(s, None)
+        self.smoother.replace_wheel_factors(idx, m, c)
 
     # ------------------------------------------------------------------ absolute factors
 

@@ -45,9 +45,10 @@ import numpy as np
 import numpy.typing as npt
 from gtsam.symbol_shorthand import X
 
+from calibration import se2
 from calibration.errors import InputError, VisiodometryError
 from datasets.trajectory import Trajectory
-from fusion.steps import covariance_problem
+from fusion.steps import covariance_problem, covariances_ok
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -75,8 +76,44 @@ class _Growable:
         self.data[i] = value
         self.n = max(self.n, i + 1)
 
+    def set_rows(self, i: int, rows: npt.NDArray[Any]) -> None:
+        end = i + rows.shape[0]
+        if end > self.data.shape[0]:
+            new = np.empty((2 * end, *self.data.shape[1:]), dtype=self.data.dtype)
+            new[: self.n] = self.data[: self.n]
+            self.data = new
+        self.data[i:end] = rows
+        self.n = max(self.n, end)
+
     def view(self) -> npt.NDArray[Any]:
         return self.data[: self.n]
+
+
+class _Recent:
+    """Rows of consecutive indices ``first .. end - 1``; old rows are dropped in bulk."""
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        self.first = 0
+        self.rows = np.zeros((0, *shape))
+
+    @property
+    def end(self) -> int:
+        return self.first + self.rows.shape[0]
+
+    def put(self, i: int, rows: Array) -> None:
+        """Rows from index ``i`` on (anything held from ``i`` on is replaced)."""
+        self.rows = np.concatenate([self.rows[: max(0, i - self.first)], rows])
+
+    def get(self, i0: int, i1: int) -> Array:
+        return self.rows[i0 - self.first : i1 - self.first]
+
+    def set(self, i: int, row: Array) -> None:
+        self.rows[i - self.first] = row
+
+    def drop_before(self, i: int) -> None:
+        if i - self.first >= 512:
+            self.rows = self.rows[i - self.first :].copy()
+            self.first = i
 
 
 def _gaussian(cov: Array, what: str, *, check: bool = True) -> Any:
@@ -86,6 +123,108 @@ def _gaussian(cov: Array, what: str, *, check: bool = True) -> Any:
         if problem is not None:
             raise InputError(f"{what}: {problem}")
     return gtsam.noiseModel.Gaussian.Covariance(c)
+
+
+def _window_poses(values: Any, i0: int, i1: int) -> Array:
+    """Poses ``X(i0) .. X(i1 - 1)`` of ``values`` as ``(n, 3)``.
+
+    One bulk read when ``values`` holds exactly the poses ``X(first) .. X(last)`` for some
+    range (the fixed-lag window: iSAM2 keeps them in key order), else one read per pose.
+    """
+    n = int(values.size())
+    if n:
+        first = gtsam.Symbol(values.keys()[0]).index()
+        last = first + n - 1
+        if first <= i0 and i1 - 1 <= last and values.exists(X(last)):
+            rows: Array = gtsam.utilities.extractPose2(values)
+            return np.array(rows[i0 - first : i1 - first])
+    return np.array(
+        [[p.x(), p.y(), p.theta()] for p in (values.atPose2(X(i)) for i in range(i0, i1))]
+    )
+
+
+def _fused_steps(
+    em: Array,
+    info_e: Array,
+    ev: npt.NDArray[np.bool_],
+    wm: Array,
+    info_w: Array,
+    wv: npt.NDArray[np.bool_],
+) -> Array:
+    """``(n, 3)`` relative motions that best fit both factors of each step (one Gauss-Newton
+    step from the exteroceptive motion ``e``: ``e * Exp(-(W_e + W_w)^-1 W_w Log(w^-1 e))``);
+    a step's only motion where it has one."""
+    out = np.where(ev[:, None], em, wm)
+    both = np.flatnonzero(ev & wv)
+    if both.size:
+        e, w = em[both], wm[both]
+        r = se2.logmap(se2.between(w, e))
+        xi = -np.linalg.solve(info_e[both] + info_w[both], (info_w[both] @ r[:, :, None]))
+        out[both] = se2.compose(e, se2.expmap(xi[:, :, 0]))
+    fused: Array = out
+    return fused
+
+
+_H = 1e-6
+# Exp(+h e_i) then Exp(-h e_i), i = x, y, theta: the steps of local_jacobian's differences
+_PROBES = se2.expmap(np.concatenate([_H * np.eye(3), -_H * np.eye(3)]))
+
+
+def local_jacobian(error_pose: Array) -> Array:
+    """``(n, 3, 3)`` derivative of ``Log(E Exp(d))`` in ``d`` at ``d = 0``, for ``E =
+    Exp(e)`` given as poses ``(n, 3)``.
+
+    The Jacobian of ``BetweenFactorPose2``'s error ``e = Log(z^-1 x_i^-1 x_j)`` in the local
+    coordinates of ``x_j`` (GTSAM includes it; it is the identity only at zero error).
+    Central differences of :mod:`calibration.se2`'s exact maps (accurate to about 1e-10),
+    all six evaluations in one vectorised pass.
+    """
+    n = error_pose.shape[0]
+    E = np.broadcast_to(error_pose[None], (6, n, 3)).reshape(-1, 3)
+    D = np.broadcast_to(_PROBES[:, None], (6, n, 3)).reshape(-1, 3)
+    log = se2.logmap(se2.compose(E, D)).reshape(6, n, 3)
+    out: Array = np.transpose((log[:3] - log[3:]) / (2.0 * _H), (1, 2, 0))
+    return out
+
+
+def chain_covariances(
+    base_cov: Array, lin_poses: Array, factors: list[tuple[Array, Array]]
+) -> Array:
+    """Marginal covariances along a chain of relative factors, from the first pose's.
+
+    ``lin_poses`` ``(m + 1, 3)`` are the linearisation points of poses ``0 .. m`` and
+    ``base_cov`` the marginal covariance of pose 0, in GTSAM's local coordinates;
+    ``factors`` holds, per kind of ``BetweenFactorPose2`` between consecutive poses, the
+    measurements ``(m, 3)`` (NaN where a step has none) and their information ``(m, 3, 3)``
+    (zero where none) as the factors' noise models hold it (``model.information()``: not
+    always the inverse of the covariance given, since ``Gaussian.Covariance`` takes a matrix
+    whose off-diagonal entries are all below 1e-9 for a diagonal one).
+
+    Linearised at ``x``, a factor with error ``e = Log(z^-1 h)``, ``h = between(x_k, x_k+1)``,
+    constrains ``J (d_k+1 - A_k d_k)`` with ``A_k = Ad(h^-1)`` and ``J`` =
+    :func:`local_jacobian` at ``e``. Later factors carry no information about earlier poses,
+    so ``S_k+1 = A_k S_k A_k^T + Q_k`` with ``Q_k^-1 = sum_f J_f^T W_f J_f``: iSAM2's
+    ``marginalCovariance`` of the same linear system, in closed form. Vectorised in the frame
+    of pose 0: with ``G_k = Ad(between(x_0, x_k))`` (so ``A_k = G_k+1^-1 G_k``),
+    ``S_k = G_k^-1 (S_0 + sum_{j < k} G_j+1 Q_j G_j+1^T) G_k^-T``. Returns ``(m, 3, 3)`` for
+    poses ``1 .. m``.
+    """
+    step = se2.between(lin_poses[:-1], lin_poses[1:])
+    m = step.shape[0]
+    z = np.concatenate([f[0] for f in factors])
+    w = np.concatenate([f[1] for f in factors])
+    used = np.asarray(np.isfinite(z).all(axis=1))
+    hx = np.tile(step, (len(factors), 1))
+    J = local_jacobian(se2.between(np.where(used[:, None], z, hx), hx))
+    info = np.einsum("nji,njk,nkl->nil", J, w, J).reshape(len(factors), m, 3, 3).sum(axis=0)
+    Q = np.linalg.inv(info)
+    rel = se2.between(lin_poses[:1], lin_poses[1:])
+    G = se2.adjoint(rel)
+    acc = base_cov[None] + np.cumsum(np.einsum("nij,njk,nlk->nil", G, Q, G), axis=0)
+    Gi = se2.adjoint(se2.inverse(rel))
+    cov = np.einsum("nij,njk,nlk->nil", Gi, acc, Gi)
+    out: Array = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
+    return out
 
 
 @dataclass(frozen=True)
@@ -164,6 +303,11 @@ class Smoother:
         self._n_poses = 0
         self._last_pose = gtsam.Pose2()
         self._wheel_factor: dict[int, int] = {}  # step -> factor index
+        # fixed_lag: information of each step's factors, for the covariances of new poses
+        self._ext_z = _Recent((3,))
+        self._ext_info = _Recent((3, 3))
+        self._wheel_z = _Recent((3,))
+        self._wheel_info = _Recent((3, 3))
         self._oldest_kept = 0
         self.replaced = 0
 
@@ -197,8 +341,10 @@ class Smoother:
         self._t0_ns = int(stamp_ns)
         self._update(g, v, {X(0): 0.0}, [])
         self._n_poses = 1
-        self._last_pose = gtsam.Pose2(*p)
-        self._record(0, int(stamp_ns))
+        self._stamps.set(0, int(stamp_ns))
+        self._poses.set(0, self.estimate(0))
+        self._covs.set(0, self.marginal_covariance(0) if self._lag is not None else np.nan)
+        self._last_pose = gtsam.Pose2(*self._poses.data[0])
 
     def _kernel(self, model: Any) -> Any:
         if self.wheel_kernel is None:
@@ -228,50 +374,187 @@ class Smoother:
         wheel motion without one). ``validated=True`` skips the covariance checks (for
         callers that screened their input already).
         """
+        nan3, eye = np.full((1, 3), np.nan), np.eye(3)[None]
+        has_ext, has_wheel = ext_motion is not None, wheel_motion is not None
+        return self.add_steps(
+            [stamp_ns_end],
+            ext_motion=np.asarray(ext_motion, dtype=float).reshape(1, 3) if has_ext else nan3,
+            ext_cov=np.asarray(ext_cov, dtype=float).reshape(1, 3, 3) if has_ext else eye,
+            ext_valid=[has_ext],
+            wheel_motion=np.asarray(wheel_motion, dtype=float).reshape(1, 3) if has_wheel else nan3,
+            wheel_cov=np.asarray(wheel_cov, dtype=float).reshape(1, 3, 3) if has_wheel else eye,
+            wheel_valid=[has_wheel],
+            validated=validated,
+        )
+
+    def add_steps(
+        self,
+        stamps_ns_end: npt.ArrayLike,
+        *,
+        ext_motion: npt.ArrayLike,
+        ext_cov: npt.ArrayLike,
+        ext_valid: npt.ArrayLike,
+        wheel_motion: npt.ArrayLike,
+        wheel_cov: npt.ArrayLike,
+        wheel_valid: npt.ArrayLike,
+        validated: bool = False,
+    ) -> int:
+        """Add ``n`` poses in a row, as ``n`` calls of :meth:`add_step` would, but with one
+        smoother update per stretch of poses; returns the index of the first new step.
+
+        Step ``k`` of the block ends at ``stamps_ns_end[k]``; its exteroceptive factor is
+        ``(ext_motion[k], ext_cov[k])`` where ``ext_valid[k]``, its wheel factor
+        ``(wheel_motion[k], wheel_cov[k])`` where ``wheel_valid[k]`` (rows that are not used
+        may hold anything). New poses are initialised by composing the newest estimate with
+        each step's exteroceptive motion (or wheel motion without one). ``fixed_lag``: one
+        update per stretch shorter than ``0.8 lag_s`` (so that none of its poses is
+        marginalised before it is recorded); ``full``: one update.
+
+        The result differs from single steps only by iSAM2's relinearisation noise (each
+        update takes one Gauss-Newton step from different linearisation points): measured
+        about 1e-10 m and a relative 1e-6 in the covariances.
+        """
+        t = np.asarray(stamps_ns_end)
+        if t.ndim != 1 or not (t.dtype.kind in "iu" or t.size == 0):
+            raise InputError("smoother: stamps_ns_end must be a 1-D integer array (nanoseconds)")
+        t = t.astype(np.int64)
+        n = t.size
+        em = np.asarray(ext_motion, dtype=float)
+        ec = np.asarray(ext_cov, dtype=float)
+        ev = np.asarray(ext_valid, dtype=bool)
+        wm = np.asarray(wheel_motion, dtype=float)
+        wc = np.asarray(wheel_cov, dtype=float)
+        wv = np.asarray(wheel_valid, dtype=bool)
+        if not (
+            em.shape == wm.shape == (n, 3)
+            and ec.shape == wc.shape == (n, 3, 3)
+            and ev.shape == wv.shape == (n,)
+        ):
+            raise InputError(
+                f"smoother: {n} steps need motions (n, 3), covariances (n, 3, 3) and flags "
+                f"(n,); got {em.shape}, {ec.shape}, {ev.shape}, {wm.shape}, {wc.shape}, "
+                f"{wv.shape}"
+            )
         if not self._n_poses:
             raise InputError("smoother: call start() before add_step()")
-        last = self.last_stamp_ns
-        if last is not None and stamp_ns_end <= last:
+        k0 = self._n_poses - 1  # step index of the first new step, from pose k0 to k0 + 1
+        if n == 0:
+            return k0
+        prev = np.concatenate([[self._stamps.data[k0]], t[:-1]])
+        late = np.flatnonzero(t <= prev)
+        if late.size:
+            j = int(late[0])
             raise InputError(
-                f"smoother: step {self._n_poses - 1} ends at {stamp_ns_end} ns, not after the "
-                f"previous pose at {last} ns"
+                f"smoother: step {k0 + j} ends at {int(t[j])} ns, not after the previous pose "
+                f"at {int(prev[j])} ns"
             )
-        k = self._n_poses - 1  # step index, from pose k to pose k + 1
+        neither = np.flatnonzero(~ev & ~wv)
+        if neither.size:
+            raise InputError(
+                f"step {k0 + int(neither[0])}: neither an exteroceptive motion nor wheel data"
+            )
+        if not validated:
+            for flags, cov, what in ((ev, ec, "covariance"), (wv, wc, "wheel covariance")):
+                rows = np.flatnonzero(flags)
+                bad = rows[~covariances_ok(cov[rows])] if rows.size else rows
+                if bad.size:
+                    j = int(bad[0])
+                    raise InputError(
+                        f"step {k0 + j} {what}: {covariance_problem(cov[j]) or 'not usable'}"
+                    )
+        t0 = int(self._t0_ns or 0)
+        t_s = (t - t0) * 1e-9
+        i = 0
+        while i < n:
+            j = n
+            if self._lag is not None:
+                # a stretch shorter than the lag: its first pose is not marginalised by its
+                # own update (that pose and the one before it are needed to record it)
+                newest = (int(self._stamps.data[self._n_poses - 1]) - t0) * 1e-9
+                j = int(np.searchsorted(t_s, newest + 0.8 * self.lag_s, side="right"))
+                j = min(n, max(j, i + 1))
+            self._add_stretch(
+                t[i:j], t_s[i:j], em[i:j], ec[i:j], ev[i:j], wm[i:j], wc[i:j], wv[i:j]
+            )
+            i = j
+        return k0
+
+    def _add_stretch(
+        self,
+        t: IntArray,
+        t_s: Array,
+        em: Array,
+        ec: Array,
+        ev: npt.NDArray[np.bool_],
+        wm: Array,
+        wc: Array,
+        wv: npt.NDArray[np.bool_],
+    ) -> None:
+        """One update adding the poses at ``t`` (``add_steps`` checked everything).
+
+        Pose ``k + 1`` is initialised as :meth:`add_step` would, at the estimate of pose ``k``
+        composed with the step's exteroceptive motion (else its wheel motion), where the
+        estimate of pose ``k`` is predicted by composing the steps' fused motions (the
+        information-weighted mean of the two: what iSAM2 finds for a pose that nothing
+        follows yet). So the linearisation points are those of single steps but for
+        second-order terms.
+        """
+        base = self._n_poses - 1
+        n = t.size
+        Covariance = gtsam.noiseModel.Gaussian.Covariance
+        ev_l, wv_l = ev.tolist(), wv.tolist()
+        ext_models = [Covariance(ec[r]) if ev_l[r] else None for r in range(n)]
+        wheel_models = [Covariance(wc[r]) if wv_l[r] else None for r in range(n)]
+        # each factor's information as GTSAM holds it (it may differ from the inverse of the
+        # covariance given, see chain_covariances)
+        info_e = np.zeros((n, 3, 3))
+        info_w = np.zeros((n, 3, 3))
+        for r in range(n):
+            me, mw = ext_models[r], wheel_models[r]
+            if me is not None:
+                info_e[r] = me.information()
+            if mw is not None:
+                info_w[r] = mw.information()
+        fused = _fused_steps(em, info_e, ev, wm, info_w, wv)
         g = gtsam.NonlinearFactorGraph()
-        guess = None
-        has_wheel = wheel_motion is not None
-        if ext_motion is not None:
-            m = np.asarray(ext_motion, dtype=float)
-            model = _gaussian(
-                np.asarray(ext_cov, dtype=float), f"step {k} covariance", check=not validated
-            )
-            g.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), gtsam.Pose2(*m), model))
-            guess = gtsam.Pose2(*m)
-        if has_wheel:
-            wm = np.asarray(wheel_motion, dtype=float)
-            model = self._kernel(
-                _gaussian(
-                    np.asarray(wheel_cov, dtype=float),
-                    f"step {k} wheel covariance",
-                    check=not validated,
-                )
-            )
-            g.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), gtsam.Pose2(*wm), model))
-            if guess is None:
-                guess = gtsam.Pose2(*wm)
-        if guess is None:
-            raise InputError(f"step {k}: neither an exteroceptive motion nor wheel data")
         v = gtsam.Values()
-        init = self._last_pose.compose(guess)
-        v.insert(X(k + 1), init)
-        t = (int(stamp_ns_end) - int(self._t0_ns or 0)) * 1e-9
-        result = self._update(g, v, {X(k + 1): t}, [])
-        if has_wheel:
-            self._wheel_factor[k] = int(result.getNewFactorsIndices()[g.size() - 1])
-        self._n_poses += 1
-        self._record(k + 1, int(stamp_ns_end))
+        stamps: dict[int, float] = {}
+        wheel_slots: list[tuple[int, int]] = []
+        pose = self._last_pose
+        Between, Pose2 = gtsam.BetweenFactorPose2, gtsam.Pose2
+        em_l, wm_l, f_l, t_l = em.tolist(), wm.tolist(), fused.tolist(), t_s.tolist()
+        for r in range(n):
+            k = base + r
+            me, mw = ext_models[r], wheel_models[r]
+            ext = wheel = None
+            if me is not None:
+                ext = Pose2(*em_l[r])
+                g.add(Between(X(k), X(k + 1), ext, me))
+            if mw is not None:
+                wheel = Pose2(*wm_l[r])
+                wheel_slots.append((k, g.size()))
+                g.add(Between(X(k), X(k + 1), wheel, self._kernel(mw)))
+            guess = ext if ext is not None else wheel
+            if guess is None:  # pragma: no cover - add_steps rejects such steps
+                raise RuntimeError(f"step {k}: no factor")
+            v.insert(X(k + 1), pose2=pose.compose(guess))
+            pose = pose.compose(Pose2(*f_l[r]))
+            stamps[X(k + 1)] = t_l[r]
+        if self._lag is not None:
+            self._ext_z.put(base, np.where(ev[:, None], em, np.nan))
+            self._ext_info.put(base, info_e)
+            self._wheel_z.put(base, np.where(wv[:, None], wm, np.nan))
+            self._wheel_info.put(base, info_w)
+        result = self._update(g, v, stamps, [])
+        if wheel_slots:
+            new = result.getNewFactorsIndices()
+            for k, slot in wheel_slots:
+                self._wheel_factor[k] = int(new[slot])
+        for r in range(t.size):
+            self._stamps.set(base + 1 + r, int(t[r]))
+        self._n_poses += t.size
+        self._record_from(base)
         self._prune()
-        return k
 
     def replace_wheel_factor(self, step: int, motion: npt.ArrayLike, cov: npt.ArrayLike) -> bool:
         """Swap step ``step``'s wheel factor for one with ``(motion, cov)``.
@@ -279,25 +562,54 @@ class Smoother:
         Used to down-weight a slipping wheel after the detector has seen the slip. Returns
         False when the step has no wheel factor or has left the fixed-lag window.
         """
-        old = self._wheel_factor.get(step)
-        if old is None or (self.mode == "fixed_lag" and step < self._oldest_kept):
-            return False
+        return bool(
+            self.replace_wheel_factors(
+                [step],
+                np.asarray(motion, dtype=float).reshape(1, 3),
+                np.asarray(cov, dtype=float).reshape(1, 3, 3),
+            )[0]
+        )
+
+    def replace_wheel_factors(
+        self, steps: npt.ArrayLike, motions: npt.ArrayLike, covs: npt.ArrayLike
+    ) -> npt.NDArray[np.bool_]:
+        """:meth:`replace_wheel_factor` for several steps in one update; per step whether
+        its factor was replaced."""
+        s = np.asarray(steps, dtype=np.int64).reshape(-1)
+        m = np.asarray(motions, dtype=float).reshape(-1, 3)
+        c = np.asarray(covs, dtype=float).reshape(-1, 3, 3)
+        if not (m.shape[0] == c.shape[0] == s.size):
+            raise InputError("smoother: replacements need one motion and covariance per step")
+        done = np.zeros(s.size, dtype=bool)
         g = gtsam.NonlinearFactorGraph()
-        model = self._kernel(
-            _gaussian(np.asarray(cov, dtype=float), f"step {step} wheel covariance")
-        )
-        g.add(
-            gtsam.BetweenFactorPose2(
-                X(step), X(step + 1), gtsam.Pose2(*np.asarray(motion, dtype=float)), model
+        remove: list[int] = []
+        infos: list[Array] = []
+        for r, step in enumerate(s.tolist()):
+            old = self._wheel_factor.get(step)
+            if old is None or (self.mode == "fixed_lag" and step < self._oldest_kept):
+                continue
+            model = _gaussian(c[r], f"step {step} wheel covariance")
+            infos.append(np.asarray(model.information()))
+            g.add(
+                gtsam.BetweenFactorPose2(
+                    X(step), X(step + 1), gtsam.Pose2(*m[r]), self._kernel(model)
+                )
             )
-        )
-        result = self._update(g, gtsam.Values(), {}, [old])
-        self._wheel_factor[step] = int(result.getNewFactorsIndices()[0])
-        self.replaced += 1
-        # Every pose after the step moves with it: re-read them.
-        for i in range(step + 1, self._n_poses):
-            self._record(i, int(self._stamps.data[i]))
-        return True
+            remove.append(old)
+            done[r] = True
+        if not remove:
+            return done
+        result = self._update(g, gtsam.Values(), {}, remove)
+        new = result.getNewFactorsIndices()
+        for slot, step in enumerate(s[done].tolist()):
+            self._wheel_factor[step] = int(new[slot])
+            if self._lag is not None:
+                self._wheel_z.set(step, m[done][slot])
+                self._wheel_info.set(step, infos[slot])
+        self.replaced += len(remove)
+        # Every pose after the first replaced step moves with it: re-read them.
+        self._record_from(int(s[done].min()))
+        return done
 
     def _update(self, g: Any, v: Any, stamps: dict[int, float], remove: list[int]) -> Any:
         try:
@@ -331,14 +643,44 @@ class Smoother:
                 break
             self._wheel_factor.pop(self._oldest_kept, None)
             self._oldest_kept += 1
+        for store in (self._ext_z, self._ext_info, self._wheel_z, self._wheel_info):
+            store.drop_before(self._oldest_kept)
 
-    def _record(self, i: int, stamp_ns: int) -> None:
-        pose = self.estimate(i)
-        self._stamps.set(i, stamp_ns)
-        self._poses.set(i, pose)
-        self._covs.set(i, self.marginal_covariance(i))
-        if i == self._n_poses - 1 or i == self._n_poses:
-            self._last_pose = gtsam.Pose2(*pose)
+    def _record_from(self, anchor: int) -> None:
+        """Record the estimates and marginal covariances of poses ``anchor + 1 ..`` (newest).
+
+        ``fixed_lag``: the estimates in one read of the window; the covariances (more than
+        one pose) by propagating the anchor's marginal through the steps' factors
+        (:func:`chain_covariances`, the very linear system iSAM2 holds), else as iSAM2's
+        ``marginalCovariance`` of each pose (one pose, or robust wheel factors, whose
+        weights depend on the residuals). ``full``: estimates only (:meth:`trajectory`
+        computes every marginal from the whole graph at the end).
+        """
+        last = self._n_poses - 1
+        m = last - anchor
+        if m <= 0:
+            return
+        if self._lag is None:
+            poses = np.array([self.estimate(i) for i in range(anchor + 1, last + 1)])
+            covs = np.full((m, 3, 3), np.nan)
+        else:
+            poses = _window_poses(self._lag.calculateEstimate(), anchor + 1, last + 1)
+            if m == 1 or self.wheel_kernel is not None:
+                covs = np.array(
+                    [self._lag.marginalCovariance(X(i)) for i in range(anchor + 1, last + 1)]
+                )
+            else:
+                covs = chain_covariances(
+                    self._covs.data[anchor],
+                    _window_poses(self._lag.getLinearizationPoint(), anchor, last + 1),
+                    [
+                        (self._ext_z.get(anchor, last), self._ext_info.get(anchor, last)),
+                        (self._wheel_z.get(anchor, last), self._wheel_info.get(anchor, last)),
+                    ],
+                )
+        self._poses.set_rows(anchor + 1, poses)
+        self._covs.set_rows(anchor + 1, covs)
+        self._last_pose = gtsam.Pose2(*poses[-1])
 
     # ------------------------------------------------------------------ queries
 
