@@ -1,13 +1,15 @@
 """Streaming fusion: wheel odometry, slip detection and the smoother, wired together.
 
-Per exteroceptive step: the wheel odometry between its stamps (:mod:`fusion.wheels`), the
-slip measurements and detector (:mod:`fusion.slip`), then the smoother (:mod:`fusion.smoother`)
-gets the exteroceptive factor (when valid) and the wheel factor. A wheel factor whose wheel
-the detector finds slipping is down-weighted: the slipping wheel's distance variance (or the
-skid allowance, for lateral skid) is multiplied by ``slip_variance_scale``, so the factor
-keeps the other wheel's information and stops pulling the estimate with the slipping one.
-When a channel switches on, the wheel factors of the steps it covers retroactively are
-replaced at once; the steps after it enter the graph already down-weighted.
+Per block of exteroceptive steps (vectorised): the wheel odometry between their stamps
+(:mod:`fusion.wheels`), the slip measurements and detector (:mod:`fusion.slip`), then the
+smoother (:mod:`fusion.smoother`) gets each step's exteroceptive factor (when valid) and
+wheel factor, in one update per stretch of poses. A wheel factor whose wheel the detector
+finds slipping is down-weighted: the slipping wheel's distance variance (or the skid
+allowance, for lateral skid) is multiplied by ``slip_variance_scale``, so the factor keeps
+the other wheel's information and stops pulling the estimate with the slipping one. When a
+channel switches on, it covers the steps of its window retroactively: those of the same
+block enter the graph already down-weighted, as do the steps after it while the channel is
+on; the wheel factors of covered steps of earlier blocks are replaced at once.
 
 Bad input (skipped and counted in ``problems``, or with ``strict=True`` an
 :class:`calibration.errors.InputError` naming the step):
@@ -55,8 +57,10 @@ class FusionResult:
     :meth:`fusion.slip.SlipDetector.step_table` plus ``input_index``, the index of the input
     step, -1 for bridging steps); ``wheel_motion`` and ``ext_motion`` ``(n, 3)`` per-step
     motions (NaN where missing) for wheel-only and exteroceptive-only comparisons;
-    ``problems``: skipped or degraded input; ``replaced_factors``: wheel factors
-    down-weighted after the fact.
+    ``problems``: skipped or degraded input; ``replaced_factors``: wheel factors replaced in
+    the graph to down-weight them after the fact (those of steps of an earlier block than
+    the switch-on; within a block they enter down-weighted); ``downweighted_steps``: steps
+    whose wheel factor is down-weighted.
     """
 
     trajectory: Trajectory
@@ -147,9 +151,10 @@ class Fuser:
         Show a progress bar (stderr) for large blocks of steps.
     block_steps
         :meth:`add_step` collects this many steps before processing them together (the
-        vectorised wheel and slip computations cost about the same for 1 or 32 steps);
-        every query (:meth:`estimate`, :meth:`marginal_covariance`, :meth:`result`) first
-        processes what is pending, so answers are always current.
+        vectorised wheel and slip computations and a smoother update cost about the same
+        for 1 or 32 steps); every query (:meth:`estimate`, :meth:`marginal_covariance`,
+        :meth:`result`) first processes what is pending, so answers are always current.
+        :meth:`add_steps` processes its block at once.
     """
 
     def __init__(

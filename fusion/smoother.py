@@ -5,7 +5,14 @@ end), a prior on the first; per step a wheel factor and, when the step is valid,
 exteroceptive factor between consecutive poses; optional absolute factors (a prior on a
 pose, a relative pose between any two such as the paper's surveyed start-to-end pose, a
 return-to-start constraint). Noise models are the steps' covariances in GTSAM's local
-coordinates (``gtsam.noiseModel.Gaussian.Covariance``).
+coordinates (``gtsam.noiseModel.Gaussian.Covariance``, which takes a covariance whose
+off-diagonal entries are all below 1e-9 in magnitude for a diagonal one: visiodometry-grade
+covariances, entries of 1e-13 to 1e-11, lose their correlations there).
+
+Poses come one at a time (:meth:`Smoother.add_step`, one iSAM2 update each) or in blocks
+(:meth:`Smoother.add_steps`, one update per stretch: what the applications use; the same
+chain to iSAM2's relinearisation noise, measured 4e-10 m and 1e-9 relative in the
+covariances).
 
 Two modes:
 
@@ -15,13 +22,18 @@ Two modes:
     the run. Each pose's estimate and marginal covariance are recorded when it is added (and
     re-read if a factor touching it is later replaced): on a chain of relative factors,
     later relative measurements each bring a new unknown and carry no information about
-    earlier poses, so this filtering marginal *is* the smoothed one. Absolute factors that
-    reach outside the window are not possible here.
+    earlier poses, so this filtering marginal *is* the smoothed one. The covariances of a
+    stretch are propagated from the marginal of the pose before it through the steps'
+    factors in closed form (:func:`chain_covariances`: the linear system iSAM2 holds, equal
+    to its ``marginalCovariance`` to 1e-10, at a fraction of the cost). Absolute factors
+    that reach outside the window are not possible here.
 ``full``
     Plain iSAM2 over the whole graph: absolute factors anywhere, the batch
-    Levenberg-Marquardt solve of the same graph (:meth:`Smoother.solve_batch`). Per-step
-    cost grows with the length of the run (measured: ~8,000 poses/s at 5,000 poses falling
-    to ~900 poses/s at 20,000), so it is meant for runs of up to some 10^4 poses.
+    Levenberg-Marquardt solve of the same graph (:meth:`Smoother.solve_batch`); marginals
+    are computed from the whole graph at the end (:meth:`Smoother.trajectory`). Per-step
+    cost grows with the length of the run (measured on a chain with both factors per
+    step: one pose per update ~1,300 poses/s at 5,000 poses, ~370 at 20,000; in blocks of
+    128 ~37,000 and ~29,000), so it is meant for runs of up to some 10^4 to 10^5 poses.
 
 Factorisation: QR by default. GTSAM's default Cholesky forms the information matrix, which
 squares the condition number of the whitened Jacobian; on a straight chain the lateral
@@ -94,25 +106,30 @@ class _Recent:
 
     def __init__(self, shape: tuple[int, ...]) -> None:
         self.first = 0
-        self.rows = np.zeros((0, *shape))
-
-    @property
-    def end(self) -> int:
-        return self.first + self.rows.shape[0]
+        self.end = 0
+        self.buf = np.zeros((256, *shape))
 
     def put(self, i: int, rows: Array) -> None:
         """Rows from index ``i`` on (anything held from ``i`` on is replaced)."""
-        self.rows = np.concatenate([self.rows[: max(0, i - self.first)], rows])
+        lo = max(0, i - self.first)
+        hi = lo + rows.shape[0]
+        if hi > self.buf.shape[0]:
+            new = np.zeros((2 * hi, *self.buf.shape[1:]))
+            new[:lo] = self.buf[:lo]
+            self.buf = new
+        self.buf[lo:hi] = rows
+        self.end = self.first + hi
 
     def get(self, i0: int, i1: int) -> Array:
-        return self.rows[i0 - self.first : i1 - self.first]
+        return self.buf[i0 - self.first : i1 - self.first]
 
     def set(self, i: int, row: Array) -> None:
-        self.rows[i - self.first] = row
+        self.buf[i - self.first] = row
 
     def drop_before(self, i: int) -> None:
-        if i - self.first >= 512:
-            self.rows = self.rows[i - self.first :].copy()
+        n = self.end - i
+        if i - self.first >= 512 and n >= 0:
+            self.buf[:n] = self.buf[i - self.first : self.end - self.first].copy()
             self.first = i
 
 
@@ -216,13 +233,13 @@ def chain_covariances(
     used = np.asarray(np.isfinite(z).all(axis=1))
     hx = np.tile(step, (len(factors), 1))
     J = local_jacobian(se2.between(np.where(used[:, None], z, hx), hx))
-    info = np.einsum("nji,njk,nkl->nil", J, w, J).reshape(len(factors), m, 3, 3).sum(axis=0)
+    info = (np.transpose(J, (0, 2, 1)) @ w @ J).reshape(len(factors), m, 3, 3).sum(axis=0)
     Q = np.linalg.inv(info)
     rel = se2.between(lin_poses[:1], lin_poses[1:])
     G = se2.adjoint(rel)
-    acc = base_cov[None] + np.cumsum(np.einsum("nij,njk,nlk->nil", G, Q, G), axis=0)
+    acc = base_cov[None] + np.cumsum(G @ Q @ np.transpose(G, (0, 2, 1)), axis=0)
     Gi = se2.adjoint(se2.inverse(rel))
-    cov = np.einsum("nij,njk,nlk->nil", Gi, acc, Gi)
+    cov = Gi @ acc @ np.transpose(Gi, (0, 2, 1))
     out: Array = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
     return out
 
@@ -374,18 +391,56 @@ class Smoother:
         wheel motion without one). ``validated=True`` skips the covariance checks (for
         callers that screened their input already).
         """
-        nan3, eye = np.full((1, 3), np.nan), np.eye(3)[None]
-        has_ext, has_wheel = ext_motion is not None, wheel_motion is not None
-        return self.add_steps(
-            [stamp_ns_end],
-            ext_motion=np.asarray(ext_motion, dtype=float).reshape(1, 3) if has_ext else nan3,
-            ext_cov=np.asarray(ext_cov, dtype=float).reshape(1, 3, 3) if has_ext else eye,
-            ext_valid=[has_ext],
-            wheel_motion=np.asarray(wheel_motion, dtype=float).reshape(1, 3) if has_wheel else nan3,
-            wheel_cov=np.asarray(wheel_cov, dtype=float).reshape(1, 3, 3) if has_wheel else eye,
-            wheel_valid=[has_wheel],
-            validated=validated,
-        )
+        # One pose: :meth:`add_steps`'s work without its array handling (a single step is
+        # latency-bound).
+        if not self._n_poses:
+            raise InputError("smoother: call start() before add_step()")
+        k = self._n_poses - 1  # step index, from pose k to pose k + 1
+        last = int(self._stamps.data[k])
+        if stamp_ns_end <= last:
+            raise InputError(
+                f"smoother: step {k} ends at {stamp_ns_end} ns, not after the previous pose "
+                f"at {last} ns"
+            )
+        if ext_motion is None and wheel_motion is None:
+            raise InputError(f"step {k}: neither an exteroceptive motion nor wheel data")
+        g = gtsam.NonlinearFactorGraph()
+        nan3, zero = np.full((1, 3), np.nan), np.zeros((1, 3, 3))
+        ez, ei, wz, wi = nan3, zero, nan3, zero
+        ext = wheel = None
+        check = not validated
+        if ext_motion is not None:
+            ez = np.asarray(ext_motion, dtype=float).reshape(1, 3)
+            model = _gaussian(np.asarray(ext_cov, dtype=float), f"step {k} covariance", check=check)
+            ext = gtsam.Pose2(*ez[0])
+            g.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), ext, model))
+            ei = np.asarray(model.information())[None]
+        if wheel_motion is not None:
+            wz = np.asarray(wheel_motion, dtype=float).reshape(1, 3)
+            what = f"step {k} wheel covariance"
+            model = _gaussian(np.asarray(wheel_cov, dtype=float), what, check=check)
+            wheel = gtsam.Pose2(*wz[0])
+            g.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), wheel, self._kernel(model)))
+            wi = np.asarray(model.information())[None]
+        guess = ext if ext is not None else wheel
+        if guess is None:  # pragma: no cover - checked above
+            raise InputError(f"step {k}: neither an exteroceptive motion nor wheel data")
+        v = gtsam.Values()
+        v.insert(X(k + 1), pose2=self._last_pose.compose(guess))
+        if self._lag is not None:
+            self._ext_z.put(k, ez)
+            self._ext_info.put(k, ei)
+            self._wheel_z.put(k, wz)
+            self._wheel_info.put(k, wi)
+        t = (int(stamp_ns_end) - int(self._t0_ns or 0)) * 1e-9
+        result = self._update(g, v, {X(k + 1): t}, [])
+        if wheel is not None:
+            self._wheel_factor[k] = int(result.getNewFactorsIndices()[g.size() - 1])
+        self._stamps.set(k + 1, int(stamp_ns_end))
+        self._n_poses += 1
+        self._record_from(k)
+        self._prune()
+        return k
 
     def add_steps(
         self,
@@ -407,7 +462,7 @@ class Smoother:
         ``(wheel_motion[k], wheel_cov[k])`` where ``wheel_valid[k]`` (rows that are not used
         may hold anything). New poses are initialised by composing the newest estimate with
         each step's exteroceptive motion (or wheel motion without one). ``fixed_lag``: one
-        update per stretch shorter than ``0.8 lag_s`` (so that none of its poses is
+        update per stretch of at most ``0.95 lag_s`` (so that none of its poses is
         marginalised before it is recorded); ``full``: one update.
 
         The result differs from single steps only by iSAM2's relinearisation noise (each
@@ -440,30 +495,30 @@ class Smoother:
         k0 = self._n_poses - 1  # step index of the first new step, from pose k0 to k0 + 1
         if n == 0:
             return k0
-        prev = np.concatenate([[self._stamps.data[k0]], t[:-1]])
-        late = np.flatnonzero(t <= prev)
-        if late.size:
-            j = int(late[0])
+        prev = np.concatenate([self._stamps.data[k0 : k0 + 1], t[:-1]])
+        if not bool(np.all(t > prev)):
+            j = int(np.flatnonzero(t <= prev)[0])
             raise InputError(
                 f"smoother: step {k0 + j} ends at {int(t[j])} ns, not after the previous pose "
                 f"at {int(prev[j])} ns"
             )
-        neither = np.flatnonzero(~ev & ~wv)
-        if neither.size:
-            raise InputError(
-                f"step {k0 + int(neither[0])}: neither an exteroceptive motion nor wheel data"
-            )
+        if not bool(np.all(ev | wv)):
+            j = int(np.flatnonzero(~ev & ~wv)[0])
+            raise InputError(f"step {k0 + j}: neither an exteroceptive motion nor wheel data")
         if not validated:
             for flags, cov, what in ((ev, ec, "covariance"), (wv, wc, "wheel covariance")):
                 rows = np.flatnonzero(flags)
-                bad = rows[~covariances_ok(cov[rows])] if rows.size else rows
-                if bad.size:
-                    j = int(bad[0])
-                    raise InputError(
-                        f"step {k0 + j} {what}: {covariance_problem(cov[j]) or 'not usable'}"
-                    )
+                if rows.size > 4:  # vectorised, then the first bad one named
+                    rows = rows[~covariances_ok(cov[rows])]
+                for j in rows.tolist():
+                    problem = covariance_problem(cov[j])
+                    if problem is not None:
+                        raise InputError(f"step {k0 + j} {what}: {problem}")
         t0 = int(self._t0_ns or 0)
         t_s = (t - t0) * 1e-9
+        if n == 1:
+            self._add_stretch(t, t_s, em, ec, ev, wm, wc, wv)
+            return k0
         i = 0
         while i < n:
             j = n
@@ -471,7 +526,7 @@ class Smoother:
                 # a stretch shorter than the lag: its first pose is not marginalised by its
                 # own update (that pose and the one before it are needed to record it)
                 newest = (int(self._stamps.data[self._n_poses - 1]) - t0) * 1e-9
-                j = int(np.searchsorted(t_s, newest + 0.8 * self.lag_s, side="right"))
+                j = int(np.searchsorted(t_s, newest + 0.95 * self.lag_s, side="right"))
                 j = min(n, max(j, i + 1))
             self._add_stretch(
                 t[i:j], t_s[i:j], em[i:j], ec[i:j], ev[i:j], wm[i:j], wc[i:j], wv[i:j]
@@ -515,7 +570,13 @@ class Smoother:
                 info_e[r] = me.information()
             if mw is not None:
                 info_w[r] = mw.information()
-        fused = _fused_steps(em, info_e, ev, wm, info_w, wv)
+        # (the last step's fused motion would only serve a pose after the stretch)
+        last = slice(0, n - 1)
+        fused = (
+            _fused_steps(em[last], info_e[last], ev[last], wm[last], info_w[last], wv[last])
+            if n > 1
+            else em[:0]
+        )
         g = gtsam.NonlinearFactorGraph()
         v = gtsam.Values()
         stamps: dict[int, float] = {}
@@ -538,7 +599,8 @@ class Smoother:
             if guess is None:  # pragma: no cover - add_steps rejects such steps
                 raise RuntimeError(f"step {k}: no factor")
             v.insert(X(k + 1), pose2=pose.compose(guess))
-            pose = pose.compose(Pose2(*f_l[r]))
+            if r < n - 1:
+                pose = pose.compose(Pose2(*f_l[r]))
             stamps[X(k + 1)] = t_l[r]
         if self._lag is not None:
             self._ext_z.put(base, np.where(ev[:, None], em, np.nan))
@@ -550,8 +612,7 @@ class Smoother:
             new = result.getNewFactorsIndices()
             for k, slot in wheel_slots:
                 self._wheel_factor[k] = int(new[slot])
-        for r in range(t.size):
-            self._stamps.set(base + 1 + r, int(t[r]))
+        self._stamps.set_rows(base + 1, t)
         self._n_poses += t.size
         self._record_from(base)
         self._prune()
@@ -636,13 +697,23 @@ class Smoother:
             return
         # Steps whose poses have left the window cannot have their factors replaced.
         newest = self._n_poses - 1
-        t_new = (int(self._stamps.data[newest]) - int(self._t0_ns or 0)) * 1e-9
-        while self._oldest_kept < newest:
-            t_old = (int(self._stamps.data[self._oldest_kept]) - int(self._t0_ns or 0)) * 1e-9
-            if t_new - t_old < self.lag_s * 0.9:
+        t0 = int(self._t0_ns or 0)
+        stamps = self._stamps.data
+        t_new = (int(stamps[newest]) - t0) * 1e-9
+        oldest = self._oldest_kept
+        # one by one for the few of a single step, at once for the many of a stretch
+        while oldest < newest and oldest < self._oldest_kept + 4:
+            if t_new - (int(stamps[oldest]) - t0) * 1e-9 < self.lag_s * 0.9:
                 break
-            self._wheel_factor.pop(self._oldest_kept, None)
-            self._oldest_kept += 1
+            oldest += 1
+        else:
+            if oldest < newest:
+                t_old = (stamps[oldest:newest] - t0) * 1e-9
+                kept = np.flatnonzero(t_new - t_old < self.lag_s * 0.9)
+                oldest += int(kept[0]) if kept.size else t_old.size
+        for step in range(self._oldest_kept, oldest):
+            self._wheel_factor.pop(step, None)
+        self._oldest_kept = oldest
         for store in (self._ext_z, self._ext_info, self._wheel_z, self._wheel_info):
             store.drop_before(self._oldest_kept)
 
@@ -664,7 +735,11 @@ class Smoother:
             poses = np.array([self.estimate(i) for i in range(anchor + 1, last + 1)])
             covs = np.full((m, 3, 3), np.nan)
         else:
-            poses = _window_poses(self._lag.calculateEstimate(), anchor + 1, last + 1)
+            if m == 1:
+                p = self._lag.calculateEstimatePose2(X(last))
+                poses = np.array([[p.x(), p.y(), p.theta()]])
+            else:
+                poses = _window_poses(self._lag.calculateEstimate(), anchor + 1, last + 1)
             if m == 1 or self.wheel_kernel is not None:
                 covs = np.array(
                     [self._lag.marginalCovariance(X(i)) for i in range(anchor + 1, last + 1)]

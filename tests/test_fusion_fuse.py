@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -108,6 +109,43 @@ def test_ticks_and_angles_give_the_same_result() -> None:
             y.kind,
         )
         assert x.mean_ratio == pytest.approx(y.mean_ratio, abs=1e-9)
+
+
+@pytest.mark.parametrize("block", [128, 37])
+def test_blocks_equal_steps_one_at_a_time(block: int) -> None:
+    # The pipeline hands the fuser blocks of 128 steps: one smoother update per stretch of
+    # poses, and slipping wheel factors down-weighted before they enter the graph, replaced
+    # only where a switch-on reaches back into an earlier block (which blocks of 37 make
+    # happen here). Steps one at a time (block_steps=1) take every detour the blocks avoid;
+    # both must agree: the same slip decisions and down-weighting, the same trajectory to
+    # iSAM2's relinearisation noise (steps of um and 10 urad; measured 7e-11 m, 3e-7
+    # relative).
+    run = _slippery_run()
+    s = run.samples
+    one = Fuser(run.wheels, block_steps=1)
+    one.add_wheel_samples(s.stamps_ns, s.left_rad, s.right_rad)
+    for k in range(len(run.steps)):
+        st = run.steps[k]
+        one.add_step(st.stamp_ns_start, st.stamp_ns_end, st.motion, st.cov, st.valid)
+    blocks = Fuser(run.wheels)
+    blocks.add_wheel_samples(s.stamps_ns, s.left_rad, s.right_rad)
+    for i in range(0, len(run.steps), block):
+        blocks.add_steps(run.steps.slice(i, i + block))
+    a, b = one.result(), blocks.result()
+    assert a.replaced_factors > b.replaced_factors
+    assert (b.replaced_factors > 0) == (block == 37)
+    assert a.downweighted_steps == b.downweighted_steps > 0
+    assert a.intervals == b.intervals and len(a.intervals) >= 5
+    for key in ("z2_left", "z2_right", "z2_lateral", "p_value"):
+        np.testing.assert_array_equal(a.steps[key], b.steps[key])
+    np.testing.assert_allclose(b.trajectory.poses, a.trajectory.poses, atol=1e-8)
+    scale = np.abs(a.trajectory.cov).max(axis=(1, 2))[:, None, None]
+    assert np.all(np.abs(b.trajectory.cov - a.trajectory.cov) <= 1e-5 * scale)
+
+
+@lru_cache(maxsize=1)
+def _slippery_run() -> LabelledRun:
+    return generate_run(duration_s=60, seed=2, events_per_minute=12)
 
 
 def _steps_with(run: LabelledRun, **changes: Any) -> MotionSteps:

@@ -1,9 +1,11 @@
-"""The smoother: iSAM2 against batch Levenberg-Marquardt, fixed-lag against full, long
-chains, factor replacement, bad input."""
+"""The smoother: iSAM2 against batch Levenberg-Marquardt, fixed-lag against full, blocks
+against single steps, recorded covariances against iSAM2's marginals, long chains, factor
+replacement, bad input."""
 
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -12,7 +14,7 @@ from gtsam.symbol_shorthand import X
 
 from calibration import se2
 from calibration.errors import InputError
-from fusion.smoother import Smoother, SmootherError
+from fusion.smoother import Smoother, SmootherError, local_jacobian
 from fusion.synthetic import LabelledRun, generate_run
 from fusion.wheels import WheelOdometry, WheelSteps
 
@@ -165,3 +167,112 @@ def test_return_to_start_closes_a_loop() -> None:
     np.testing.assert_allclose(
         sm.trajectory().poses[:, :2], batch.trajectory.poses[:, :2], atol=1e-8
     )
+
+
+def _fill_blocks(sm: Smoother, run: LabelledRun, wheel: WheelSteps, block: int) -> None:
+    st = run.steps
+    sm.start(int(st.stamp_ns_start[0]))
+    for a in range(0, len(st), block):
+        b = min(len(st), a + block)
+        sm.add_steps(
+            st.stamp_ns_end[a:b],
+            ext_motion=st.motion[a:b],
+            ext_cov=st.cov[a:b],
+            ext_valid=st.valid[a:b],
+            wheel_motion=wheel.motion[a:b],
+            wheel_cov=wheel.cov[a:b],
+            wheel_valid=np.ones(b - a, dtype=bool),
+        )
+
+
+@pytest.mark.parametrize("mode", ["fixed_lag", "full"])
+def test_blocks_of_steps_equal_single_steps(mode: str) -> None:
+    # add_steps makes one iSAM2 update per stretch (at most 0.95 lag_s: 23 steps here, so a
+    # block of 37 is two) where add_step makes one per pose: the same chain, to iSAM2's
+    # relinearisation noise (steps of um and 10 urad; measured 4e-10 m and 1e-9 relative)
+    run, wheel = _run()
+    one, blocks = Smoother(mode=mode, lag_s=1.0), Smoother(mode=mode, lag_s=1.0)
+    _fill(one, run, wheel)
+    _fill_blocks(blocks, run, wheel, 37)
+    a, b = one.trajectory(), blocks.trajectory()
+    np.testing.assert_array_equal(a.stamps_ns, b.stamps_ns)
+    np.testing.assert_allclose(b.poses, a.poses, atol=1e-8)
+    scale = np.abs(a.cov).max(axis=(1, 2))[:, None, None]
+    assert np.all(np.abs(b.cov - a.cov) <= 1e-7 * scale)
+
+
+def test_recorded_covariances_are_isam2_marginals() -> None:
+    # The covariances of a block's poses come from propagating the previous pose's marginal
+    # through the steps' factors (chain_covariances); compare with iSAM2's own marginals of
+    # every pose still in the window, on a chain with correlated covariances (which
+    # Gaussian.Covariance treats as diagonal when every entry is below 1e-9), with wheel
+    # factors as precise as the exteroceptive ones but 2 mm and 10 mrad off (so that the
+    # factors' Jacobians are not the identity) and replaced factors. Central differences in
+    # the Jacobians limit the agreement to about 1e-10 relative.
+    run, wheel = _run()
+    st = run.steps
+    wm, wc = wheel.motion.copy(), wheel.cov.copy()
+    wm[150:170] += [0.002, 0.0, 0.01]
+    wc[150:170] = st.cov[150:170]
+    sm = Smoother(mode="fixed_lag", lag_s=3.0)
+    sm.start(int(st.stamp_ns_start[0]))
+    for a in range(0, 200, 64):
+        b = min(200, a + 64)
+        sm.add_steps(
+            st.stamp_ns_end[a:b],
+            ext_motion=st.motion[a:b],
+            ext_cov=st.cov[a:b],
+            ext_valid=st.valid[a:b],
+            wheel_motion=wm[a:b],
+            wheel_cov=wc[a:b],
+            wheel_valid=np.ones(b - a, dtype=bool),
+        )
+        if a == 128:
+            done = sm.replace_wheel_factors([160, 170], wm[[160, 170]], wheel.cov[[160, 170]] * 1e4)
+            assert done.all() and sm.replaced == 2
+    assert np.abs(st.cov[:, 1, 2]).max() > 0  # correlated, yet below GTSAM's 1e-9
+    for i in range(sm._oldest_kept + 1, sm.n_poses):
+        ref = np.asarray(sm._lag.marginalCovariance(X(i)))
+        got = sm.trajectory().cov[i]
+        assert np.abs(got - ref).max() <= 1e-8 * np.abs(ref).max(), i
+
+
+def test_local_jacobian_is_gtsams() -> None:
+    # GTSAM's BetweenFactorPose2 Jacobian in the second pose is d Log(E Exp(d)) / dd at the
+    # factor's error E, not the identity: check against its own linearisation
+    x1, x2 = gtsam.Pose2(0.1, 0.2, 0.3), gtsam.Pose2(0.113, 0.21, 0.31)
+    z = gtsam.Pose2(0.012, 0.0, 0.02)
+    f = gtsam.BetweenFactorPose2(X(0), X(1), z, gtsam.noiseModel.Unit.Create(3))
+    v = gtsam.Values()
+    v.insert(X(0), x1)
+    v.insert(X(1), x2)
+    A, _ = f.linearize(v).jacobian()
+    E = se2.between([0.012, 0.0, 0.02], se2.between([0.1, 0.2, 0.3], [0.113, 0.21, 0.31]))
+    J = local_jacobian(E[None])[0]
+    np.testing.assert_allclose(J, A[:, 3:], atol=1e-9)
+    assert np.abs(J - np.eye(3)).max() > 1e-3
+
+
+def test_bad_input_to_add_steps() -> None:
+    sm = Smoother(mode="fixed_lag")
+    sm.start(0)
+    z3, eye = np.zeros((2, 3)), np.tile(np.eye(3), (2, 1, 1))
+    ok = np.ones(2, dtype=bool)
+    args: dict[str, Any] = dict(
+        ext_motion=z3, ext_cov=eye, ext_valid=ok, wheel_motion=z3, wheel_cov=eye, wheel_valid=ok
+    )
+    with pytest.raises(InputError, match="integer array"):
+        sm.add_steps([1.5, 2.5], **args)
+    with pytest.raises(InputError, match="2 steps need"):
+        sm.add_steps([10, 20], **{**args, "ext_motion": np.zeros((3, 3))})
+    with pytest.raises(InputError, match="step 1 ends at 10 ns, not after"):
+        sm.add_steps([10, 10], **args)
+    with pytest.raises(InputError, match="step 1: neither"):
+        sm.add_steps([10, 20], **{**args, "ext_valid": [True, False], "wheel_valid": [True, False]})
+    bad = eye.copy()
+    bad[1] = np.diag([1.0, -1.0, 1.0])
+    with pytest.raises(InputError, match=r"step 1 wheel covariance: .*positive definite"):
+        sm.add_steps([10, 20], **{**args, "wheel_cov": bad})
+    assert sm.n_poses == 1
+    with pytest.raises(InputError, match="one motion and covariance per step"):
+        sm.replace_wheel_factors([0, 1], z3[:1], eye)
