@@ -586,41 +586,49 @@ class SlipDetector:
         them has been tested, outside any interval (open or closed) of that wheel.
         """
         cfg = self.config
-        if cfg.scale_memory_m <= 0 and cfg.noise_memory_steps <= 0:
+        memory_m, memory_steps = cfg.scale_memory_m, cfg.noise_memory_steps
+        if memory_m <= 0 and memory_steps <= 0:
             return
         lo = rows.lo
         ends = rows.ends
         delay_ns = self._longest_ns + self._hold_ns
         end_k = ends[k - lo]
-        while self._adapt_next <= k and end_k - ends[self._adapt_next - lo] > delay_ns:
-            j = self._adapt_next
+        j = self._adapt_next
+        if j > k or end_k - ends[j - lo] <= delay_ns:
+            return
+        in_interval = self._in_interval
+        # no interval open or closed yet: every step is outside them
+        quiet = not self._raw and all(o is None for o in self._open)
+        noise_mean, noise = self._noise_mean, self._noise
+        sg, se, scale = self._sg, self._se, self._scale
+        while j <= k and end_k - ends[j - lo] > delay_ns:
             i = j - lo
-            self._adapt_next += 1
+            step = j
+            j += 1
+            self._adapt_next = j
             if not rows.usable[i]:
                 continue
             n_long = int(self._longest_ns / max(1, ends[i] - rows.starts[i])) + 1
-            if cfg.noise_memory_steps > 0:
-                beta = 1.0 / cfg.noise_memory_steps
+            if memory_steps > 0:
+                beta = 1.0 / memory_steps
                 for c in (0, 1, 2):
                     z = rows.z2long[c][i]
-                    if (
-                        z == z
-                        and not self._in_interval(c, j)
-                        and not self._in_interval(c, j - n_long)
+                    if z == z and (
+                        quiet or (not in_interval(c, step) and not in_interval(c, step - n_long))
                     ):
-                        self._noise_mean[c] += beta * (z - self._noise_mean[c])
-                        self._noise[c] = max(1.0, self._noise_mean[c])
-            if cfg.scale_memory_m <= 0:
+                        noise_mean[c] += beta * (z - noise_mean[c])
+                        noise[c] = max(1.0, noise_mean[c])
+            if memory_m <= 0:
                 continue
             for w, e, g in ((0, rows.enc0[i], rows.gnd0[i]), (1, rows.enc1[i], rows.gnd1[i])):
-                if self._in_interval(w, j):
+                if not quiet and in_interval(w, step):
                     continue
                 sign = 1.0 if g >= 0 else -1.0
-                forget = math.exp(-abs(g) / cfg.scale_memory_m)
-                self._sg[w] = forget * self._sg[w] + abs(g)
-                self._se[w] = forget * self._se[w] + sign * e
-                if self._se[w] > 0:
-                    self._scale[w] = self._sg[w] / self._se[w]
+                forget = math.exp(-abs(g) / memory_m)
+                sg[w] = forget * sg[w] + abs(g)
+                se[w] = forget * se[w] + sign * e
+                if se[w] > 0:
+                    scale[w] = sg[w] / se[w]
 
     def _in_interval(self, channel: int, step: int) -> bool:
         raw = self._open[channel]
