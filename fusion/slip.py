@@ -470,6 +470,7 @@ class SlipDetector:
         longest = self._longest_ns
         cum_s, cum_v = self._cum_s, self._cum_v
         noise = self._noise
+        enc_scale = self._scale  # updated in place by _adapt_scale
         for k in range(base, hi):
             i = k - lo
             triggers: list[Trigger] = []
@@ -484,8 +485,8 @@ class SlipDetector:
                 v0, v1, v2 = cum_v[-1] if cum_v else (0.0, 0.0, 0.0)
                 # Encoder scale adapted to the recent slip-free driving (a small wheel radius
                 # error would otherwise look like sustained slip over the long windows).
-                a0 = self._scale[0] * enc0[i] - gnd0[i]
-                a1 = self._scale[1] * enc1[i] - gnd1[i]
+                a0 = enc_scale[0] * enc0[i] - gnd0[i]
+                a1 = enc_scale[1] * enc1[i] - gnd1[i]
                 slip0[i], slip1[i] = a0, a1
                 cum_s.append((s0 + a0, s1 + a1, s2 + skid[i]))
                 cum_v.append((v0 + var0[i], v1 + var1[i], v2 + var2[i]))
@@ -550,6 +551,15 @@ class SlipDetector:
                 stat = [st0, st1, st2]
                 best_w = [bw0, bw1, bw2]
             z2_out.append(stat)
+            on = self._on
+            z2_on = self.z2_on
+            if not (on[0] or on[1] or on[2]) and not (
+                stat[0] > z2_on or stat[1] > z2_on or stat[2] > z2_on
+            ):
+                # all off and staying off (NaN compares False, as below)
+                self._adapt_scale(k, rows)
+                out.append((k, triggers, (False, False, False)))
+                continue
             for c in range(3):
                 sc = stat[c]
                 if not self._on[c]:
@@ -597,22 +607,25 @@ class SlipDetector:
         if j > k or end_k - ends[j - lo] <= delay_ns:
             return
         in_interval = self._in_interval
+        opened = self._open
         # no interval open or closed yet: every step is outside them
-        quiet = not self._raw and all(o is None for o in self._open)
+        quiet = not self._raw and opened[0] is None and opened[1] is None and opened[2] is None
         noise_mean, noise = self._noise_mean, self._noise
         sg, se, scale = self._sg, self._se, self._scale
+        usable, starts, z2long = rows.usable, rows.starts, rows.z2long
+        wheel_rows = ((0, rows.enc0, rows.gnd0), (1, rows.enc1, rows.gnd1))
+        beta = 1.0 / memory_steps if memory_steps > 0 else 0.0
         while j <= k and end_k - ends[j - lo] > delay_ns:
             i = j - lo
             step = j
             j += 1
             self._adapt_next = j
-            if not rows.usable[i]:
+            if not usable[i]:
                 continue
-            n_long = int(self._longest_ns / max(1, ends[i] - rows.starts[i])) + 1
             if memory_steps > 0:
-                beta = 1.0 / memory_steps
+                n_long = int(self._longest_ns / max(1, ends[i] - starts[i])) + 1
                 for c in (0, 1, 2):
-                    z = rows.z2long[c][i]
+                    z = z2long[c][i]
                     if z == z and (
                         quiet or (not in_interval(c, step) and not in_interval(c, step - n_long))
                     ):
@@ -620,9 +633,10 @@ class SlipDetector:
                         noise[c] = max(1.0, noise_mean[c])
             if memory_m <= 0:
                 continue
-            for w, e, g in ((0, rows.enc0[i], rows.gnd0[i]), (1, rows.enc1[i], rows.gnd1[i])):
+            for w, enc, gnd in wheel_rows:
                 if not quiet and in_interval(w, step):
                     continue
+                e, g = enc[i], gnd[i]
                 sign = 1.0 if g >= 0 else -1.0
                 forget = math.exp(-abs(g) / memory_m)
                 sg[w] = forget * sg[w] + abs(g)

@@ -49,6 +49,8 @@ def _sf(x: float, dof: int) -> float:
             term *= half / i
             total += term
         return min(1.0, math.exp(-half) * total)
+    if dof == 3:
+        return _sf3(x)
     result = math.erfc(math.sqrt(half))
     if dof > 1:
         term = math.sqrt(x)  # x^(1/2) / 1
@@ -60,11 +62,28 @@ def _sf(x: float, dof: int) -> float:
     return min(1.0, result)
 
 
+_SQRT_2_PI = math.sqrt(2.0 / math.pi)
+
+
+def _sf3(x: float) -> float:
+    """:func:`_sf` for 3 degrees of freedom and ``0 < x < inf`` (the slip test's)."""
+    half = 0.5 * x
+    return min(1.0, math.erfc(math.sqrt(half)) + _SQRT_2_PI * math.exp(-half) * math.sqrt(x))
+
+
 def chi2_sf_array(x: npt.ArrayLike, dof: int) -> Array:
     """:func:`chi2_sf` element-wise; NaN where ``x`` is NaN."""
     _check_dof(dof)
     a = np.asarray(x, dtype=float)
-    values = [math.nan if v != v else _sf(v, dof) for v in a.reshape(-1).tolist()]
+    flat = a.reshape(-1).tolist()
+    if dof == 3:
+        inf = math.inf
+        values = [
+            math.nan if v != v else (_sf3(v) if 0.0 < v < inf else (0.0 if v == inf else 1.0))
+            for v in flat
+        ]
+    else:
+        values = [math.nan if v != v else _sf(v, dof) for v in flat]
     return np.array(values, dtype=float).reshape(a.shape)
 
 
