@@ -96,21 +96,29 @@ class _RecentSteps:
 
     def __init__(self) -> None:
         self.first = 0
+        self.n = 0
         self.cols: dict[str, npt.NDArray[Any]] = {}
 
     def extend(self, start: int, **cols: npt.NDArray[Any]) -> None:
-        n = len(next(iter(self.cols.values()))) if self.cols else 0
-        if not self.cols:
+        if not self.n:
             self.first = start
-        elif start != self.first + n:
-            raise RuntimeError(f"fuser: step {start} does not follow step {self.first + n - 1}")
+        elif start != self.first + self.n:
+            raise RuntimeError(
+                f"fuser: step {start} does not follow step {self.first + self.n - 1}"
+            )
+        m = len(next(iter(cols.values())))
         for k, v in cols.items():
-            old = self.cols.get(k)
-            self.cols[k] = v.copy() if old is None else np.concatenate([old, v])
+            buf = self.cols.get(k)
+            if buf is None or buf.shape[0] < self.n + m:
+                new = np.zeros((max(1024, 2 * (self.n + m)), *v.shape[1:]), dtype=v.dtype)
+                if buf is not None:
+                    new[: self.n] = buf[: self.n]
+                self.cols[k] = buf = new
+            buf[self.n : self.n + m] = v
+        self.n += m
 
     def holds(self, step: int) -> bool:
-        n = len(next(iter(self.cols.values()))) if self.cols else 0
-        return self.first <= step < self.first + n
+        return self.first <= step < self.first + self.n
 
     def get(self, key: str, step: int) -> Any:
         return self.cols[key][step - self.first]
@@ -119,11 +127,12 @@ class _RecentSteps:
         return self.cols[key][steps - self.first]
 
     def keep_last(self, keep: int, *, longer_than: int) -> None:
-        n = len(next(iter(self.cols.values()))) if self.cols else 0
-        if n > longer_than:
-            for k, v in self.cols.items():
-                self.cols[k] = v[n - keep :].copy()
-            self.first += n - keep
+        if self.n > longer_than:
+            drop = self.n - keep
+            for buf in self.cols.values():
+                buf[:keep] = buf[drop : self.n].copy()
+            self.first += drop
+            self.n = keep
 
 
 class Fuser:
