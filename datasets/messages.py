@@ -94,6 +94,24 @@ def raw_header_stamp_ns(raw: bytes | memoryview, ros1: bool) -> int:
     return int(sec) * 1_000_000_000 + int(nsec)
 
 
+def header_stamps_ns(heads: npt.NDArray[np.uint8], ros1: bool) -> npt.NDArray[np.int64]:
+    """:func:`raw_header_stamp_ns` of many messages at once: ``heads`` holds the first 12
+    bytes of each, one per row."""
+    heads = np.ascontiguousarray(heads[:, :12])
+    if ros1:
+        sec = heads[:, 4:8].copy().view("<u4").reshape(-1).astype(np.int64)
+        nsec = heads[:, 8:12].copy().view("<u4").reshape(-1).astype(np.int64)
+    else:
+        little = (heads[:, 1] & 1).astype(bool)
+        le_sec = heads[:, 4:8].copy().view("<i4").reshape(-1).astype(np.int64)
+        be_sec = heads[:, 4:8].copy().view(">i4").reshape(-1).astype(np.int64)
+        le_nsec = heads[:, 8:12].copy().view("<u4").reshape(-1).astype(np.int64)
+        be_nsec = heads[:, 8:12].copy().view(">u4").reshape(-1).astype(np.int64)
+        sec = np.where(little, le_sec, be_sec)
+        nsec = np.where(little, le_nsec, be_nsec)
+    return np.asarray(sec * 1_000_000_000 + nsec, dtype=np.int64)
+
+
 def stamp_of(msg: Any) -> int:
     """Header stamp of a deserialised message, in ns."""
     st = msg.header.stamp
@@ -109,20 +127,52 @@ def decode_image(msg: Any, where: str) -> npt.NDArray[np.generic]:
     Rows are ``step`` bytes apart (padding after each row is skipped); 16-bit data honours
     ``is_bigendian``. ``where`` names the topic and message in errors.
     """
-    enc = str(msg.encoding)
+    return image_from_data(
+        str(msg.encoding),
+        int(msg.height),
+        int(msg.width),
+        int(msg.step),
+        int(msg.is_bigendian),
+        msg.data,
+        where,
+    )
+
+
+def image_from_data(
+    encoding: str,
+    height: int,
+    width: int,
+    step: int,
+    is_bigendian: int,
+    data: Any,
+    where: object,
+    *,
+    owned: bool = False,
+) -> npt.NDArray[np.generic]:
+    """The grey image of a ``sensor_msgs/Image``'s fields (:func:`decode_image`).
+
+    ``data`` is the pixel data (bytes or a uint8 array). With ``owned``, ``data`` is an
+    array nobody else holds: a grey image with unpadded rows is returned as a view of it
+    instead of a copy.
+    """
+    if owned and step == width and height > 0 and width > 0 and encoding in ("mono8", "8UC1"):
+        flat = np.asarray(data, dtype=np.uint8).reshape(-1)
+        if flat.size == step * height:  # the common case, in place
+            return flat.reshape(height, width)
+    enc = encoding
     spec = _ENCODINGS.get(enc.lower())
     if spec is None:
         raise DataError(
             f"{where}: unknown image encoding {enc!r}; expected one of {list(IMAGE_ENCODINGS)}"
         )
     dtype, channels, to_grey = spec
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    h, w = height, width
     if h <= 0 or w <= 0:
         raise DataError(f"{where}: empty image ({w}x{h})")
     bpp = np.dtype(dtype).itemsize * channels
     if step < w * bpp:
         raise DataError(f"{where}: step {step} is less than width {w} x {bpp} bytes per pixel")
-    data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
+    data = np.asarray(data, dtype=np.uint8).reshape(-1)
     need = step * (h - 1) + w * bpp
     if data.size < need:
         raise DataError(
@@ -133,14 +183,15 @@ def decode_image(msg: Any, where: str) -> npt.NDArray[np.generic]:
         data = np.concatenate([data, np.zeros(step * h - data.size, dtype=np.uint8)])
     rows = data[: step * h].reshape(h, step)[:, : w * bpp]
     if np.dtype(dtype).itemsize == 2:
-        order = ">u2" if int(msg.is_bigendian) else "<u2"
+        order = ">u2" if is_bigendian else "<u2"
         img: npt.NDArray[np.generic] = (
             np.ascontiguousarray(rows).view(order).astype(np.uint16).reshape(h, w, channels)
         )
     else:
         img = rows.reshape(h, w, channels)
     if channels == 1:
-        return np.array(img[:, :, 0])
+        grey = img[:, :, 0]
+        return np.ascontiguousarray(grey) if owned else np.array(grey)
     assert to_grey is not None  # every colour encoding has a conversion
     return np.asarray(cv2.cvtColor(np.ascontiguousarray(img), to_grey))
 

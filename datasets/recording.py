@@ -39,6 +39,7 @@ import numpy.typing as npt
 from calibration.rig import Rig
 from datasets import folder as fmt_folder
 from datasets import messages as msgs
+from datasets import wire
 from datasets.errors import DataError
 from datasets.marks import TapeMarks
 from datasets.metadata import RecordingMetadata
@@ -52,6 +53,13 @@ from datasets.model import (
     WarningCounter,
     WheelSamples,
     stamp_problems,
+)
+from datasets.storage import (
+    MessageTable,
+    Storage,
+    StorageError,
+    UnsupportedStorageError,
+    open_storage,
 )
 from datasets.survey import SurveyLengths
 from datasets.trajectory import format_stamp
@@ -86,6 +94,22 @@ def is_truth_topic(topic: str) -> bool:
 
 def _secs(stamp_ns: int) -> str:
     return f"{stamp_ns * 1e-9:.3f} s"
+
+
+class _Where:
+    """``<path>: <topic> message <i> (t=<s>)`` for error messages, formatted only when one
+    is raised (a frame is decoded in a few microseconds; formatting would be a third)."""
+
+    __slots__ = ("i", "path", "stamp", "topic")
+
+    def __init__(self, path: Path, topic: str, i: int, stamp: int) -> None:
+        self.path, self.topic, self.i, self.stamp = path, topic, i, stamp
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.topic} message {self.i} (t={_secs(self.stamp)})"
+
+    def __format__(self, spec: str) -> str:
+        return format(str(self), spec)
 
 
 def camera_name_of(topic: str) -> str:
@@ -441,7 +465,7 @@ class Recording:
         """``(camera position, message index, stamp_ns, payload)`` in storage order."""
         raise NotImplementedError
 
-    def _decode(self, camera: str, payload: Any, where: str) -> Frame:
+    def _decode(self, camera: str, payload: Any, where: str | _Where) -> Frame:
         raise NotImplementedError
 
     def _read_poses(self, topic: str) -> PoseSeries:
@@ -667,7 +691,7 @@ class Recording:
         buffer: dict[int, dict[int, tuple[int, Any]]] = {}
         filled = [dict(m) for m in plan.members]
         next_pos = 0
-        shapes: dict[int, tuple[tuple[int, ...], str]] = {}
+        shapes: dict[int, tuple[tuple[int, ...], str | _Where]] = {}
         prev_stamp: int | None = None
         for ci, msg_i, stamp, payload in self._camera_payloads(names):
             pos = filled[ci].pop(stamp, None)
@@ -680,7 +704,7 @@ class Recording:
                 for c in range(len(names)):
                     mi, pl = parts[c]
                     st = int(plan.member_stamps[next_pos, c])
-                    where = f"{self.path}: {self._cameras[names[c]]} message {mi} (t={_secs(st)})"
+                    where = _Where(self.path, self._cameras[names[c]], mi, st)
                     frame = self._decode(names[c], pl, where)
                     self._check_shape(shapes, c, frame, where)
                     frames.append(frame)
@@ -735,12 +759,12 @@ class Recording:
         ci = plan.cameras.index(camera)
         members = {int(t): k for k, t in enumerate(plan.member_stamps[:, ci])}
         topic = self._cameras[camera]
-        shapes: dict[int, tuple[tuple[int, ...], str]] = {}
+        shapes: dict[int, tuple[tuple[int, ...], str | _Where]] = {}
         for _, msg_i, stamp, payload in self._camera_payloads([camera]):
             pos = members.pop(stamp, None)
             if pos is None:
                 continue
-            where = f"{self.path}: {topic} message {msg_i} (t={_secs(stamp)})"
+            where = _Where(self.path, topic, msg_i, stamp)
             frame = self._decode(camera, payload, where)
             self._check_shape(shapes, 0, frame, where)
             yield pos, stamp, frame
@@ -754,7 +778,10 @@ class Recording:
 
     @staticmethod
     def _check_shape(
-        shapes: dict[int, tuple[tuple[int, ...], str]], camera: int, frame: Frame, where: str
+        shapes: dict[int, tuple[tuple[int, ...], str | _Where]],
+        camera: int,
+        frame: Frame,
+        where: str | _Where,
     ) -> None:
         first = shapes.get(camera)
         if first is None:
@@ -776,9 +803,9 @@ class Recording:
             )
         topic = self._cameras[camera]
         last: int | None = None
-        shapes: dict[int, tuple[tuple[int, ...], str]] = {}
+        shapes: dict[int, tuple[tuple[int, ...], str | _Where]] = {}
         for _, msg_i, stamp, payload in self._camera_payloads([camera]):
-            where = f"{self.path}: {topic} message {msg_i} (t={_secs(stamp)})"
+            where = _Where(self.path, topic, msg_i, stamp)
             if last is not None and stamp < last:
                 raise DataError(f"{where}: stamp goes backward ({(last - stamp) * 1e-6:.3f} ms)")
             if last is not None and stamp == last:
@@ -892,9 +919,18 @@ class BagRecording(Recording):
         from rosbags.highlevel import AnyReader
 
         self.ros1 = format == "rosbag1"
+        self._direct: Storage | None = None
+        self._direct_state = "unopened"  # "unopened", "open" or why it is not used
+        self._parsers: dict[str, wire.ImageParser] = {}
         try:
-            self._reader = AnyReader(bag_paths, default_typestore=msgs.typestore(self.ros1))
-            self._reader.open()
+            try:
+                # Bags carry their own type definitions; the toolkit's typestore (50 ms to
+                # build) is only for those that do not.
+                self._reader = AnyReader(bag_paths)
+                self._reader.open()
+            except Exception:
+                self._reader = AnyReader(bag_paths, default_typestore=msgs.typestore(self.ros1))
+                self._reader.open()
         except Exception as err:  # rosbags raises many types for damaged files
             hint = {
                 "rosbag1": "; an interrupted recording can be repaired with `rosbag reindex`",
@@ -924,6 +960,31 @@ class BagRecording(Recording):
         if self._open:
             self._open = False
             self._reader.close()
+            if self._direct is not None:
+                self._direct.close()
+                self._direct = None
+
+    def _storage(self) -> Storage | None:
+        """Direct access to the storage (:mod:`datasets.storage`), or ``None`` where it is
+        read through ``rosbags`` (compressed or unindexed storage)."""
+        if self._direct_state == "unopened":
+            conns = [(int(c.id), str(c.topic), str(c.msgtype)) for c in self._reader.connections]
+            try:
+                self._direct = open_storage(self.format, self.path, conns)
+                self._direct_state = "open"
+            except UnsupportedStorageError as err:
+                self._direct_state = str(err)
+            except StorageError as err:
+                raise DataError(f"{self.path}: corrupt or truncated storage: {err}") from err
+        return self._direct if _DIRECT else None
+
+    def _table(
+        self, store: Storage, topics: Sequence[str], doing: str, *, whole: Collection[str] = ()
+    ) -> MessageTable:
+        try:
+            return store.table(topics, whole=whole)
+        except StorageError as err:
+            raise DataError(f"{self.path}: corrupt or truncated data while {doing}: {err}") from err
 
     def _messages(self, topics: Collection[str], doing: str) -> Iterator[tuple[str, int, bytes]]:
         conns = [c for t in topics for c in self._conns.get(t, [])]
@@ -950,6 +1011,9 @@ class BagRecording(Recording):
             ) from err
 
     def _build_index(self) -> _Index:
+        direct = self._storage()
+        if direct is not None:
+            return self._build_index_direct(direct)
         index = _Index()
         store = self._reader.typestore
         types = {s.topic: s.msgtype for s in self._streams}
@@ -979,10 +1043,29 @@ class BagRecording(Recording):
                 msg = self._deserialize(topic, raw, f"message {i}")
                 gt_t.append((msgs.stamp_of(msg) or log_ns) if topic in headered else log_ns)
                 gt_p.append(msgs.decode_pose(types[topic], msg))
-        for topic in types:
-            logs = np.array(log_t[topic], dtype=np.int64)
-            if topic in headered and header_t[topic]:
-                hdr = np.array(header_t[topic], dtype=np.int64)
+        self._stamps_into(
+            index,
+            {t: np.array(v, dtype=np.int64) for t, v in log_t.items()},
+            {t: np.array(v, dtype=np.int64) for t, v in header_t.items() if v},
+        )
+        index.wheels = wheel.samples()
+        if gt_topic is not None:
+            index.ground_truth = PoseSeries(
+                np.array(gt_t, dtype=np.int64), np.array(gt_p).reshape(-1, 3), gt_topic
+            )
+        return index
+
+    @staticmethod
+    def _stamps_into(
+        index: _Index,
+        log_t: dict[str, npt.NDArray[np.int64]],
+        header_t: dict[str, npt.NDArray[np.int64]],
+    ) -> None:
+        """Each topic's stamps (header stamps where there are, zero ones replaced by bag
+        time) and header-to-bag offsets into ``index``."""
+        for topic, logs in log_t.items():
+            hdr = header_t.get(topic)
+            if hdr is not None and hdr.size:
                 zero = hdr == 0  # an unset stamp: the message is timed by the bag
                 index.stamps[topic] = np.where(zero, logs, hdr)
                 index.sources[topic] = "bag" if zero.all() else "header"
@@ -999,19 +1082,152 @@ class BagRecording(Recording):
             else:
                 index.stamps[topic] = logs
                 index.sources[topic] = "bag"
+
+    def _build_index_direct(self, direct: Storage) -> _Index:
+        """:meth:`_build_index` from the storage's indexes: stamps from each message's first
+        bytes, wheel and pose messages decoded a stream at a time (:mod:`datasets.wire`).
+        The same index and the same first error as the message-by-message pass."""
+        index = _Index()
+        store = self._reader.typestore
+        types = {s.topic: s.msgtype for s in self._streams}
+        headered = {t for t, ty in types.items() if msgs.has_header(store, ty)}
+        table = self._table(
+            direct,
+            list(types),
+            "indexing",
+            whole=[t for t in (self._wheel_topic, self._gt_topic) if t],
+        )
+        errors = _FirstError()
+        log_t: dict[str, npt.NDArray[np.int64]] = {}
+        header_t: dict[str, npt.NDArray[np.int64]] = {}
+        rows_of: dict[str, npt.NDArray[np.int64]] = {}
+        for topic in types:
+            rows = rows_of[topic] = table.rows(topic)
+            log_t[topic] = table.log_ns[rows]
+            if topic in headered and rows.size:
+                short = np.flatnonzero(table.size[rows] < 12)
+                if short.size:
+                    i = int(short[0])
+                    errors.add(
+                        int(rows[i]),
+                        DataError(
+                            f"{self.path}: {topic} message {i} (bag time "
+                            f"{_secs(int(log_t[topic][i]))}): message of "
+                            f"{int(table.size[rows[i]])} bytes is too short for a header"
+                        ),
+                    )
+                header_t[topic] = msgs.header_stamps_ns(table.head[rows], self.ros1)
+        wheel_topic, gt_topic = self._wheel_topic, self._gt_topic
+        wheel = _WheelDecoder(
+            self, wheel_topic, types.get(wheel_topic or ""), self._wheel_joints, index
+        )
+        gt: PoseSeries | None = None
+        if wheel_topic is not None:
+            rows = rows_of[wheel_topic]
+            payloads = self._read_many(direct, table, rows, "indexing")
+            dec = self._stream(wheel_topic, payloads, rows, errors, wheel.fields())
+            wheel.add_stream(dec, table.log_ns[rows])
+        if gt_topic is not None:
+            rows = rows_of[gt_topic]
+            payloads = self._read_many(direct, table, rows, "indexing")
+            gt = self._poses_of(gt_topic, payloads, rows, table.log_ns[rows], errors)
+        errors.raise_first()
+        self._stamps_into(index, log_t, header_t)
         index.wheels = wheel.samples()
         if gt_topic is not None:
-            index.ground_truth = PoseSeries(
-                np.array(gt_t, dtype=np.int64), np.array(gt_p).reshape(-1, 3), gt_topic
-            )
+            index.ground_truth = gt
         return index
+
+    def _read_many(
+        self, direct: Storage, table: MessageTable, rows: npt.NDArray[np.int64], doing: str
+    ) -> list[bytes]:
+        try:
+            return direct.payloads(table, rows)
+        except StorageError as err:
+            raise DataError(f"{self.path}: corrupt or truncated data while {doing}: {err}") from err
+
+    def _stream(
+        self,
+        topic: str,
+        payloads: list[bytes],
+        rows: npt.NDArray[np.int64],
+        errors: _FirstError,
+        fields: Sequence[str],
+    ) -> _Stream:
+        """The messages of one topic decoded a layout at a time: ``fields`` of the messages
+        that share a layout (:func:`datasets.wire.layout`), the others deserialised on their
+        own (the first that cannot be goes to ``errors``, at its storage row)."""
+        msgtype = self._conns[topic][0].msgtype
+        store = self._reader.typestore
+        sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
+        out = _Stream([], [])
+        single: list[int] = []
+        for size in np.unique(sizes).tolist():
+            idx = np.flatnonzero(sizes == size)
+            first = payloads[int(idx[0])]
+            try:
+                rep = self._reader.deserialize(first, msgtype)
+                lay = wire.layout(store, msgtype, first, ros1=self.ros1)
+                if any(f not in lay.leaves for f in fields):
+                    raise wire.UnsupportedLayoutError(f"no field among {list(fields)}")
+            except Exception:  # each is deserialised on its own below, errors and all
+                single.extend(idx.tolist())
+                continue
+            block = np.frombuffer(b"".join([payloads[j] for j in idx.tolist()]), dtype=np.uint8)
+            block = block.reshape(idx.size, size)
+            same = lay.matching(block)
+            single.extend(idx[~same].tolist())
+            block = block[same]
+            out.groups.append((idx[same], rep, {f: lay.column(block, f) for f in fields}))
+        for j in sorted(single):
+            try:
+                out.single.append((j, self._deserialize(topic, payloads[j], f"message {j}")))
+            except DataError as err:
+                errors.add(int(rows[j]), err)
+                break
+        return out
+
+    def _poses_of(
+        self,
+        topic: str,
+        payloads: list[bytes],
+        rows: npt.NDArray[np.int64],
+        logs: npt.NDArray[np.int64],
+        errors: _FirstError,
+    ) -> PoseSeries:
+        """A pose topic's :class:`PoseSeries` from its payloads, as :meth:`_build_index`
+        decodes it (header stamps, zero ones replaced by bag time)."""
+        msgtype = self._conns[topic][0].msgtype
+        pre = "pose." if msgtype == msgs.POSE_STAMPED else "pose.pose."
+        names = ["position.x", "position.y", *(f"orientation.{c}" for c in "xyzw")]
+        fields = ["header.stamp.sec", "header.stamp.nanosec", *(pre + n for n in names)]
+        dec = self._stream(topic, payloads, rows, errors, fields)
+        n = len(payloads)
+        stamps = np.zeros(n, dtype=np.int64)
+        poses = np.zeros((n, 3))
+        for idx, _, cols in dec.groups:
+            stamps[idx] = cols[fields[0]].astype(np.int64) * 1_000_000_000 + cols[fields[1]]
+            x, y, qx, qy, qz, qw = (cols[f].astype(np.float64) for f in fields[2:])
+            poses[idx, 0], poses[idx, 1] = x, y
+            num = (2.0 * (qw * qz + qx * qy)).tolist()
+            den = (1.0 - 2.0 * (qy * qy + qz * qz)).tolist()
+            poses[idx, 2] = [math.atan2(a, b) for a, b in zip(num, den)]  # as decode_pose
+        for j, msg in dec.single:
+            stamps[j] = msgs.stamp_of(msg)
+            poses[j] = msgs.decode_pose(msgtype, msg)
+        stamps = np.where(stamps == 0, logs, stamps)
+        return PoseSeries(stamps, poses, topic)
 
     def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:
         topics = [self._cameras[c] for c in cameras]
-        pos = {t: i for i, t in enumerate(topics)}
         types = {s.topic: s.msgtype for s in self._streams}
         store = self._reader.typestore
         use_header = {t: msgs.has_header(store, types[t]) for t in topics}
+        direct = self._storage()
+        if direct is not None and direct.seekable:
+            yield from self._camera_payloads_direct(direct, topics, use_header)
+            return
+        pos = {t: i for i, t in enumerate(topics)}
         counter = dict.fromkeys(topics, 0)
         for topic, log_ns, raw in self._messages(topics, "reading frames"):
             i = counter[topic]
@@ -1024,14 +1240,76 @@ class BagRecording(Recording):
                     raise DataError(f"{self.path}: {topic} message {i}: {err}") from err
             yield pos[topic], i, stamp, raw
 
-    def _decode(self, camera: str, payload: Any, where: str) -> Frame:
+    def _camera_payloads_direct(
+        self, direct: Storage, topics: list[str], use_header: dict[str, bool]
+    ) -> Iterator[tuple[int, int, int, Any]]:
+        table = self._table(direct, topics, "reading frames")
+        msg_i = np.zeros(len(table), dtype=np.int64)
+        stamps = table.log_ns.copy()
+        short = np.zeros(len(table), dtype=bool)
+        for topic in topics:
+            rows = table.rows(topic)
+            msg_i[rows] = np.arange(rows.size)
+            if use_header[topic]:
+                hdr = msgs.header_stamps_ns(table.head[rows], self.ros1)
+                stamps[rows] = np.where(hdr != 0, hdr, table.log_ns[rows])
+                short[rows] = table.size[rows] < 12
+        for r, (ci, i, stamp) in enumerate(
+            zip(table.topic.tolist(), msg_i.tolist(), stamps.tolist())
+        ):
+            if short[r]:
+                raise DataError(
+                    f"{self.path}: {topics[ci]} message {i}: message of {int(table.size[r])} "
+                    "bytes is too short for a header"
+                )
+            yield ci, i, stamp, _Located(table, r)
+
+    def _decode(self, camera: str, payload: Any, where: str | _Where) -> Frame:
         topic = self._cameras[camera]
         msgtype = self._conns[topic][0].msgtype
+        if isinstance(payload, _Located):
+            direct = self._direct
+            if direct is None:
+                raise DataError(f"{self.path}: the recording was closed while reading frames")
+            if msgtype == msgs.IMAGE:
+                return self._decode_image_direct(direct, payload, where)
+            payload = self._read_located(direct, payload, lambda d, t, r: d.read(t, r))
+        if msgtype == msgs.IMAGE:
+            return self._image(topic, payload, where, owned=False)
         try:
             msg = self._reader.deserialize(payload, msgtype)
         except Exception as err:
             raise DataError(f"{where}: cannot decode {msgtype}: {_why(err)}") from err
-        return msgs.decode_frame(msgtype, msg, where)
+        return msgs.decode_frame(msgtype, msg, str(where))
+
+    def _read_located(self, direct: Storage, loc: _Located, read: Any) -> Any:
+        try:
+            return read(direct, loc.table, loc.row)
+        except StorageError as err:
+            raise DataError(
+                f"{self.path}: corrupt or truncated data while reading frames: {err}"
+            ) from err
+
+    def _decode_image_direct(self, direct: Storage, loc: _Located, where: str | _Where) -> Frame:
+        """A ``sensor_msgs/Image`` read straight into its frame: one copy of the payload
+        out of the storage, fields parsed in place (:func:`datasets.wire.image_fields`)."""
+        buf = np.empty(int(loc.table.size[loc.row]), dtype=np.uint8)
+        self._read_located(direct, loc, lambda d, t, r: d.read_into(t, r, buf))
+        return self._image(loc.table.topics[int(loc.table.topic[loc.row])], buf, where, owned=True)
+
+    def _image(self, topic: str, raw: Any, where: str | _Where, *, owned: bool) -> Frame:
+        """A serialised ``sensor_msgs/Image`` as a frame, without deserialising it."""
+        parser = self._parsers.get(topic)
+        if parser is None:
+            parser = self._parsers[topic] = wire.ImageParser(ros1=self.ros1)
+        try:
+            f = parser.fields(raw)
+        except wire.MalformedMessageError as err:
+            raise DataError(f"{where}: cannot decode {msgs.IMAGE}: {err}") from err
+        data = np.frombuffer(raw, dtype=np.uint8, count=f.data_size, offset=f.data_offset)
+        return msgs.image_from_data(
+            f.encoding, f.height, f.width, f.step, f.is_bigendian, data, where, owned=owned
+        )
 
     def _read_poses(self, topic: str) -> PoseSeries:
         msgtype = self._conns[topic][0].msgtype
@@ -1049,6 +1327,44 @@ class BagRecording(Recording):
 def _why(err: BaseException) -> str:
     text = " ".join(str(err).split()) or type(err).__name__
     return text if len(text) < 200 else text[:197] + "..."
+
+
+_DIRECT = True  # read uncompressed storage directly (tests compare with the rosbags path)
+
+
+@dataclass(frozen=True, slots=True)
+class _Located:
+    """A camera message in a :class:`datasets.storage.MessageTable`, read when decoded."""
+
+    table: MessageTable
+    row: int
+
+
+class _FirstError:
+    """The problem of the earliest message (storage order) among several found apart, so
+    that a pass decoding streams apart reports what the message-by-message pass would."""
+
+    def __init__(self) -> None:
+        self.at: int | None = None
+        self.error: DataError | None = None
+
+    def add(self, row: int, error: DataError) -> None:
+        if self.at is None or row < self.at:
+            self.at, self.error = row, error
+
+    def raise_first(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+
+@dataclass
+class _Stream:
+    """A topic decoded a layout at a time (:meth:`BagRecording._stream`): ``groups`` of
+    ``(positions, a deserialised message, field columns)`` and the ``single`` messages
+    deserialised on their own, ``(position, message)`` in order."""
+
+    groups: list[tuple[npt.NDArray[np.int64], Any, dict[str, npt.NDArray[Any]]]]
+    single: list[tuple[int, Any]]
 
 
 class _WheelDecoder:
@@ -1129,6 +1445,69 @@ class _WheelDecoder:
         self.left.append(lv)
         self.right.append(rv)
 
+    def fields(self) -> list[str]:
+        """The fields :meth:`add_stream` reads."""
+        return ["header.stamp.sec", "header.stamp.nanosec", "ticks" if self.ticks else "position"]
+
+    def add_stream(self, dec: _Stream, logs: npt.NDArray[np.int64]) -> None:
+        """Every message of the topic, decoded a layout at a time: the samples, warnings and
+        joint choice that :meth:`add` of each message in turn gives."""
+        n = logs.size
+        first = next((m for j, m in dec.single if j == 0), None)
+        if first is None:
+            first = next((rep for idx, rep, _ in dec.groups if idx.size and idx[0] == 0), None)
+        if first is None or self.error:
+            return  # no messages, or message 0 could not be decoded (an error is raised)
+        values0 = np.asarray(first.ticks if self.ticks else first.position)
+        if self.names is None:
+            self.names = self._pick([str(x) for x in first.name], values0.size)
+        if self.names is None:
+            return
+        field = self.fields()
+        status = np.full(n, -1, dtype=np.int8)  # 0 sample, 1 joint missing, 2 NaN
+        stamps = np.zeros(n, dtype=np.int64)
+        dtype = np.int64 if self.ticks else np.float64
+        left, right = np.zeros(n, dtype=dtype), np.zeros(n, dtype=dtype)
+        parts = [(idx, [str(x) for x in rep.name], cols) for idx, rep, cols in dec.groups]
+        for j, msg in dec.single:
+            vals = np.asarray(msg.ticks if self.ticks else msg.position, dtype=dtype)
+            st = msg.header.stamp
+            cols = {field[0]: np.array([st.sec]), field[1]: np.array([st.nanosec])}
+            cols[field[2]] = vals.reshape(1, -1)
+            parts.append((np.array([j]), [str(x) for x in msg.name], cols))
+        for idx, names, cols in parts:
+            vals = cols[field[2]]
+            st = cols[field[0]].astype(np.int64) * 1_000_000_000 + cols[field[1]].astype(np.int64)
+            stamps[idx] = np.where(st == 0, logs[idx], st)  # as stamp_of(msg) or log time
+            if self.names == ("0", "1"):
+                li, ri = 0, 1
+            elif self.names[0] in names and self.names[1] in names:
+                li, ri = names.index(self.names[0]), names.index(self.names[1])
+            else:
+                li = ri = vals.shape[1]
+            if max(li, ri) >= vals.shape[1]:
+                status[idx] = 1
+                continue
+            lv, rv = vals[:, li], vals[:, ri]
+            left[idx], right[idx] = lv, rv
+            bad = np.zeros(idx.size, dtype=bool)
+            if not self.ticks:
+                bad = ~(np.isfinite(lv) & np.isfinite(rv))
+            status[idx] = np.where(bad, 2, 0)
+        for code, kind, what in (
+            (1, "missing wheel joint", f"joint {list(self.names)} missing; sample skipped"),
+            (2, "NaN wheel angle", "NaN joint position; sample skipped"),
+        ):
+            hit = np.flatnonzero(status == code)
+            if hit.size:
+                i = int(hit[0])
+                where = f"{self.topic} message {i} (t={_secs(int(logs[i]))})"
+                self.index.warnings.add(kind, f"{where}: {what}", int(hit.size))
+        ok = status == 0
+        self.stamps.extend(stamps[ok].tolist())
+        self.left.extend(left[ok].tolist())
+        self.right.extend(right[ok].tolist())
+
     def samples(self) -> WheelSamples | None:
         self.index.wheel_error = self.error
         if not self.topic or self.error:
@@ -1205,8 +1584,8 @@ class FolderRecording(Recording):
         for t, ci, i, file in heapq.merge(*lists, key=lambda e: e[0]):
             yield ci, i, t, file
 
-    def _decode(self, camera: str, payload: Any, where: str) -> Frame:
-        return fmt_folder.read_png(Path(payload), where)
+    def _decode(self, camera: str, payload: Any, where: str | _Where) -> Frame:
+        return fmt_folder.read_png(Path(payload), str(where))
 
     def _read_poses(self, topic: str) -> PoseSeries:
         gt = fmt_folder.read_folder_poses(self.path)

@@ -1,0 +1,857 @@
+"""Direct reading of rosbag1 and rosbag2 (mcap, sqlite3) storage through its own indexes.
+
+What :mod:`datasets.recording` reads for its index pass and its frames, without a pass over
+the data: where each message of some topics is, with its log time and its first
+:data:`HEAD` bytes (where a header stamp is), as a :class:`MessageTable` of small arrays in
+the order the ``rosbags`` reader yields the messages; and single payloads read straight
+into arrays. Built from the storage's indexes: mcap chunk and message indexes, rosbag1
+chunk-info and index-data records, the sqlite3 ``messages`` table. Image payloads are never
+read to index a recording (a 388 MB recording is indexed by reading about 1 MB).
+
+Only uncompressed storage is read here: :func:`open_storage` raises
+:class:`UnsupportedStorageError` for compressed chunks, files or messages and for unindexed
+files, and the recording reads those through ``rosbags`` instead. Damage to the structure
+(an index pointing at something that is not the message it names, a record running past
+its chunk or the file) raises :class:`StorageError`. mcap chunk checksums are not
+verified: checksumming costs more than reading the whole file (0.2 s for 388 MB), and a
+damaged payload byte changes a value, not the structure; ``rosbags`` verifies them where a
+recording is read through it.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path, PurePath
+from typing import Any, cast
+
+import numpy as np
+import numpy.typing as npt
+
+HEAD = 12  # payload bytes kept per message: a ROS 1 or CDR header stamp ends at byte 12
+INLINE = 512  # payloads of ``whole`` topics up to this size are read with the table
+
+IntArray = npt.NDArray[np.int64]
+ByteArray = npt.NDArray[np.uint8]
+
+
+class StorageError(Exception):
+    """The storage's structure is damaged (the text says what and where)."""
+
+
+class UnsupportedStorageError(Exception):
+    """Storage this module does not read (the text says why): read it through rosbags."""
+
+
+@dataclass(frozen=True)
+class MessageTable:
+    """Where the messages of some topics are, in the order ``rosbags`` yields them.
+
+    Row ``r``: topic ``topics[topic[r]]``, log time ``log_ns[r]``, payload of ``size[r]``
+    bytes at ``offset[r]`` of storage file ``source[r]`` (sqlite3: the row id), and
+    ``head[r]`` its first :data:`HEAD` bytes (zero past the payload's end). ``small``
+    holds whole payloads read with the table (row -> bytes; see :meth:`Storage.table`).
+    """
+
+    topics: tuple[str, ...]
+    topic: IntArray
+    log_ns: IntArray
+    source: IntArray
+    offset: IntArray
+    size: IntArray
+    head: ByteArray
+    small: dict[int, bytes] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.topic.size)
+
+    def rows(self, topic: str) -> IntArray:
+        """Rows of ``topic``, in order."""
+        if topic not in self.topics:
+            return np.zeros(0, dtype=np.int64)
+        return np.flatnonzero(self.topic == self.topics.index(topic))
+
+
+def _table(
+    topics: Sequence[str],
+    parts: Sequence[Sequence[IntArray]],
+    heads: Sequence[ByteArray],
+    smalls: Sequence[dict[int, bytes]] = (),
+) -> MessageTable:
+    if not parts:
+        z = np.zeros(0, dtype=np.int64)
+        return MessageTable(tuple(topics), z, z, z, z, z, np.zeros((0, HEAD), dtype=np.uint8))
+    cols = [np.concatenate([p[i] for p in parts]).astype(np.int64) for i in range(5)]
+    head = np.concatenate(heads)
+    head[np.arange(HEAD)[None, :] >= cols[4][:, None]] = 0
+    small: dict[int, bytes] = {}
+    start = 0
+    for part, got in zip(parts, smalls):
+        small.update((start + r, b) for r, b in got.items())
+        start += len(part[0])
+    return MessageTable(tuple(topics), cols[0], cols[1], cols[2], cols[3], cols[4], head, small)
+
+
+class Storage:
+    """Direct access to the messages of a recording's storage files (see the module)."""
+
+    seekable = True  # single payloads are cheap to read apart (not so in sqlite3: stream them)
+
+    def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
+        """The messages of ``topics``; those of ``whole`` come with their payloads where they
+        are small (read in the same pass)."""
+        raise NotImplementedError
+
+    def payloads(self, table: MessageTable, rows: IntArray) -> list[bytes]:
+        """Whole payloads of ``rows``: those read with the table, the others read now."""
+        missing = [r for r in rows.tolist() if r not in table.small]
+        got = dict(zip(missing, self.read_many(table, np.array(missing, dtype=np.int64))))
+        return [table.small[r] if r in table.small else got[r] for r in rows.tolist()]
+
+    def read(self, table: MessageTable, row: int, start: int = 0, length: int = -1) -> bytes:
+        """Bytes ``start`` to ``start + length`` (``-1``: the end) of row ``row``'s payload."""
+        raise NotImplementedError
+
+    def read_into(self, table: MessageTable, row: int, out: ByteArray) -> None:
+        """The whole payload of row ``row`` into ``out`` (exactly its size)."""
+        out[:] = np.frombuffer(self.read(table, row), dtype=np.uint8)
+
+    def read_many(self, table: MessageTable, rows: IntArray) -> list[bytes]:
+        """Whole payloads of ``rows``."""
+        return [self.read(table, int(r)) for r in rows]
+
+    def close(self) -> None:
+        """Release the files."""
+
+
+def open_storage(format: str, path: Path, connections: Sequence[tuple[int, str, str]]) -> Storage:
+    """Direct access to a recording opened by ``rosbags`` as ``format`` (``rosbag1``,
+    ``rosbag2-mcap``, ``rosbag2-sqlite3``) at ``path`` (the ``.bag`` file or the rosbag2
+    folder); ``connections`` are the reader's ``(id, topic, msgtype)``.
+
+    Raises :class:`UnsupportedStorageError` for storage to read through ``rosbags`` and
+    :class:`StorageError` for damaged storage.
+    """
+    if format == "rosbag1":
+        return Bag1Storage(path, connections)
+    files = _rosbag2_files(path)
+    if format == "rosbag2-mcap":
+        return McapStorage(files, connections)
+    if format == "rosbag2-sqlite3":
+        return Sqlite3Storage(files, connections)
+    raise UnsupportedStorageError(f"storage {format!r}")
+
+
+def _rosbag2_files(path: Path) -> list[Path]:
+    import yaml
+
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    try:
+        doc = yaml.load((path / "metadata.yaml").read_text(encoding="utf-8"), Loader=loader)
+        info = doc["rosbag2_bagfile_information"]
+        names = [PurePath(str(x)).name for x in info["relative_file_paths"]]
+        mode = str(info.get("compression_mode", "") or "").lower()
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
+        raise UnsupportedStorageError(f"metadata.yaml: {err}") from err
+    if mode not in ("", "none"):
+        raise UnsupportedStorageError(f"compression mode {mode!r}")
+    return [path / n for n in names]
+
+
+def _wanted(
+    connections: Sequence[tuple[int, str, str]], topics: Collection[str]
+) -> dict[str, set[str]]:
+    want: dict[str, set[str]] = {}
+    for _, topic, msgtype in connections:
+        if topic in topics:
+            want.setdefault(topic, set()).add(msgtype)
+    return want
+
+
+# =========================================================================== files
+
+
+class _FileStorage(Storage):
+    """Storage in plain files, read with ``pread`` (no mapping: a mapped file's touched
+    pages would count in the resident set, and readahead maps whole neighbourhoods)."""
+
+    def __init__(self, paths: Sequence[Path]) -> None:
+        self.paths = list(paths)
+        self._files = []
+        try:
+            for p in self.paths:
+                self._files.append(open(p, "rb", buffering=0))  # noqa: SIM115 (closed in close)
+        except OSError as err:
+            self.close()
+            raise StorageError(f"cannot open {err.filename}: {err.strerror}") from err
+        self._fds = [f.fileno() for f in self._files]
+        self.sizes = [os.fstat(fd).st_size for fd in self._fds]
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+        self._files = []
+
+    def _pread(self, src: int, n: int, offset: int) -> bytes:
+        if hasattr(os, "pread"):
+            return os.pread(self._fds[src], n, offset)
+        f = self._files[src]  # pragma: no cover (platforms without pread)
+        f.seek(offset)
+        return f.read(n) or b""
+
+    def _exact(self, src: int, n: int, offset: int, what: str) -> bytes:
+        data = self._pread(src, n, offset) if n > 0 else b""
+        if len(data) != n:
+            raise StorageError(
+                f"{what}: expected {n} bytes at byte {offset}, the file ends at {self.sizes[src]}"
+            )
+        return data
+
+    def _gather(self, src: int, offsets: IntArray, width: int) -> ByteArray:
+        """``width`` bytes at each of ``offsets`` (zero past the end of the file)."""
+        fd = self._fds[src]
+        pread = os.pread if hasattr(os, "pread") else None
+        if pread is None:  # pragma: no cover
+            parts = [self._pread(src, width, o) for o in offsets.tolist()]
+        else:
+            parts = [pread(fd, width, o) for o in offsets.tolist()]
+        blob = b"".join(parts)
+        if len(blob) != width * len(parts):
+            blob = b"".join(p.ljust(width, b"\0") for p in parts)
+        return np.frombuffer(blob, dtype=np.uint8).reshape(len(parts), width)
+
+    def read(self, table: MessageTable, row: int, start: int = 0, length: int = -1) -> bytes:
+        size = int(table.size[row])
+        n = size - start if length < 0 else min(length, size - start)
+        return self._exact(
+            int(table.source[row]), max(n, 0), int(table.offset[row]) + start, "message payload"
+        )
+
+    def read_into(self, table: MessageTable, row: int, out: ByteArray) -> None:
+        src, offset, size = int(table.source[row]), int(table.offset[row]), int(table.size[row])
+        if hasattr(os, "preadv"):
+            got = os.preadv(self._fds[src], [cast(Any, out)], offset) if size else 0
+            if got != size:
+                raise StorageError(
+                    f"message payload: expected {size} bytes at byte {offset}, "
+                    f"the file ends at {self.sizes[src]}"
+                )
+        else:  # pragma: no cover
+            out[:] = np.frombuffer(self.read(table, row), dtype=np.uint8)
+
+
+def _u32(data: bytes, pos: int) -> int:
+    value: int = struct.unpack_from("<I", data, pos)[0]
+    return value
+
+
+def _u64(data: bytes, pos: int) -> int:
+    value: int = struct.unpack_from("<Q", data, pos)[0]
+    return value
+
+
+def _column(rows: ByteArray, start: int, dtype: str) -> IntArray:
+    width = np.dtype(dtype).itemsize
+    return (
+        np.ascontiguousarray(rows[:, start : start + width])
+        .view(dtype)
+        .reshape(-1)
+        .astype(np.int64)
+    )
+
+
+# =========================================================================== mcap
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+@dataclass(frozen=True)
+class _McapChunk:
+    start_ns: int
+    end_ns: int
+    offset: int
+    length: int
+    index_offsets: dict[int, int]
+    index_length: int
+    compression: str
+    uncompressed_size: int
+
+
+class McapStorage(_FileStorage):
+    """rosbag2 mcap files: the summary's chunk indexes, then each chunk's message indexes."""
+
+    def __init__(self, paths: Sequence[Path], connections: Sequence[tuple[int, str, str]]) -> None:
+        super().__init__(paths)
+        self.connections = list(connections)
+        try:
+            self._summaries = [self._summary(i) for i in range(len(self.paths))]
+        except (StorageError, UnsupportedStorageError):
+            self.close()
+            raise
+        except (struct.error, ValueError, IndexError, UnicodeDecodeError) as err:
+            self.close()
+            raise StorageError(f"unreadable mcap summary: {err}") from err
+
+    def _summary(self, src: int) -> tuple[dict[int, tuple[str, str]], list[_McapChunk]]:
+        size = self.sizes[src]
+        if size < 8 + 37:
+            raise StorageError(f"{self.paths[src].name}: too short for an mcap file")
+        tail = self._exact(src, 37, size - 37, "mcap footer")
+        if tail[-8:] != _MCAP_MAGIC or tail[0] != 0x02:
+            raise StorageError(f"{self.paths[src].name}: invalid mcap footer")
+        start, offsets = struct.unpack_from("<QQ", tail, 9)
+        if not start:
+            raise UnsupportedStorageError("mcap file without a summary")
+        end = offsets or size - 37
+        if not 8 <= start <= end <= size - 37:
+            raise StorageError(f"{self.paths[src].name}: summary offsets out of the file")
+        data = self._exact(src, end - start, start, "mcap summary")
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, int]] = {}
+        chunks: list[_McapChunk] = []
+        pos = 0
+        while pos + 9 <= len(data):
+            op, n = data[pos], _u64(data, pos + 1)
+            body = data[pos + 9 : pos + 9 + n]
+            if len(body) != n:
+                raise StorageError(f"{self.paths[src].name}: summary record runs past its end")
+            pos += 9 + n
+            if op == 0x03:
+                sid, name = struct.unpack_from("<H", body, 0)[0], _string(body, 2)[0]
+                schemas[sid] = name
+            elif op == 0x04:
+                cid, sid = struct.unpack_from("<HH", body, 0)
+                channels[cid] = (_string(body, 4)[0], sid)
+            elif op == 0x08:
+                t0, t1, offset, length = struct.unpack_from("<QQQQ", body, 0)
+                nmap = _u32(body, 32)
+                index = dict(struct.iter_unpack("<HQ", body[36 : 36 + nmap]))
+                p = 36 + nmap
+                index_length = _u64(body, p)
+                compression, p = _string(body, p + 8)
+                _, uncompressed = struct.unpack_from("<QQ", body, p)
+                chunks.append(
+                    _McapChunk(
+                        t0, t1, offset, length, index, index_length, compression, uncompressed
+                    )
+                )
+        if not chunks and channels:
+            raise UnsupportedStorageError("mcap file without chunk indexes")
+        packed = sorted({c.compression for c in chunks if c.compression})
+        if packed:
+            raise UnsupportedStorageError(f"compressed ({', '.join(packed)}) mcap chunks")
+        named = {cid: (topic, schemas.get(sid, "")) for cid, (topic, sid) in channels.items()}
+        return named, sorted(chunks, key=lambda c: c.offset)
+
+    def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
+        want = _wanted(self.connections, topics)
+        order = {t: k for k, t in enumerate(topics)}
+        inline = [order[t] for t in whole if t in order]
+        parts, heads, smalls = [], [], []
+        for src, (channels, chunks) in enumerate(self._summaries):
+            mine = {cid: order[t] for cid, (t, ty) in channels.items() if ty in want.get(t, ())}
+            if mine:
+                part, head, small = self._file_table(src, mine, chunks, inline)
+                parts.append(part)
+                heads.append(head)
+                smalls.append(small)
+        return _table(topics, parts, heads, smalls)
+
+    def _file_table(
+        self, src: int, mine: dict[int, int], chunks: list[_McapChunk], inline: list[int]
+    ) -> tuple[tuple[IntArray, ...], ByteArray, dict[int, bytes]]:
+        name = self.paths[src].name
+        blobs: list[bytes] = []  # message index entries (log time, offset in the chunk)
+        meta: list[tuple[int, ...]] = []  # count, topic, channel, data start, end, t0, t1
+        for chunk in chunks:
+            used = [(cid, off) for cid, off in chunk.index_offsets.items() if cid in mine]
+            if not used:
+                continue
+            record = self._exact(src, 9 + 40, chunk.offset, f"{name}: chunk")
+            if record[0] != 0x06 or _u64(record, 41) != chunk.uncompressed_size:
+                raise StorageError(
+                    f"{name}: the chunk index points at byte {chunk.offset}, "
+                    "which is not an uncompressed chunk"
+                )
+            data_at = chunk.offset + 9 + 40  # the chunk record's fields, then its records
+            region_at = chunk.offset + chunk.length
+            region = self._exact(src, chunk.index_length, region_at, f"{name}: message index")
+            for cid, off in used:
+                rel = off - region_at
+                if not 0 <= rel <= len(region) - 15 or region[rel] != 0x07:
+                    raise StorageError(f"{name}: message index at byte {off} is not one")
+                if struct.unpack_from("<H", region, rel + 9)[0] != cid:
+                    raise StorageError(f"{name}: message index at byte {off} names another channel")
+                nbytes = _u32(region, rel + 11)
+                if rel + 15 + nbytes > len(region) or nbytes % 16:
+                    raise StorageError(f"{name}: message index at byte {off} runs past its end")
+                blobs.append(region[rel + 15 : rel + 15 + nbytes])
+                end = data_at + chunk.uncompressed_size
+                meta.append(
+                    (nbytes // 16, mine[cid], cid, data_at, end, chunk.start_ns, chunk.end_ns)
+                )
+        if not meta:
+            z = np.zeros(0, dtype=np.int64)
+            return (z, z, z, z, z), np.zeros((0, HEAD), dtype=np.uint8), {}
+        m = np.array(meta, dtype=np.int64)
+        m = np.repeat(m, m[:, 0], axis=0)
+        entries = np.frombuffer(b"".join(blobs), dtype="<u8").reshape(-1, 2).astype(np.int64)
+        keep = (entries[:, 0] >= m[:, 5]) & (entries[:, 0] <= m[:, 6])  # as rosbags reads chunks
+        entries, m = entries[keep], m[keep]
+        log, at = entries[:, 0], m[:, 3] + entries[:, 1]
+        srt = np.lexsort((at, log))  # log time, then file position: rosbags' merge of the chunks
+        log, at, topic, chan, stop = log[srt], at[srt], m[srt, 1], m[srt, 2], m[srt, 4]
+        rec = np.zeros((at.size, 31 + HEAD), dtype=np.uint8)
+        wide = np.isin(topic, inline)
+        rec[~wide] = self._gather(src, at[~wide], 31 + HEAD)
+        small: dict[int, bytes] = {}
+        rows = np.flatnonzero(wide)
+        if rows.size:
+            big = self._gather(src, at[rows], 31 + INLINE)
+            rec[rows] = big[:, : 31 + HEAD]
+            sizes = _column(big, 1, "<u8") - 22
+            for k, (r, n) in enumerate(zip(rows.tolist(), sizes.tolist())):
+                if 0 <= n <= INLINE:
+                    small[r] = big[k, 31 : 31 + n].tobytes()
+        length = _column(rec, 1, "<u8")
+        ok = (
+            (rec[:, 0] == 0x05)
+            & (_column(rec, 9, "<u2") == chan)
+            & (_column(rec, 15, "<u8") == log)
+            & (length >= 22)
+            & (at + 9 + length <= stop)
+        )
+        if not ok.all():
+            bad = int(np.flatnonzero(~ok)[0])
+            raise StorageError(
+                f"{name}: the message index points at byte {int(at[bad])}, which is not a "
+                f"message of channel {int(chan[bad])} at log time {int(log[bad])}"
+            )
+        parts = (topic, log, np.full(topic.size, src, dtype=np.int64), at + 31, length - 22)
+        return parts, np.array(rec[:, 31:], dtype=np.uint8), small
+
+
+def _string(data: bytes, pos: int) -> tuple[str, int]:
+    n = _u32(data, pos)
+    end = pos + 4 + n
+    if end > len(data):
+        raise StorageError(f"string at byte {pos} runs past its record")
+    return data[pos + 4 : end].decode(), end
+
+
+# =========================================================================== rosbag1
+
+_BAG_MAGIC = b"#ROSBAG V2.0\n"
+_OP_MSGDATA, _OP_INDEX, _OP_CHUNK, _OP_CHUNK_INFO, _OP_CONNECTION = 2, 4, 5, 6, 7
+
+
+def _header(data: bytes, pos: int, what: str) -> tuple[dict[str, bytes], int]:
+    """A rosbag1 record header at ``pos``: its fields and where the header ends."""
+    if pos + 4 > len(data):
+        raise StorageError(f"{what}: record header runs past the end")
+    n = _u32(data, pos)
+    end = pos + 4 + n
+    if end > len(data):
+        raise StorageError(f"{what}: record header runs past the end")
+    fields: dict[str, bytes] = {}
+    p = pos + 4
+    while p < end:
+        size = _u32(data, p)
+        name, sep, value = data[p + 4 : p + 4 + size].partition(b"=")
+        if not sep or p + 4 + size > end:
+            raise StorageError(f"{what}: malformed record header field")
+        fields[name.decode(errors="replace")] = value
+        p += 4 + size
+    return fields, end
+
+
+def _field_int(fields: dict[str, bytes], key: str, fmt: str, what: str) -> int:
+    try:
+        value: int = struct.unpack(fmt, fields[key])[0]
+    except (KeyError, struct.error) as err:
+        raise StorageError(f"{what}: no valid {key!r} field") from err
+    return value
+
+
+def _field_time(fields: dict[str, bytes], key: str, what: str) -> int:
+    try:
+        sec, nsec = struct.unpack("<II", fields[key])
+    except (KeyError, struct.error) as err:
+        raise StorageError(f"{what}: no valid {key!r} field") from err
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+class Bag1Storage(_FileStorage):
+    """A rosbag1 v2.0 file: chunk-info records, then each chunk's index-data records."""
+
+    _WIDTH = 96  # bytes read at each message record: its header, data length, first bytes
+
+    def __init__(self, path: Path, connections: Sequence[tuple[int, str, str]]) -> None:
+        super().__init__([path])
+        self.connections = list(connections)
+        try:
+            self._chunks = self._read_index()
+        except (StorageError, UnsupportedStorageError):
+            self.close()
+            raise
+        except (struct.error, ValueError, IndexError) as err:
+            self.close()
+            raise StorageError(f"unreadable rosbag1 index: {err}") from err
+
+    def _read_index(self) -> list[tuple[int, int, dict[int, int]]]:
+        """``(data position, data size, {connection: count})`` of each chunk, in index order."""
+        what = self.paths[0].name
+        start = self._pread(0, 4096, 0)
+        if not start.startswith(_BAG_MAGIC):
+            raise StorageError(f"{what}: not a rosbag 2.0 file")
+        fields, _ = _header(start, len(_BAG_MAGIC), f"{what}: bag header")
+        index_pos = _field_int(fields, "index_pos", "<Q", what)
+        conn_count = _field_int(fields, "conn_count", "<I", what)
+        chunk_count = _field_int(fields, "chunk_count", "<I", what)
+        if not chunk_count:
+            return []
+        index = self._exact(0, self.sizes[0] - index_pos, index_pos, f"{what}: index")
+        pos = 0
+        for _ in range(conn_count):
+            _, p = _header(index, pos, f"{what}: connection record")
+            _, p = _header(index, p, f"{what}: connection record")
+            pos = p
+        infos = []
+        for _ in range(chunk_count):
+            fields, p = _header(index, pos, f"{what}: chunk info")
+            if fields.get("op") != bytes([_OP_CHUNK_INFO]):
+                raise StorageError(
+                    f"{what}: expected a chunk info record at byte {index_pos + pos}"
+                )
+            chunk_pos = _field_int(fields, "chunk_pos", "<Q", what)
+            count = _field_int(fields, "count", "<I", what)
+            n = _u32(index, p)
+            body = index[p + 4 : p + 4 + n]
+            if len(body) != n or n != 8 * count:
+                raise StorageError(
+                    f"{what}: chunk info at byte {index_pos + pos} runs past its end"
+                )
+            infos.append((chunk_pos, dict(struct.iter_unpack("<II", body))))
+            pos = p + 4 + n
+        chunks = []
+        for chunk_pos, counts in infos:
+            head = self._pread(0, 4096, chunk_pos)
+            fields, p = _header(head, 0, f"{what}: chunk at byte {chunk_pos}")
+            if fields.get("op") != bytes([_OP_CHUNK]) or p + 4 > len(head):
+                raise StorageError(f"{what}: expected a chunk record at byte {chunk_pos}")
+            compression = fields.get("compression", b"").decode(errors="replace")
+            if compression != "none":
+                raise UnsupportedStorageError(f"compressed ({compression}) rosbag1 chunks")
+            chunks.append((chunk_pos + p + 4, _u32(head, p), counts))
+        return chunks
+
+    def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
+        what = self.paths[0].name
+        order = {t: k for k, t in enumerate(topics)}
+        # the reader's connection order within the request, as rosbags merges them
+        conns = [(cid, t) for t in topics for cid, ct, _ in self.connections if ct == t]
+        rank = {cid: r for r, (cid, _) in enumerate(conns)}
+        topic_of = {cid: order[t] for cid, t in conns}
+        blobs: list[bytes] = []  # index entries (time sec, nsec, offset in the chunk)
+        meta: list[tuple[int, ...]] = []  # count, rank, data start, data end, topic, connection
+        fast = _IndexHeader()
+        for data_at, data_size, counts in self._chunks:
+            if not any(c in rank for c in counts):
+                continue
+            index_at = data_at + data_size
+            need = sum(4 + 64 + 4 + 12 * n for n in counts.values())
+            region = self._pread(0, need, index_at)
+            pos = 0
+            for _ in range(len(counts)):
+                conn, count, p = fast.read(
+                    region, pos, f"{what}: index data at byte {index_at + pos}"
+                )
+                n = _u32(region, p)
+                if n != 12 * count or p + 4 + n > len(region):
+                    raise StorageError(
+                        f"{what}: index data at byte {index_at + pos} runs past its end"
+                    )
+                if conn in rank:
+                    blobs.append(region[p + 4 : p + 4 + n])
+                    meta.append((count, rank[conn], data_at, index_at, topic_of[conn], conn))
+                pos = p + 4 + n
+        if not meta:
+            return _table(topics, [], [])
+        m = np.array(meta, dtype=np.int64)
+        m = np.repeat(m, m[:, 0], axis=0)
+        e = np.frombuffer(b"".join(blobs), dtype="<u4").reshape(-1, 3).astype(np.int64)
+        time = e[:, 0] * 1_000_000_000 + e[:, 1]
+        # rosbags merges the connections' time-sorted indexes: by time, then connection
+        srt = np.lexsort((np.arange(time.size), m[:, 1], time))
+        time, at = time[srt], (m[:, 2] + e[:, 2])[srt]
+        stop, topic, chan = m[srt, 3], m[srt, 4], m[srt, 5]
+        offset = np.zeros(time.size, dtype=np.int64)
+        size = np.zeros(time.size, dtype=np.int64)
+        head = np.zeros((time.size, HEAD), dtype=np.uint8)
+        small: dict[int, bytes] = {}
+        wide = np.isin(topic, [order[t] for t in whole if t in order])
+        for sel, w in ((~wide, self._WIDTH), (wide, self._WIDTH + INLINE)):
+            rows = np.flatnonzero(sel)
+            got = self._records(time[rows], at[rows], stop[rows], chan[rows], w)
+            offset[rows], size[rows], head[rows] = got[:3]
+            small.update((int(rows[k]), b) for k, b in got[3].items())
+        parts = [(topic, time, np.zeros(time.size, dtype=np.int64), offset, size)]
+        return _table(topics, parts, [head], [small])
+
+    def _records(
+        self, time: IntArray, at: IntArray, end: IntArray, conn: IntArray, w: int
+    ) -> tuple[IntArray, IntArray, ByteArray, dict[int, bytes]]:
+        """Payload offsets, sizes and first bytes of the message records at ``at`` (read
+        ``w`` bytes at each; whole payloads where they fit in those)."""
+        what = self.paths[0].name
+        small: dict[int, bytes] = {}
+        rec = self._gather(0, at, w)
+        hl = _column(rec, 0, "<u4")
+        offset = np.zeros(at.size, dtype=np.int64)
+        size = np.zeros(at.size, dtype=np.int64)
+        head = np.zeros((at.size, HEAD), dtype=np.uint8)
+        slow = np.zeros(at.size, dtype=bool)
+        for h in np.unique(hl).tolist():
+            idx = np.flatnonzero(hl == h)
+            if 8 + h + HEAD > w:
+                slow[idx] = True
+                continue
+            first = bytes(rec[idx[0], :w])
+            fields, _ = _header(first, 0, f"{what}: message at byte {int(at[idx[0]])}")
+            where = _field_slots(first, h)
+            if (
+                fields.get("op") != bytes([_OP_MSGDATA])
+                or "conn" not in where
+                or "time" not in where
+            ):
+                slow[idx] = True
+                continue
+            structure = np.ones(4 + h, dtype=bool)
+            (c0, c1), (t0, t1) = where["conn"], where["time"]
+            if c1 - c0 != 4 or t1 - t0 != 8:
+                slow[idx] = True
+                continue
+            structure[c0:c1] = structure[t0:t1] = False
+            part = rec[idx, : 4 + h][:, structure]
+            same = (part == part[0]).all(axis=1)
+            slow[idx[~same]] = True
+            idx = idx[same]
+            got_conn = _column(rec[idx], c0, "<u4")
+            secs, nsecs = _column(rec[idx], t0, "<u4"), _column(rec[idx], t0 + 4, "<u4")
+            got_time = secs * 1_000_000_000 + nsecs
+            offset[idx] = at[idx] + 8 + h
+            size[idx] = _column(rec[idx], 4 + h, "<u4")
+            head[idx] = rec[idx, 8 + h : 8 + h + HEAD]
+            if w > self._WIDTH:
+                for i, n in zip(idx.tolist(), size[idx].tolist()):
+                    if 8 + h + n <= w:
+                        small[i] = rec[i, 8 + h : 8 + h + n].tobytes()
+            bad = (got_conn != conn[idx]) | (got_time != time[idx])
+            bad |= offset[idx] + size[idx] > end[idx]
+            if bad.any():
+                i = int(idx[np.flatnonzero(bad)[0]])
+                raise StorageError(
+                    f"{what}: the index points at byte {int(at[i])}, which is not a message of "
+                    f"connection {int(conn[i])} at time {int(time[i])} within its chunk"
+                )
+        for i in np.flatnonzero(slow).tolist():
+            offset[i], size[i], head[i] = self._record(int(at[i]), int(end[i]), int(conn[i]))
+        return offset, size, head, small
+
+    def _record(self, at: int, end: int, conn: int) -> tuple[int, int, ByteArray]:
+        """One message record the general way (connection records may come before it)."""
+        what = self.paths[0].name
+        pos = at
+        while True:
+            hl = _u32(self._exact(0, 4, pos, what), 0)
+            block = self._exact(0, 4 + hl + 4, pos, what)
+            fields, p = _header(block, 0, f"{what}: record at byte {pos}")
+            n = _u32(block, p)
+            if fields.get("op") != bytes([_OP_CONNECTION]):
+                break
+            pos += p + 4 + n
+        if fields.get("op") != bytes([_OP_MSGDATA]):
+            raise StorageError(f"{what}: expected message data at byte {pos}")
+        if _field_int(fields, "conn", "<I", what) != conn or pos + p + 4 + n > end:
+            raise StorageError(f"{what}: the index points at byte {at}, not a message of its own")
+        first = self._pread(0, min(n, HEAD), pos + p + 4)
+        head = np.zeros(HEAD, dtype=np.uint8)
+        head[: len(first)] = np.frombuffer(first, dtype=np.uint8)
+        return pos + p + 4, n, head
+
+
+class _IndexHeader:
+    """Reads rosbag1 index-data record headers; after the first, by its layout (they are
+    alike: the same fields in the same order), falling back to the general parse."""
+
+    def __init__(self) -> None:
+        self.template: bytes = b""
+        self.slots: tuple[int, int] = (0, 0)
+
+    def read(self, data: bytes, pos: int, what: str) -> tuple[int, int, int]:
+        """``(connection, count, end of the header)`` of the record at ``pos``."""
+        t = self.template
+        if t:
+            c, n = self.slots
+            a, b = min(c, n), max(c, n)
+            seg = data[pos : pos + len(t)]
+            if (
+                len(seg) == len(t)
+                and seg[:a] == t[:a]
+                and seg[a + 4 : b] == t[a + 4 : b]
+                and seg[b + 4 :] == t[b + 4 :]
+            ):
+                return _u32(seg, c), _u32(seg, n), pos + len(t)
+        fields, end = _header(data, pos, what)
+        if fields.get("op") != bytes([_OP_INDEX]) or end + 4 > len(data):
+            raise StorageError(f"{what}: expected an index data record")
+        if fields.get("ver") != struct.pack("<I", 1):
+            raise StorageError(f"{what}: index data version {fields.get('ver')!r} is not 1")
+        conn = _field_int(fields, "conn", "<I", what)
+        count = _field_int(fields, "count", "<I", what)
+        slots = _field_slots(data[pos:end], end - pos - 4)
+        if slots.get("conn", (0, 0))[1] - slots.get("conn", (0, 0))[0] == 4 and (
+            slots.get("count", (0, 0))[1] - slots.get("count", (0, 0))[0] == 4
+        ):
+            self.template = data[pos:end]
+            self.slots = (slots["conn"][0], slots["count"][0])
+        return conn, count, end
+
+
+def _field_slots(record: bytes, header_len: int) -> dict[str, tuple[int, int]]:
+    """Where each header field's value is in a record (from its start)."""
+    out: dict[str, tuple[int, int]] = {}
+    p = 4
+    while p < 4 + header_len:
+        size = _u32(record, p)
+        name, sep, _ = record[p + 4 : p + 4 + size].partition(b"=")
+        if not sep:
+            break
+        start = p + 4 + len(name) + 1
+        out[name.decode(errors="replace")] = (start, p + 4 + size)
+        p += 4 + size
+    return out
+
+
+# =========================================================================== sqlite3
+
+
+class Sqlite3Storage(Storage):
+    """rosbag2 sqlite3 files: the ``messages`` table, payloads through blob reads."""
+
+    _SMALL = 2048  # payloads up to this size come with the table query; larger are read apart
+    seekable = False
+
+    def __init__(self, paths: Sequence[Path], connections: Sequence[tuple[int, str, str]]) -> None:
+        import sqlite3
+
+        self._sqlite = sqlite3
+        self.paths = list(paths)
+        self.connections = list(connections)
+        self._dbs: list[Any] = []
+        try:
+            for p in self.paths:
+                uri = Path(p).absolute().as_uri() + "?mode=ro&immutable=1"
+                db = sqlite3.connect(uri, uri=True, check_same_thread=False)
+                self._dbs.append(db)
+            self._topics = [
+                {
+                    int(i): (str(n), str(t))
+                    for i, n, t in db.execute("SELECT id, name, type FROM topics")
+                }
+                for db in self._dbs
+            ]
+        except sqlite3.Error as err:
+            self.close()
+            raise StorageError(f"unreadable sqlite3 database: {err}") from err
+
+    def close(self) -> None:
+        for db in self._dbs:
+            db.close()
+        self._dbs = []
+
+    def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
+        want = _wanted(self.connections, topics)
+        order = {t: k for k, t in enumerate(topics)}
+        parts, heads, smalls = [], [], []
+        try:
+            for src, db in enumerate(self._dbs):
+                ids = {
+                    i: order[n] for i, (n, t) in self._topics[src].items() if t in want.get(n, ())
+                }
+                if not ids:
+                    continue
+                marks = ",".join("?" * len(ids))
+                full = [i for i, (n, _) in self._topics[src].items() if i in ids and n in whole]
+                rows = db.execute(
+                    "SELECT id, topic_id, timestamp, length(data), CASE "
+                    f"WHEN topic_id IN ({','.join('?' * len(full)) or 'NULL'}) THEN data "
+                    f"WHEN length(data) <= {self._SMALL} THEN substr(data, 1, {HEAD}) END "
+                    f"FROM messages WHERE topic_id IN ({marks})",
+                    [*full, *ids],
+                ).fetchall()
+                if not rows:
+                    continue
+                rid = np.array([r[0] for r in rows], dtype=np.int64)
+                tid = np.array([ids[r[1]] for r in rows], dtype=np.int64)
+                log = np.array([r[2] for r in rows], dtype=np.int64)
+                size = np.array([r[3] for r in rows], dtype=np.int64)
+                srt = np.lexsort((rid, log))  # rosbags: ORDER BY timestamp (ties in row order)
+                firsts = [rows[k][4] for k in srt.tolist()]
+                small: dict[int, bytes] = {}
+                fulls = set(full)
+                for j, k in enumerate(srt.tolist()):
+                    if firsts[j] is None:  # a large payload: read its first bytes alone
+                        firsts[j] = self._blob(src, int(rid[k]), 0, HEAD)
+                    elif rows[k][1] in fulls:
+                        small[j] = bytes(firsts[j])
+                        firsts[j] = small[j][:HEAD]
+                blob = b"".join(bytes(f).ljust(HEAD, b"\0") for f in firsts)
+                head = np.frombuffer(blob, dtype=np.uint8).reshape(len(rows), HEAD).copy()
+                src_col = np.full(len(rows), src, dtype=np.int64)
+                parts.append((tid[srt], log[srt], src_col, rid[srt], size[srt]))
+                heads.append(head)
+                smalls.append(small)
+        except self._sqlite.Error as err:
+            raise StorageError(f"unreadable sqlite3 messages: {err}") from err
+        return _table(topics, parts, heads, smalls)
+
+    def _blob(self, src: int, rowid: int, start: int, length: int) -> bytes:
+        db = self._dbs[src]
+        if hasattr(db, "blobopen"):
+            with db.blobopen("messages", "data", rowid, readonly=True) as blob:
+                blob.seek(start)
+                data: bytes = blob.read(length)
+                return data
+        row = db.execute(  # pragma: no cover (Python < 3.11)
+            "SELECT substr(data, ?, ?) FROM messages WHERE id = ?", (start + 1, length, rowid)
+        ).fetchone()
+        return bytes(row[0]) if row else b""  # pragma: no cover
+
+    def read(self, table: MessageTable, row: int, start: int = 0, length: int = -1) -> bytes:
+        size = int(table.size[row])
+        n = size - start if length < 0 else min(length, size - start)
+        try:
+            data = self._blob(int(table.source[row]), int(table.offset[row]), start, max(n, 0))
+        except self._sqlite.Error as err:
+            raise StorageError(f"unreadable sqlite3 message: {err}") from err
+        if len(data) != max(n, 0):
+            raise StorageError(f"sqlite3 message {int(table.offset[row])} changed size")
+        return data
+
+    def read_many(self, table: MessageTable, rows: IntArray) -> list[bytes]:
+        got: dict[tuple[int, int], bytes] = {}
+        try:
+            for src in np.unique(table.source[rows]).tolist():
+                ids = table.offset[rows[table.source[rows] == src]].tolist()
+                for k in range(0, len(ids), 500):  # SQLite limits the number of parameters
+                    part = ids[k : k + 500]
+                    marks = ",".join("?" * len(part))
+                    query = f"SELECT id, data FROM messages WHERE id IN ({marks})"
+                    for rid, data in self._dbs[src].execute(query, part):
+                        got[(src, int(rid))] = bytes(data)
+            return [got[(int(table.source[r]), int(table.offset[r]))] for r in rows.tolist()]
+        except (self._sqlite.Error, KeyError) as err:
+            raise StorageError(f"unreadable sqlite3 messages: {err}") from err

@@ -1,0 +1,405 @@
+"""Serialised ROS messages read in place: field offsets, whole streams at once, image fields.
+
+The recording reader (:mod:`datasets.recording`) decodes wheel and pose messages a stream at
+a time instead of one by one: the messages of a stream almost always share one layout (the
+same frame id, joint names and array lengths), so once one message is laid out
+(:func:`layout`), the numbers of every message that agrees with it byte for byte outside
+those numbers sit at the same offsets, and one numpy view reads them all
+(:meth:`Layout.matching`, :meth:`Layout.column`). Offsets follow ``rosbags``' own
+deserialisers exactly (ROS 1; CDR with its alignment rules), so the values are those
+``rosbags`` would give; a message that does not agree is decoded by ``rosbags`` on its own.
+
+:func:`image_fields` reads a ``sensor_msgs/Image``'s fields from its serialised bytes, so
+that its pixels can be copied straight out of the storage (one copy, no deserialisation),
+with the checks ``rosbags`` makes (string and sequence lengths, terminators, message size).
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+# Basic types: size in bytes and numpy kind (byte order is added per message).
+_BASE: dict[str, tuple[int, str]] = {
+    "bool": (1, "u1"),
+    "byte": (1, "u1"),
+    "char": (1, "u1"),
+    "int8": (1, "i1"),
+    "uint8": (1, "u1"),
+    "int16": (2, "i2"),
+    "uint16": (2, "u2"),
+    "int32": (4, "i4"),
+    "uint32": (4, "u4"),
+    "int64": (8, "i8"),
+    "uint64": (8, "u8"),
+    "float32": (4, "f4"),
+    "float64": (8, "f8"),
+}
+_BASE_NODE, _NAME_NODE, _ARRAY_NODE, _SEQUENCE_NODE = 1, 2, 3, 4  # rosbags' Nodetype values
+
+
+class UnsupportedLayoutError(Exception):
+    """The message uses something :func:`layout` does not lay out (decode it on its own)."""
+
+
+class MalformedMessageError(Exception):
+    """The bytes are not a well-formed message of the type (the text says where)."""
+
+
+@dataclass(frozen=True)
+class Leaf:
+    """A number, or a run of numbers, of a serialised message: byte offset, dtype, count."""
+
+    offset: int
+    dtype: str  # with byte order, e.g. "<f8"
+    count: int
+    sequence: bool  # a variable-length sequence (count read from the message)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where the numbers of one serialised message are.
+
+    ``leaves`` maps dotted field paths (``header.stamp.sec``, ``position``,
+    ``pose.pose.orientation.w``) to their :class:`Leaf`. Every other byte (encapsulation,
+    string lengths and contents, sequence lengths, padding) is structure: messages of the
+    same type and size whose structure bytes are equal have the same layout.
+    """
+
+    size: int
+    leaves: dict[str, Leaf]
+    structure: npt.NDArray[np.bool_]  # (size,) True where a byte is structure
+    template: npt.NDArray[np.uint8]  # the structure bytes of the message laid out
+
+    def matching(self, rows: npt.NDArray[np.uint8]) -> npt.NDArray[np.bool_]:
+        """Which of ``rows`` (``(n, size)`` message bytes) have exactly this layout."""
+        if rows.shape[0] == 0 or rows.shape[1] != self.size:
+            return np.zeros(rows.shape[0], dtype=bool)
+        return np.asarray((rows[:, self.structure] == self.template).all(axis=1))
+
+    def column(self, rows: npt.NDArray[np.uint8], path: str) -> npt.NDArray[Any]:
+        """Field ``path`` of every row, in native byte order: ``(n,)`` for a single number,
+        ``(n, count)`` for an array or sequence."""
+        leaf = self.leaves[path]
+        width = np.dtype(leaf.dtype).itemsize * leaf.count
+        raw = np.ascontiguousarray(rows[:, leaf.offset : leaf.offset + width])
+        values = raw.view(leaf.dtype).astype(np.dtype(leaf.dtype).newbyteorder("="))
+        if leaf.count == 1 and not leaf.sequence:
+            return values.reshape(-1)
+        return values.reshape(rows.shape[0], leaf.count)
+
+
+def layout(store: Any, msgtype: str, raw: bytes | memoryview, *, ros1: bool) -> Layout:
+    """The :class:`Layout` of one serialised message of ``msgtype`` (types from ``store``,
+    a ``rosbags`` typestore).
+
+    ``raw`` must be a message ``rosbags`` deserialises (this function does not validate
+    it); raises :class:`UnsupportedLayoutError` for types it does not lay out (128-bit floats).
+    """
+    data = memoryview(raw).cast("B")
+    leaves: dict[str, Leaf] = {}
+    if ros1:
+        end = _walk_ros1(store, msgtype, data, 0, "", leaves)
+        base = 0
+    else:
+        if len(data) < 4:
+            raise UnsupportedLayoutError("no CDR encapsulation header")
+        order = "<" if data[1] & 1 else ">"
+        end = _walk_cdr(store, msgtype, data[4:], 0, "", leaves, order)
+        base = 4
+        leaves = {k: Leaf(v.offset + base, v.dtype, v.count, v.sequence) for k, v in leaves.items()}
+    if base + end > len(data):
+        raise UnsupportedLayoutError("message shorter than its layout")
+    structure = np.ones(len(data), dtype=bool)
+    for leaf in leaves.values():
+        structure[leaf.offset : leaf.offset + np.dtype(leaf.dtype).itemsize * leaf.count] = False
+    template = np.frombuffer(data, dtype=np.uint8)[structure].copy()
+    return Layout(len(data), leaves, structure, template)
+
+
+def _base(name: str, order: str) -> tuple[int, str]:
+    spec = _BASE.get(name)
+    if spec is None:
+        raise UnsupportedLayoutError(f"basic type {name!r}")
+    size, kind = spec
+    return size, (order if size > 1 else "|") + kind
+
+
+def _u32(data: memoryview, pos: int, order: str) -> int:
+    value: int = struct.unpack_from(order + "I", data, pos)[0]
+    return value
+
+
+def _fields(store: Any, msgtype: str) -> list[tuple[str, Any]]:
+    return list(store.get_msgdef(msgtype).fields)
+
+
+def _walk_ros1(
+    store: Any, msgtype: str, data: memoryview, pos: int, prefix: str, leaves: dict[str, Leaf]
+) -> int:
+    """Lay out a ROS 1 message from ``pos`` (no alignment; strings without terminator)."""
+    for name, desc in _fields(store, msgtype):
+        if name == "structure_needs_at_least_one_member":
+            continue
+        path = prefix + name
+        kind, sub = desc
+        if kind == _NAME_NODE:
+            pos = _walk_ros1(store, sub, data, pos, path + ".", leaves)
+        elif kind == _BASE_NODE:
+            if sub[0] == "string":
+                pos += 4 + _u32(data, pos, "<")
+            else:
+                size, dtype = _base(sub[0], "<")
+                leaves[path] = Leaf(pos, dtype, 1, False)
+                pos += size
+        elif kind == _ARRAY_NODE:
+            (sk, ss), length = sub
+            if sk == _BASE_NODE and ss[0] == "string":
+                for _ in range(length):
+                    pos += 4 + _u32(data, pos, "<")
+            elif sk == _BASE_NODE:
+                size, dtype = _base(ss[0], "<")
+                leaves[path] = Leaf(pos, dtype, length, False)
+                pos += size * length
+            else:
+                for i in range(length):
+                    pos = _walk_ros1(store, ss, data, pos, f"{path}.{i}.", leaves)
+        else:
+            (sk, ss), _ = sub
+            count = _u32(data, pos, "<")
+            pos += 4
+            if sk == _BASE_NODE and ss[0] == "string":
+                for _ in range(count):
+                    pos += 4 + _u32(data, pos, "<")
+            elif sk == _BASE_NODE:
+                size, dtype = _base(ss[0], "<")
+                leaves[path] = Leaf(pos, dtype, count, True)
+                pos += size * count
+            else:
+                for i in range(count):
+                    pos = _walk_ros1(store, ss, data, pos, f"{path}.{i}.", leaves)
+    return pos
+
+
+def _align_of(desc: Any, store: Any) -> int:
+    """Alignment a field needs before it (rosbags ``serde.utils.align``)."""
+    kind, sub = desc
+    if kind == _BASE_NODE:
+        return 4 if sub[0] == "string" else _base(sub[0], "<")[0]
+    if kind == _NAME_NODE:
+        return _align_of(_fields(store, sub)[0][1], store)
+    if kind == _ARRAY_NODE:
+        return _align_of(sub[0], store)
+    return 4
+
+
+def _align_after(desc: Any, store: Any) -> int:
+    """Alignment known after a field (rosbags ``serde.utils.align_after``)."""
+    kind, sub = desc
+    if kind == _BASE_NODE:
+        return 1 if sub[0] == "string" else _base(sub[0], "<")[0]
+    if kind == _NAME_NODE:
+        return _align_after(_fields(store, sub)[-1][1], store)
+    if kind == _ARRAY_NODE:
+        return _align_after(sub[0], store)
+    return min(4, _align_after(sub[0], store))
+
+
+def _up(pos: int, n: int) -> int:
+    return (pos + n - 1) & -n
+
+
+def _walk_cdr(
+    store: Any,
+    msgtype: str,
+    data: memoryview,
+    pos: int,
+    prefix: str,
+    leaves: dict[str, Leaf],
+    order: str,
+) -> int:
+    """Lay out a CDR message body from ``pos``, aligning exactly where rosbags' generated
+    deserialiser does (it tracks the alignment known at each field)."""
+    fields = _fields(store, msgtype)
+    aligned = 8
+    for idx, (name, desc) in enumerate(fields):
+        path = prefix + name
+        kind, sub = desc
+        if kind == _NAME_NODE:
+            pos = _walk_cdr(store, sub, data, pos, path + ".", leaves, order)
+            aligned = _align_after(desc, store)
+        elif kind == _BASE_NODE:
+            if sub[0] == "string":
+                pos += 4 + _u32(data, pos, order)
+                aligned = 1
+            else:
+                size, dtype = _base(sub[0], order)
+                leaves[path] = Leaf(pos, dtype, 1, False)
+                pos += size
+                aligned = size
+        elif kind == _ARRAY_NODE:
+            inner, length = sub
+            sk, ss = inner
+            if sk == _BASE_NODE and ss[0] == "string":
+                for i in range(length):
+                    if i:
+                        pos = _up(pos, 4)
+                    pos += 4 + _u32(data, pos, order)
+                aligned = 1
+            elif sk == _BASE_NODE:
+                size, dtype = _base(ss[0], order)
+                leaves[path] = Leaf(pos, dtype, length, False)
+                pos += size * length
+                aligned = size
+            else:
+                before, after = _align_of(inner, store), _align_after(inner, store)
+                for i in range(length):
+                    if before > after:
+                        pos = _up(pos, before)
+                    pos = _walk_cdr(store, ss, data, pos, f"{path}.{i}.", leaves, order)
+                aligned = after
+        else:
+            inner, _ = sub
+            sk, ss = inner
+            count = _u32(data, pos, order)
+            pos += 4
+            aligned = 4
+            if sk == _BASE_NODE and ss[0] == "string":
+                for _ in range(count):
+                    pos = _up(pos, 4)
+                    pos += 4 + _u32(data, pos, order)
+                aligned = 1
+            elif sk == _BASE_NODE:
+                size, dtype = _base(ss[0], order)
+                before = _align_of(inner, store)
+                if aligned < before and count:
+                    pos = _up(pos, before)
+                leaves[path] = Leaf(pos, dtype, count, True)
+                pos += size * count
+                aligned = before
+            else:
+                before = _align_of(inner, store)
+                for i in range(count):
+                    pos = _up(pos, before)
+                    pos = _walk_cdr(store, ss, data, pos, f"{path}.{i}.", leaves, order)
+                aligned = _align_after(inner, store)
+            aligned = min(4, aligned)
+        if idx + 1 < len(fields):
+            need = _align_of(fields[idx + 1][1], store)
+            if aligned < need:
+                pos = _up(pos, need)
+                aligned = need
+    return pos
+
+
+# --------------------------------------------------------------------------- images
+
+
+@dataclass(frozen=True)
+class ImageFields:
+    """The fields of a serialised ``sensor_msgs/Image`` and where its pixel data is."""
+
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data_offset: int
+    data_size: int
+
+
+def image_fields(raw: Any, *, ros1: bool) -> ImageFields:
+    """The fields of a serialised ``sensor_msgs/Image`` (a buffer of the whole message).
+
+    Raises :class:`MalformedMessageError` where ``rosbags`` would refuse the message: a bad
+    CDR encapsulation, a string or the data running past the end, a missing string
+    terminator, bytes left over after the data.
+    """
+    data = memoryview(raw).cast("B")
+    size = len(data)
+    if ros1:
+        order, base = "<", 0
+    else:
+        if size < 4 or bytes(data[:2]) not in (b"\x00\x00", b"\x00\x01"):
+            raise MalformedMessageError("invalid or unsupported CDR encapsulation")
+        order, base = ("<" if data[1] & 1 else ">"), 4
+
+    def u32(at: int) -> int:
+        if base + at + 4 > size:
+            raise MalformedMessageError(f"message of {size} bytes ends inside its fields")
+        value: int = struct.unpack_from(order + "I", data, base + at)[0]
+        return value
+
+    def string(at: int) -> int:
+        n = u32(at)
+        end = at + 4 + n
+        if base + end > size or (not ros1 and n < 1):
+            raise MalformedMessageError(f"invalid string length {n} at offset {at}")
+        if not ros1 and data[base + end - 1] != 0:
+            raise MalformedMessageError(f"missing string terminator at offset {end - 1}")
+        try:
+            bytes(data[base + at + 4 : base + end - (0 if ros1 else 1)]).decode()
+        except UnicodeDecodeError as err:
+            raise MalformedMessageError(f"string at offset {at} is not UTF-8") from err
+        return end
+
+    pos = 12 if ros1 else 8  # (seq,) stamp
+    pos = string(pos)  # frame_id
+    if not ros1:
+        pos = _up(pos, 4)
+    height, width = u32(pos), u32(pos + 4)
+    end = string(pos + 8)
+    encoding = bytes(data[base + pos + 12 : base + end - (0 if ros1 else 1)]).decode()
+    pos = end
+    if base + pos + 1 > size:
+        raise MalformedMessageError(f"message of {size} bytes ends inside its fields")
+    is_bigendian = int(data[base + pos])
+    pos += 1
+    if not ros1:
+        pos = _up(pos, 4)
+    step = u32(pos)
+    n = u32(pos + 4)
+    start = base + pos + 8
+    if start + n > size:
+        raise MalformedMessageError(f"invalid sequence length {n} at offset {pos + 4}")
+    left = size - (start + n)
+    if (ros1 and left) or (not ros1 and left > 3):
+        raise MalformedMessageError(f"message size mismatch: {left} bytes after the image data")
+    return ImageFields(height, width, encoding, is_bigendian, step, start, n)
+
+
+class ImageParser:
+    """:func:`image_fields` for the images of one stream: a camera's messages share one
+    layout (frame id, size, encoding), so when the bytes before the pixel data are those of
+    the previous message, its fields are reused without parsing."""
+
+    def __init__(self, *, ros1: bool) -> None:
+        self.ros1 = ros1
+        # compared: CDR's encapsulation, then everything from the stamp's end (at byte 12:
+        # after ROS 1's seq and stamp, or CDR's encapsulation and stamp) to the pixel data
+        self._lead = 0 if ros1 else 4
+        self._last: ImageFields | None = None
+        self._key = b""
+        self._head = b""
+        self._size = -1
+
+    def fields(self, raw: Any) -> ImageFields:
+        """The :class:`ImageFields` of ``raw`` (a buffer of the whole message)."""
+        data = memoryview(raw).cast("B")
+        last = self._last
+        if (
+            last is not None
+            and len(data) == self._size
+            and data[: self._lead] == self._head
+            and data[12 : last.data_offset] == self._key
+        ):
+            return last
+        last = image_fields(data, ros1=self.ros1)
+        self._last, self._size = last, len(data)
+        self._head = bytes(data[: self._lead])
+        self._key = bytes(data[12 : last.data_offset])
+        return last
