@@ -259,6 +259,8 @@ class _Index:
     wheel_error: str = ""
     ground_truth: PoseSeries | None = None
     warnings: WarningCounter = field(default_factory=WarningCounter)
+    # camera topic -> (n, 3) storage file, payload offset, payload size of each message
+    frames: dict[str, npt.NDArray[np.int64]] = field(default_factory=dict)
 
 
 @dataclass
@@ -270,6 +272,22 @@ class _Plan:
     member_stamps: npt.NDArray[np.int64]  # (n_sets, n_cameras)
     period_ns: int
     tolerance_ns: int
+    member_messages: npt.NDArray[np.int64]  # (n_sets, n_cameras) message index in its topic
+
+
+@dataclass(frozen=True)
+class FrameLocations:
+    """Where the frames of a :class:`FramePlan` are stored, so that another process can
+    read them straight away (:meth:`Recording.set_frames`).
+
+    ``rows[k, c]`` is ``(message index in its topic, storage file, payload offset, payload
+    size)`` of camera ``c``'s frame of set ``k`` in the storage files ``storage`` (path,
+    size and modification time, checked before use), on topics ``topics``.
+    """
+
+    storage: tuple[tuple[str, int, int], ...]
+    topics: tuple[str, ...]
+    rows: npt.NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -280,7 +298,8 @@ class FramePlan:
     the stamp of camera ``cameras[c]``'s frame in it; ``period_ns`` the cameras' frame
     period and ``tolerance_ns`` the largest stamp difference within a set. Computed once
     by :meth:`Recording.frame_plan`; another process can iterate its camera's part with
-    :meth:`Recording.set_frames` without computing it again.
+    :meth:`Recording.set_frames` without computing it again, and where ``locations`` says
+    where the frames are stored (bags read directly), without reading anything but them.
     """
 
     cameras: tuple[str, ...]
@@ -288,6 +307,7 @@ class FramePlan:
     member_stamps: npt.NDArray[np.int64]
     period_ns: int
     tolerance_ns: int
+    locations: FrameLocations | None = None
 
     def __len__(self) -> int:
         return int(self.set_stamps.size)
@@ -471,6 +491,15 @@ class Recording:
     def _read_poses(self, topic: str) -> PoseSeries:
         raise NotImplementedError
 
+    def _storage_identity(self) -> tuple[tuple[str, int, int], ...]:
+        """The storage files the index's frame locations refer to (empty: none)."""
+        return ()
+
+    def _located(self, plan: FramePlan, camera: int, topic: str) -> list[_At] | None:
+        """The stored frames of ``plan``'s camera ``camera`` where the plan locates them in
+        this recording's storage, else ``None``."""
+        return None
+
     def close(self) -> None:
         """Release the file handles."""
 
@@ -608,30 +637,42 @@ class Recording:
         names = self.camera_names
         topics = [self._cameras[n] for n in names]
         valid: list[npt.NDArray[np.int64]] = []
+        kept: list[npt.NDArray[np.int64]] = []  # message index in the topic of each valid one
         for _name, topic in zip(names, topics):
             self._check_monotonic(topic, index)
             t = index.stamps[topic]
             keep = np.concatenate([[True], np.diff(t) > 0]) if t.size else np.zeros(0, dtype=bool)
             valid.append(t[keep])
+            kept.append(np.flatnonzero(keep))
         ref = valid[0]
         period = int(np.median(np.diff(ref))) if ref.size > 1 else 40_000_000
         tol = int(self._req_tolerance) if self._req_tolerance is not None else max(period // 4, 1)
         matched = np.ones(ref.size, dtype=bool)
         partner: list[npt.NDArray[np.int64]] = [ref]
+        position: list[npt.NDArray[np.int64]] = [np.arange(ref.size)]
+        refs = ref.tolist()
         for ci in range(1, len(names)):
-            other = valid[ci]
-            idx = np.full(ref.size, -1, dtype=np.int64)
+            other = valid[ci].tolist()
+            n_other = len(other)
+            found = [-1] * len(refs)
             j = 0
-            for i, tr in enumerate(ref):
-                while j < other.size and other[j] < tr - tol:
+            for i, tr in enumerate(refs):
+                while j < n_other and other[j] < tr - tol:
                     j += 1
-                if j < other.size and abs(int(other[j]) - int(tr)) <= tol:
-                    idx[i] = j
+                if j < n_other and abs(other[j] - tr) <= tol:
+                    found[i] = j
                     j += 1
+            idx = np.array(found, dtype=np.int64)
             matched &= idx >= 0
-            partner.append(np.where(idx >= 0, other[np.maximum(idx, 0)], -1))
+            partner.append(np.where(idx >= 0, valid[ci][np.maximum(idx, 0)], -1))
+            position.append(np.maximum(idx, 0))
         member_stamps = (
             np.stack([p[matched] for p in partner], axis=1)
+            if ref.size
+            else np.zeros((0, len(names)), dtype=np.int64)
+        )
+        member_messages = (
+            np.stack([kept[c][p[matched]] for c, p in enumerate(position)], axis=1)
             if ref.size
             else np.zeros((0, len(names)), dtype=np.int64)
         )
@@ -661,7 +702,7 @@ class Recording:
                     f"{probs.longest_gap_ns * 1e-6:.1f} ms at t={_secs(probs.longest_gap_at_ns)}",
                     probs.missing,
                 )
-        self._plan = _Plan(set_stamps, members, member_stamps, period, tol)
+        self._plan = _Plan(set_stamps, members, member_stamps, period, tol, member_messages)
         return self._plan
 
     def frame_sets(self) -> Iterator[FrameSet]:
@@ -736,12 +777,26 @@ class Recording:
     def frame_plan(self) -> FramePlan:
         """The synchronisation of the cameras into frame sets (what :meth:`frame_sets` uses)."""
         plan = self._ensure_plan()
+        topics = tuple(self._cameras[n] for n in self.camera_names)
+        index = self._ensure_index()
+        storage = self._storage_identity()
+        locations = None
+        if storage and all(t in index.frames for t in topics):
+            rows = np.stack(
+                [
+                    np.column_stack([m, index.frames[t][m]])
+                    for t, m in zip(topics, plan.member_messages.T)
+                ],
+                axis=1,
+            ).reshape(len(plan.set_stamps), len(topics), 4)
+            locations = FrameLocations(storage, topics, rows)
         return FramePlan(
             cameras=tuple(self.camera_names),
             set_stamps=plan.set_stamps,
             member_stamps=plan.member_stamps,
             period_ns=plan.period_ns,
             tolerance_ns=plan.tolerance_ns,
+            locations=locations,
         )
 
     def set_frames(
@@ -757,9 +812,19 @@ class Recording:
         if camera not in plan.cameras or camera not in self.camera_topics:
             raise DataError(f"{self.path}: no camera {camera!r}; cameras are {list(plan.cameras)}")
         ci = plan.cameras.index(camera)
-        members = {int(t): k for k, t in enumerate(plan.member_stamps[:, ci])}
         topic = self._cameras[camera]
         shapes: dict[int, tuple[tuple[int, ...], str | _Where]] = {}
+        located = self._located(plan, ci, topic)
+        if located is not None:
+            # the plan says where each frame is: read those alone, no pass over the topic
+            stamps = plan.member_stamps[:, ci].tolist()
+            for k, (stamp, payload) in enumerate(zip(stamps, located)):
+                where = _Where(self.path, topic, payload.message, stamp)
+                frame = self._decode(camera, payload, where)
+                self._check_shape(shapes, 0, frame, where)
+                yield k, stamp, frame
+            return
+        members = {int(t): k for k, t in enumerate(plan.member_stamps[:, ci])}
         for _, msg_i, stamp, payload in self._camera_payloads([camera]):
             pos = members.pop(stamp, None)
             if pos is None:
@@ -978,6 +1043,19 @@ class BagRecording(Recording):
                 raise DataError(f"{self.path}: corrupt or truncated storage: {err}") from err
         return self._direct if _DIRECT else None
 
+    def _storage_identity(self) -> tuple[tuple[str, int, int], ...]:
+        direct = self._storage()
+        return direct.identity() if direct is not None else ()
+
+    def _located(self, plan: FramePlan, camera: int, topic: str) -> list[_At] | None:
+        loc = plan.locations
+        if loc is None or loc.topics[camera] != topic:
+            return None
+        direct = self._storage()
+        if direct is None or not direct.seekable or direct.identity() != loc.storage:
+            return None  # (sqlite3: streaming the topic's rows is faster than row by row)
+        return [_At(m, src, off, size) for m, src, off, size in loc.rows[:, camera].tolist()]
+
     def _table(
         self, store: Storage, topics: Sequence[str], doing: str, *, whole: Collection[str] = ()
     ) -> MessageTable:
@@ -1117,6 +1195,10 @@ class BagRecording(Recording):
                         ),
                     )
                 header_t[topic] = msgs.header_stamps_ns(table.head[rows], self.ros1)
+            if topic in self._cameras.values():
+                index.frames[topic] = np.column_stack(
+                    [table.source[rows], table.offset[rows], table.size[rows]]
+                )
         wheel_topic, gt_topic = self._wheel_topic, self._gt_topic
         wheel = _WheelDecoder(
             self, wheel_topic, types.get(wheel_topic or ""), self._wheel_joints, index
@@ -1268,12 +1350,20 @@ class BagRecording(Recording):
         topic = self._cameras[camera]
         msgtype = self._conns[topic][0].msgtype
         if isinstance(payload, _Located):
+            payload = _At(
+                -1,
+                *(
+                    int(v[payload.row])
+                    for v in (payload.table.source, payload.table.offset, payload.table.size)
+                ),
+            )
+        if isinstance(payload, _At):
             direct = self._direct
             if direct is None:
                 raise DataError(f"{self.path}: the recording was closed while reading frames")
             if msgtype == msgs.IMAGE:
-                return self._decode_image_direct(direct, payload, where)
-            payload = self._read_located(direct, payload, lambda d, t, r: d.read(t, r))
+                return self._decode_image_direct(direct, topic, payload, where)
+            payload = self._read_at(direct, payload, None)
         if msgtype == msgs.IMAGE:
             return self._image(topic, payload, where, owned=False)
         try:
@@ -1282,20 +1372,26 @@ class BagRecording(Recording):
             raise DataError(f"{where}: cannot decode {msgtype}: {_why(err)}") from err
         return msgs.decode_frame(msgtype, msg, str(where))
 
-    def _read_located(self, direct: Storage, loc: _Located, read: Any) -> Any:
+    def _read_at(self, direct: Storage, at: _At, out: npt.NDArray[np.uint8] | None) -> bytes:
+        """The payload at ``at``, into ``out`` (exactly its size) or as bytes."""
         try:
-            return read(direct, loc.table, loc.row)
+            if out is None:
+                return direct.read_at(at.source, at.offset, at.size)
+            direct.read_into_at(at.source, at.offset, out)
+            return b""
         except StorageError as err:
             raise DataError(
                 f"{self.path}: corrupt or truncated data while reading frames: {err}"
             ) from err
 
-    def _decode_image_direct(self, direct: Storage, loc: _Located, where: str | _Where) -> Frame:
+    def _decode_image_direct(
+        self, direct: Storage, topic: str, at: _At, where: str | _Where
+    ) -> Frame:
         """A ``sensor_msgs/Image`` read straight into its frame: one copy of the payload
         out of the storage, fields parsed in place (:func:`datasets.wire.image_fields`)."""
-        buf = np.empty(int(loc.table.size[loc.row]), dtype=np.uint8)
-        self._read_located(direct, loc, lambda d, t, r: d.read_into(t, r, buf))
-        return self._image(loc.table.topics[int(loc.table.topic[loc.row])], buf, where, owned=True)
+        buf = np.empty(at.size, dtype=np.uint8)
+        self._read_at(direct, at, buf)
+        return self._image(topic, buf, where, owned=True)
 
     def _image(self, topic: str, raw: Any, where: str | _Where, *, owned: bool) -> Frame:
         """A serialised ``sensor_msgs/Image`` as a frame, without deserialising it."""
@@ -1338,6 +1434,17 @@ class _Located:
 
     table: MessageTable
     row: int
+
+
+@dataclass(frozen=True, slots=True)
+class _At:
+    """A stored camera message (message index in its topic, storage file, payload offset
+    and size), read when decoded."""
+
+    message: int
+    source: int
+    offset: int
+    size: int
 
 
 class _FirstError:
@@ -1648,7 +1755,8 @@ def _rosbag2_storage(p: Path) -> str:
     import yaml
 
     try:
-        doc = yaml.safe_load((p / "metadata.yaml").read_text(encoding="utf-8"))
+        loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+        doc = yaml.load((p / "metadata.yaml").read_text(encoding="utf-8"), Loader=loader)
         storage = str(doc["rosbag2_bagfile_information"]["storage_identifier"])
     except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
         raise DataError(f"{p}: unreadable rosbag2 metadata.yaml ({_why(err)})") from err

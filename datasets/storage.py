@@ -97,6 +97,8 @@ def _table(
 class Storage:
     """Direct access to the messages of a recording's storage files (see the module)."""
 
+    paths: list[Path]
+
     seekable = True  # single payloads are cheap to read apart (not so in sqlite3: stream them)
 
     def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
@@ -110,17 +112,34 @@ class Storage:
         got = dict(zip(missing, self.read_many(table, np.array(missing, dtype=np.int64))))
         return [table.small[r] if r in table.small else got[r] for r in rows.tolist()]
 
-    def read(self, table: MessageTable, row: int, start: int = 0, length: int = -1) -> bytes:
-        """Bytes ``start`` to ``start + length`` (``-1``: the end) of row ``row``'s payload."""
+    def read_at(self, source: int, offset: int, size: int) -> bytes:
+        """The payload of ``size`` bytes at ``offset`` of storage file ``source`` (as in a
+        :class:`MessageTable`)."""
         raise NotImplementedError
 
+    def read_into_at(self, source: int, offset: int, out: ByteArray) -> None:
+        """The payload at ``offset`` of file ``source`` into ``out`` (exactly its size)."""
+        out[:] = np.frombuffer(self.read_at(source, offset, out.size), dtype=np.uint8)
+
+    def read(self, table: MessageTable, row: int) -> bytes:
+        """The payload of row ``row``."""
+        return self.read_at(int(table.source[row]), int(table.offset[row]), int(table.size[row]))
+
     def read_into(self, table: MessageTable, row: int, out: ByteArray) -> None:
-        """The whole payload of row ``row`` into ``out`` (exactly its size)."""
-        out[:] = np.frombuffer(self.read(table, row), dtype=np.uint8)
+        """The payload of row ``row`` into ``out`` (exactly its size)."""
+        self.read_into_at(int(table.source[row]), int(table.offset[row]), out)
 
     def read_many(self, table: MessageTable, rows: IntArray) -> list[bytes]:
         """Whole payloads of ``rows``."""
         return [self.read(table, int(r)) for r in rows]
+
+    def identity(self) -> tuple[tuple[str, int, int], ...]:
+        """``(path, size, modification time in ns)`` of each storage file."""
+        out = []
+        for p in self.paths:
+            st = os.stat(p)
+            out.append((str(p), int(st.st_size), int(st.st_mtime_ns)))
+        return tuple(out)
 
     def close(self) -> None:
         """Release the files."""
@@ -222,15 +241,11 @@ class _FileStorage(Storage):
             blob = b"".join(p.ljust(width, b"\0") for p in parts)
         return np.frombuffer(blob, dtype=np.uint8).reshape(len(parts), width)
 
-    def read(self, table: MessageTable, row: int, start: int = 0, length: int = -1) -> bytes:
-        size = int(table.size[row])
-        n = size - start if length < 0 else min(length, size - start)
-        return self._exact(
-            int(table.source[row]), max(n, 0), int(table.offset[row]) + start, "message payload"
-        )
+    def read_at(self, source: int, offset: int, size: int) -> bytes:
+        return self._exact(source, size, offset, "message payload")
 
-    def read_into(self, table: MessageTable, row: int, out: ByteArray) -> None:
-        src, offset, size = int(table.source[row]), int(table.offset[row]), int(table.size[row])
+    def read_into_at(self, source: int, offset: int, out: ByteArray) -> None:
+        src, size = source, out.size
         if hasattr(os, "preadv"):
             got = os.preadv(self._fds[src], [cast(Any, out)], offset) if size else 0
             if got != size:
@@ -239,7 +254,7 @@ class _FileStorage(Storage):
                     f"the file ends at {self.sizes[src]}"
                 )
         else:  # pragma: no cover
-            out[:] = np.frombuffer(self.read(table, row), dtype=np.uint8)
+            out[:] = np.frombuffer(self.read_at(source, offset, size), dtype=np.uint8)
 
 
 def _u32(data: bytes, pos: int) -> int:
@@ -830,15 +845,13 @@ class Sqlite3Storage(Storage):
         ).fetchone()
         return bytes(row[0]) if row else b""  # pragma: no cover
 
-    def read(self, table: MessageTable, row: int, start: int = 0, length: int = -1) -> bytes:
-        size = int(table.size[row])
-        n = size - start if length < 0 else min(length, size - start)
+    def read_at(self, source: int, offset: int, size: int) -> bytes:
         try:
-            data = self._blob(int(table.source[row]), int(table.offset[row]), start, max(n, 0))
+            data = self._blob(source, offset, 0, size)
         except self._sqlite.Error as err:
-            raise StorageError(f"unreadable sqlite3 message: {err}") from err
-        if len(data) != max(n, 0):
-            raise StorageError(f"sqlite3 message {int(table.offset[row])} changed size")
+            raise StorageError(f"unreadable sqlite3 message {offset}: {err}") from err
+        if len(data) != size:
+            raise StorageError(f"sqlite3 message {offset} has changed size")
         return data
 
     def read_many(self, table: MessageTable, rows: IntArray) -> list[bytes]:

@@ -9,6 +9,8 @@ truth and frames, bit for bit, and the same first error on bad messages.
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import struct
 from pathlib import Path
 from typing import Any
@@ -256,6 +258,37 @@ def test_simulator_recordings_read_directly(tmp_path: Path, fmt: str) -> None:
         w = rec.wheels
         assert w is not None
         np.testing.assert_array_equal(w.left, 3 * np.arange(6))
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "bag1"])
+def test_a_plan_locates_the_frames_for_another_reader(tmp_path: Path, fmt: str) -> None:
+    path = target(tmp_path, fmt)
+    write_bag(path, fmt, messy_items(fmt))
+    with open_recording(path) as rec:
+        plan = rec.frame_plan()
+        topics = rec.camera_topics
+        unlocated = dataclasses.replace(plan, locations=None)
+        want = {c: frames_of(rec.set_frames(c, plan=unlocated)) for c in plan.cameras}
+    assert plan.locations is not None
+    with open_recording(path, camera_topics=topics) as rec:
+        for c in plan.cameras:
+            assert frames_of(rec.set_frames(c, plan=plan)) == want[c]
+        assert rec._index is None  # nothing indexed, no pass over the topics
+    # a file changed since the plan was made: its locations are not used
+    data_file = path if fmt == "bag1" else next(path.glob("*.mcap"))
+    st = data_file.stat()
+    os.utime(data_file, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    with open_recording(path, camera_topics=topics) as rec:
+        assert rec._located(plan, 0, topics[plan.cameras[0]]) is None  # type: ignore[attr-defined]
+        assert frames_of(rec.set_frames(plan.cameras[0], plan=plan)) == want[plan.cameras[0]]
+    # nor for a camera on another topic
+    swapped = dict(zip(topics, reversed(list(topics.values()))))
+    with open_recording(path, camera_topics=swapped) as rec:
+        assert rec._located(plan, 0, swapped[plan.cameras[0]]) is None  # type: ignore[attr-defined]
+
+
+def frames_of(items: Any) -> list[tuple[int, int, list[Any]]]:
+    return [(k, t, f.tolist()) for k, t, f in items]
 
 
 def first_error(path: Path) -> str:
