@@ -1244,23 +1244,22 @@ class BagRecording(Recording):
         sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
         out = _Stream([], [])
         single: list[int] = []
-        for size in np.unique(sizes).tolist():
+        for size in sorted(set(sizes.tolist())):
             idx = np.flatnonzero(sizes == size)
             first = payloads[int(idx[0])]
             try:
-                rep = self._reader.deserialize(first, msgtype)
                 lay = wire.layout(store, msgtype, first, ros1=self.ros1)
                 if any(f not in lay.leaves for f in fields):
                     raise wire.UnsupportedLayoutError(f"no field among {list(fields)}")
-            except Exception:  # each is deserialised on its own below, errors and all
-                single.extend(idx.tolist())
+            except (wire.MalformedMessageError, wire.UnsupportedLayoutError):
+                single.extend(idx.tolist())  # deserialised on their own, errors and all
                 continue
             block = np.frombuffer(b"".join([payloads[j] for j in idx.tolist()]), dtype=np.uint8)
             block = block.reshape(idx.size, size)
             same = lay.matching(block)
             single.extend(idx[~same].tolist())
             block = block[same]
-            out.groups.append((idx[same], rep, {f: lay.column(block, f) for f in fields}))
+            out.groups.append((idx[same], lay.strings, {f: lay.column(block, f) for f in fields}))
         for j in sorted(single):
             try:
                 out.single.append((j, self._deserialize(topic, payloads[j], f"message {j}")))
@@ -1467,11 +1466,18 @@ class _FirstError:
 @dataclass
 class _Stream:
     """A topic decoded a layout at a time (:meth:`BagRecording._stream`): ``groups`` of
-    ``(positions, a deserialised message, field columns)`` and the ``single`` messages
-    deserialised on their own, ``(position, message)`` in order."""
+    ``(positions, their strings, field columns)`` and the ``single`` messages deserialised
+    on their own, ``(position, message)`` in order."""
 
-    groups: list[tuple[npt.NDArray[np.int64], Any, dict[str, npt.NDArray[Any]]]]
+    groups: list[
+        tuple[npt.NDArray[np.int64], dict[str, str | list[str]], dict[str, npt.NDArray[Any]]]
+    ]
     single: list[tuple[int, Any]]
+
+
+def _names(strings: dict[str, str | list[str]]) -> list[str]:
+    names = strings.get("name", [])
+    return [names] if isinstance(names, str) else list(names)
 
 
 class _WheelDecoder:
@@ -1560,22 +1566,28 @@ class _WheelDecoder:
         """Every message of the topic, decoded a layout at a time: the samples, warnings and
         joint choice that :meth:`add` of each message in turn gives."""
         n = logs.size
-        first = next((m for j, m in dec.single if j == 0), None)
-        if first is None:
-            first = next((rep for idx, rep, _ in dec.groups if idx.size and idx[0] == 0), None)
+        field = self.fields()
+        first: tuple[list[str], int] | None = None  # message 0's joint names and values
+        for j, msg in dec.single:
+            if j == 0:
+                first = (
+                    [str(x) for x in msg.name],
+                    np.asarray(msg.ticks if self.ticks else msg.position).size,
+                )
+        for idx, strings, cols in dec.groups:
+            if idx.size and idx[0] == 0:
+                first = _names(strings), int(cols[field[2]].shape[1])
         if first is None or self.error:
             return  # no messages, or message 0 could not be decoded (an error is raised)
-        values0 = np.asarray(first.ticks if self.ticks else first.position)
         if self.names is None:
-            self.names = self._pick([str(x) for x in first.name], values0.size)
+            self.names = self._pick(*first)
         if self.names is None:
             return
-        field = self.fields()
         status = np.full(n, -1, dtype=np.int8)  # 0 sample, 1 joint missing, 2 NaN
         stamps = np.zeros(n, dtype=np.int64)
         dtype = np.int64 if self.ticks else np.float64
         left, right = np.zeros(n, dtype=dtype), np.zeros(n, dtype=dtype)
-        parts = [(idx, [str(x) for x in rep.name], cols) for idx, rep, cols in dec.groups]
+        parts = [(idx, _names(strings), cols) for idx, strings, cols in dec.groups]
         for j, msg in dec.single:
             vals = np.asarray(msg.ticks if self.ticks else msg.position, dtype=dtype)
             st = msg.header.stamp

@@ -628,7 +628,7 @@ class Bag1Storage(_FileStorage):
         size = np.zeros(at.size, dtype=np.int64)
         head = np.zeros((at.size, HEAD), dtype=np.uint8)
         slow = np.zeros(at.size, dtype=bool)
-        for h in np.unique(hl).tolist():
+        for h in sorted(set(hl.tolist())):
             idx = np.flatnonzero(hl == h)
             if 8 + h + HEAD > w:
                 slow[idx] = True
@@ -857,7 +857,7 @@ class Sqlite3Storage(Storage):
     def read_many(self, table: MessageTable, rows: IntArray) -> list[bytes]:
         got: dict[tuple[int, int], bytes] = {}
         try:
-            for src in np.unique(table.source[rows]).tolist():
+            for src in sorted(set(table.source[rows].tolist())):
                 ids = table.offset[rows[table.source[rows] == src]].tolist()
                 for k in range(0, len(ids), 500):  # SQLite limits the number of parameters
                     part = ids[k : k + 500]

@@ -16,6 +16,7 @@ with the checks ``rosbags`` makes (string and sequence lengths, terminators, mes
 
 from __future__ import annotations
 
+import keyword
 import struct
 from dataclasses import dataclass
 from typing import Any
@@ -62,16 +63,19 @@ class Leaf:
 
 @dataclass(frozen=True)
 class Layout:
-    """Where the numbers of one serialised message are.
+    """Where the numbers of one serialised message are, and its strings.
 
     ``leaves`` maps dotted field paths (``header.stamp.sec``, ``position``,
-    ``pose.pose.orientation.w``) to their :class:`Leaf`. Every other byte (encapsulation,
-    string lengths and contents, sequence lengths, padding) is structure: messages of the
-    same type and size whose structure bytes are equal have the same layout.
+    ``pose.pose.orientation.w``) to their :class:`Leaf`; ``strings`` maps the paths of its
+    string fields (and string arrays and sequences) to their values. Every byte that is
+    not a number (encapsulation, string lengths and contents, sequence lengths, padding)
+    is structure: messages of the same type and size whose structure bytes are equal have
+    the same layout, and the same strings.
     """
 
     size: int
     leaves: dict[str, Leaf]
+    strings: dict[str, str | list[str]]
     structure: npt.NDArray[np.bool_]  # (size,) True where a byte is structure
     template: npt.NDArray[np.uint8]  # the structure bytes of the message laid out
 
@@ -95,30 +99,30 @@ class Layout:
 
 def layout(store: Any, msgtype: str, raw: bytes | memoryview, *, ros1: bool) -> Layout:
     """The :class:`Layout` of one serialised message of ``msgtype`` (types from ``store``,
-    a ``rosbags`` typestore).
+    a ``rosbags`` typestore: its ROS 1 or CDR serialisation).
 
-    ``raw`` must be a message ``rosbags`` deserialises (this function does not validate
-    it); raises :class:`UnsupportedLayoutError` for types it does not lay out (128-bit floats).
+    Makes every check ``rosbags``' deserialiser makes (lengths within the message, string
+    terminators and UTF-8, sequence counts, the message size; the CDR encapsulation) and
+    raises :class:`MalformedMessageError` where one fails, so that a message laid out here
+    is one ``rosbags`` reads, to the same values. Raises :class:`UnsupportedLayoutError`
+    for types it does not lay out (128-bit floats).
     """
     data = memoryview(raw).cast("B")
-    leaves: dict[str, Leaf] = {}
     if ros1:
-        end = _walk_ros1(store, msgtype, data, 0, "", leaves)
-        base = 0
+        walk = _Walker(store, data, 0, "<", ros1=True)
     else:
-        if len(data) < 4:
-            raise UnsupportedLayoutError("no CDR encapsulation header")
-        order = "<" if data[1] & 1 else ">"
-        end = _walk_cdr(store, msgtype, data[4:], 0, "", leaves, order)
-        base = 4
-        leaves = {k: Leaf(v.offset + base, v.dtype, v.count, v.sequence) for k, v in leaves.items()}
-    if base + end > len(data):
-        raise UnsupportedLayoutError("message shorter than its layout")
+        if len(data) < 4 or bytes(data[:2]) not in (b"\x00\x00", b"\x00\x01"):
+            raise MalformedMessageError("invalid or unsupported CDR encapsulation")
+        walk = _Walker(store, data, 4, "<" if data[1] & 1 else ">", ros1=False)
+    end = walk.message(msgtype, 0, "")
+    body = len(data) - walk.base
+    if (ros1 and end != body) or (not ros1 and end + 3 < body):
+        raise MalformedMessageError(f"message size mismatch for {msgtype!r}")
     structure = np.ones(len(data), dtype=bool)
-    for leaf in leaves.values():
+    for leaf in walk.leaves.values():
         structure[leaf.offset : leaf.offset + np.dtype(leaf.dtype).itemsize * leaf.count] = False
     template = np.frombuffer(data, dtype=np.uint8)[structure].copy()
-    return Layout(len(data), leaves, structure, template)
+    return Layout(len(data), walk.leaves, walk.strings, structure, template)
 
 
 def _base(name: str, order: str) -> tuple[int, str]:
@@ -129,60 +133,190 @@ def _base(name: str, order: str) -> tuple[int, str]:
     return size, (order if size > 1 else "|") + kind
 
 
-def _u32(data: memoryview, pos: int, order: str) -> int:
-    value: int = struct.unpack_from(order + "I", data, pos)[0]
-    return value
-
-
 def _fields(store: Any, msgtype: str) -> list[tuple[str, Any]]:
-    return list(store.get_msgdef(msgtype).fields)
+    """A type's fields from the typestore's definitions (``get_msgdef`` would generate
+    all of rosbags' serialisers for the type, 2 ms a type), named as rosbags names them."""
+    try:
+        fields = store.fielddefs[msgtype][1]
+    except KeyError as err:
+        raise UnsupportedLayoutError(f"unknown type {msgtype!r}") from err
+    return [(name + "_" if keyword.iskeyword(name) else name, desc) for name, desc in fields]
 
 
-def _walk_ros1(
-    store: Any, msgtype: str, data: memoryview, pos: int, prefix: str, leaves: dict[str, Leaf]
-) -> int:
-    """Lay out a ROS 1 message from ``pos`` (no alignment; strings without terminator)."""
-    for name, desc in _fields(store, msgtype):
-        if name == "structure_needs_at_least_one_member":
-            continue
-        path = prefix + name
-        kind, sub = desc
-        if kind == _NAME_NODE:
-            pos = _walk_ros1(store, sub, data, pos, path + ".", leaves)
-        elif kind == _BASE_NODE:
-            if sub[0] == "string":
-                pos += 4 + _u32(data, pos, "<")
+def _up(pos: int, n: int) -> int:
+    return (pos + n - 1) & -n
+
+
+class _Walker:
+    """Lays out one message as ``rosbags``' generated deserialisers read it: positions
+    relative to ``base`` (the CDR body follows a 4-byte encapsulation header); in CDR,
+    alignment exactly where those deserialisers align (they track the alignment known at
+    each field)."""
+
+    def __init__(self, store: Any, data: memoryview, base: int, order: str, *, ros1: bool):
+        self.store, self.data, self.base, self.order, self.ros1 = store, data, base, order, ros1
+        self.size = len(data) - base
+        self.limit = int(getattr(store, "max_sequence_length", 2**32 - 1))
+        self.leaves: dict[str, Leaf] = {}
+        self.strings: dict[str, str | list[str]] = {}
+
+    def fields(self, msgtype: str) -> list[tuple[str, Any]]:
+        return _fields(self.store, msgtype)
+
+    def u32(self, pos: int) -> int:
+        if pos < 0 or pos + 4 > self.size:
+            raise MalformedMessageError(f"message ends inside a length at offset {pos}")
+        value: int = struct.unpack_from(self.order + "I", self.data, self.base + pos)[0]
+        return value
+
+    def number(self, path: str, pos: int, name: str, count: int, sequence: bool) -> int:
+        size, dtype = _base(name, self.order if not self.ros1 else "<")
+        if pos + size * count > self.size:
+            raise MalformedMessageError(f"message ends inside field {path!r}")
+        self.leaves[path] = Leaf(self.base + pos, dtype, count, sequence)
+        return pos + size * count
+
+    def string(self, pos: int) -> tuple[str, int]:
+        n = self.u32(pos)
+        end = pos + 4 + n
+        if n < (0 if self.ros1 else 1) or end > self.size:
+            raise MalformedMessageError(f"invalid string length {n} at offset {pos}")
+        if not self.ros1 and self.data[self.base + end - 1] != 0:
+            raise MalformedMessageError(f"missing string terminator at offset {end - 1}")
+        raw = bytes(self.data[self.base + pos + 4 : self.base + end - (0 if self.ros1 else 1)])
+        try:
+            return raw.decode(), end
+        except UnicodeDecodeError as err:
+            raise MalformedMessageError(f"string at offset {pos} is not UTF-8") from err
+
+    def count(self, pos: int, minimum: int) -> tuple[int, int]:
+        n = self.u32(pos)
+        pos += 4
+        if pos + n * minimum > self.size or n > self.limit:
+            raise MalformedMessageError(f"invalid sequence length {n} at offset {pos}")
+        return n, pos
+
+    def message(self, msgtype: str, pos: int, prefix: str) -> int:
+        return (
+            self.ros1_message(msgtype, pos, prefix) if self.ros1 else self.cdr(msgtype, pos, prefix)
+        )
+
+    def ros1_message(self, msgtype: str, pos: int, prefix: str) -> int:
+        for name, (kind, sub) in self.fields(msgtype):
+            if name == "structure_needs_at_least_one_member":
+                continue
+            path = prefix + name
+            if kind == _NAME_NODE:
+                pos = self.ros1_message(sub, pos, path + ".")
+            elif kind == _BASE_NODE:
+                if sub[0] == "string":
+                    self.strings[path], pos = self.string(pos)
+                else:
+                    pos = self.number(path, pos, sub[0], 1, False)
+            elif kind == _ARRAY_NODE:
+                (sk, ss), length = sub
+                if sk == _BASE_NODE and ss[0] == "string":
+                    values = []
+                    for _ in range(length):
+                        value, pos = self.string(pos)
+                        values.append(value)
+                    self.strings[path] = values
+                elif sk == _BASE_NODE:
+                    pos = self.number(path, pos, ss[0], length, False)
+                else:
+                    for i in range(length):
+                        pos = self.ros1_message(ss, pos, f"{path}.{i}.")
             else:
-                size, dtype = _base(sub[0], "<")
-                leaves[path] = Leaf(pos, dtype, 1, False)
-                pos += size
-        elif kind == _ARRAY_NODE:
-            (sk, ss), length = sub
-            if sk == _BASE_NODE and ss[0] == "string":
-                for _ in range(length):
-                    pos += 4 + _u32(data, pos, "<")
-            elif sk == _BASE_NODE:
-                size, dtype = _base(ss[0], "<")
-                leaves[path] = Leaf(pos, dtype, length, False)
-                pos += size * length
+                (sk, ss), _ = sub
+                is_str = sk == _BASE_NODE and ss[0] == "string"
+                minimum = 4 if is_str else _base(ss[0], "<")[0] if sk == _BASE_NODE else 0
+                n, pos = self.count(pos, minimum)
+                if is_str:
+                    values = []
+                    for _ in range(n):
+                        value, pos = self.string(pos)
+                        values.append(value)
+                    self.strings[path] = values
+                elif sk == _BASE_NODE:
+                    pos = self.number(path, pos, ss[0], n, True)
+                else:
+                    for i in range(n):
+                        pos = self.ros1_message(ss, pos, f"{path}.{i}.")
+        return pos
+
+    def cdr(self, msgtype: str, pos: int, prefix: str) -> int:
+        fields = self.fields(msgtype)
+        store = self.store
+        aligned = 8
+        for idx, (name, desc) in enumerate(fields):
+            path = prefix + name
+            kind, sub = desc
+            if kind == _NAME_NODE:
+                pos = self.cdr(sub, pos, path + ".")
+                aligned = _align_after(desc, store)
+            elif kind == _BASE_NODE:
+                if sub[0] == "string":
+                    self.strings[path], pos = self.string(pos)
+                    aligned = 1
+                else:
+                    pos = self.number(path, pos, sub[0], 1, False)
+                    aligned = _base(sub[0], "<")[0]
+            elif kind == _ARRAY_NODE:
+                inner, length = sub
+                sk, ss = inner
+                if sk == _BASE_NODE and ss[0] == "string":
+                    values = []
+                    for i in range(length):
+                        if i:
+                            pos = _up(pos, 4)
+                        value, pos = self.string(pos)
+                        values.append(value)
+                    self.strings[path] = values
+                    aligned = 1
+                elif sk == _BASE_NODE:
+                    pos = self.number(path, pos, ss[0], length, False)
+                    aligned = _base(ss[0], "<")[0]
+                else:
+                    before, after = _align_of(inner, store), _align_after(inner, store)
+                    for i in range(length):
+                        if before > after:
+                            pos = _up(pos, before)
+                        pos = self.cdr(ss, pos, f"{path}.{i}.")
+                    aligned = after
             else:
-                for i in range(length):
-                    pos = _walk_ros1(store, ss, data, pos, f"{path}.{i}.", leaves)
-        else:
-            (sk, ss), _ = sub
-            count = _u32(data, pos, "<")
-            pos += 4
-            if sk == _BASE_NODE and ss[0] == "string":
-                for _ in range(count):
-                    pos += 4 + _u32(data, pos, "<")
-            elif sk == _BASE_NODE:
-                size, dtype = _base(ss[0], "<")
-                leaves[path] = Leaf(pos, dtype, count, True)
-                pos += size * count
-            else:
-                for i in range(count):
-                    pos = _walk_ros1(store, ss, data, pos, f"{path}.{i}.", leaves)
-    return pos
+                inner, _ = sub
+                sk, ss = inner
+                is_str = sk == _BASE_NODE and ss[0] == "string"
+                minimum = 5 if is_str else _base(ss[0], "<")[0] if sk == _BASE_NODE else 1
+                n, pos = self.count(pos, minimum)
+                aligned = 4
+                if is_str:
+                    values = []
+                    for _ in range(n):
+                        pos = _up(pos, 4)
+                        value, pos = self.string(pos)
+                        values.append(value)
+                    self.strings[path] = values
+                    aligned = 1
+                elif sk == _BASE_NODE:
+                    before = _align_of(inner, store)
+                    if aligned < before and n:
+                        pos = _up(pos, before)
+                    pos = self.number(path, pos, ss[0], n, True)
+                    aligned = before
+                else:
+                    before = _align_of(inner, store)
+                    for i in range(n):
+                        pos = _up(pos, before)
+                        pos = self.cdr(ss, pos, f"{path}.{i}.")
+                    aligned = _align_after(inner, store)
+                aligned = min(4, aligned)
+            if idx + 1 < len(fields):
+                need = _align_of(fields[idx + 1][1], store)
+                if aligned < need:
+                    pos = _up(pos, need)
+                    aligned = need
+        return pos
 
 
 def _align_of(desc: Any, store: Any) -> int:
@@ -207,93 +341,6 @@ def _align_after(desc: Any, store: Any) -> int:
     if kind == _ARRAY_NODE:
         return _align_after(sub[0], store)
     return min(4, _align_after(sub[0], store))
-
-
-def _up(pos: int, n: int) -> int:
-    return (pos + n - 1) & -n
-
-
-def _walk_cdr(
-    store: Any,
-    msgtype: str,
-    data: memoryview,
-    pos: int,
-    prefix: str,
-    leaves: dict[str, Leaf],
-    order: str,
-) -> int:
-    """Lay out a CDR message body from ``pos``, aligning exactly where rosbags' generated
-    deserialiser does (it tracks the alignment known at each field)."""
-    fields = _fields(store, msgtype)
-    aligned = 8
-    for idx, (name, desc) in enumerate(fields):
-        path = prefix + name
-        kind, sub = desc
-        if kind == _NAME_NODE:
-            pos = _walk_cdr(store, sub, data, pos, path + ".", leaves, order)
-            aligned = _align_after(desc, store)
-        elif kind == _BASE_NODE:
-            if sub[0] == "string":
-                pos += 4 + _u32(data, pos, order)
-                aligned = 1
-            else:
-                size, dtype = _base(sub[0], order)
-                leaves[path] = Leaf(pos, dtype, 1, False)
-                pos += size
-                aligned = size
-        elif kind == _ARRAY_NODE:
-            inner, length = sub
-            sk, ss = inner
-            if sk == _BASE_NODE and ss[0] == "string":
-                for i in range(length):
-                    if i:
-                        pos = _up(pos, 4)
-                    pos += 4 + _u32(data, pos, order)
-                aligned = 1
-            elif sk == _BASE_NODE:
-                size, dtype = _base(ss[0], order)
-                leaves[path] = Leaf(pos, dtype, length, False)
-                pos += size * length
-                aligned = size
-            else:
-                before, after = _align_of(inner, store), _align_after(inner, store)
-                for i in range(length):
-                    if before > after:
-                        pos = _up(pos, before)
-                    pos = _walk_cdr(store, ss, data, pos, f"{path}.{i}.", leaves, order)
-                aligned = after
-        else:
-            inner, _ = sub
-            sk, ss = inner
-            count = _u32(data, pos, order)
-            pos += 4
-            aligned = 4
-            if sk == _BASE_NODE and ss[0] == "string":
-                for _ in range(count):
-                    pos = _up(pos, 4)
-                    pos += 4 + _u32(data, pos, order)
-                aligned = 1
-            elif sk == _BASE_NODE:
-                size, dtype = _base(ss[0], order)
-                before = _align_of(inner, store)
-                if aligned < before and count:
-                    pos = _up(pos, before)
-                leaves[path] = Leaf(pos, dtype, count, True)
-                pos += size * count
-                aligned = before
-            else:
-                before = _align_of(inner, store)
-                for i in range(count):
-                    pos = _up(pos, before)
-                    pos = _walk_cdr(store, ss, data, pos, f"{path}.{i}.", leaves, order)
-                aligned = _align_after(inner, store)
-            aligned = min(4, aligned)
-        if idx + 1 < len(fields):
-            need = _align_of(fields[idx + 1][1], store)
-            if aligned < need:
-                pos = _up(pos, need)
-                aligned = need
-    return pos
 
 
 # --------------------------------------------------------------------------- images

@@ -439,6 +439,52 @@ def test_layouts_are_where_rosbags_reads(form: str) -> None:
 
 
 @pytest.mark.parametrize("form", ["ros1", "le", "be"])
+def test_layouts_refuse_what_rosbags_refuses(form: str) -> None:
+    # rosbags' deserialiser is the oracle: cut, extended or damaged messages are laid out
+    # exactly when rosbags reads them, and then to rosbags' values
+    store = msgs.typestore(form == "ros1")
+    rng = np.random.default_rng(4)
+    originals = [
+        (msgs.JOINT_STATE, joint_msg(store, T0, ["left", "right_wheel"], [0.25, -1.0], "b")),
+        (msgs.WHEEL_TICKS, msgs.wheel_ticks_msg(store, T0, ("l", "r"), 7, -9)),
+        (msgs.POSE_STAMPED, pose_msg(store, T0, 3)),
+        (msgs.ODOMETRY, odom_msg(store, T0, 2)),
+    ]
+    for msgtype, msg in originals:
+        raw = serialise(store, msg, msgtype, form)
+        for trial in range(250):
+            bad = bytearray(raw)
+            how = trial % 4
+            if how == 0:
+                bad = bad[: int(rng.integers(0, len(raw)))]
+            elif how == 1:
+                bad += bytes(rng.integers(0, 256, int(rng.integers(1, 9)), dtype=np.uint8))
+            elif how == 2:
+                for at in rng.integers(0, len(raw), 3):
+                    bad[int(at)] = int(rng.integers(0, 256))
+            else:  # a length field (or anything) made small or large
+                at = int(rng.integers(0, len(raw) - 4))
+                struct.pack_into("<I", bad, at, int(rng.choice([0, 1, 2, 3, 7, 2**31])))
+            try:
+                ref = deserialise(store, bytes(bad), msgtype, form)
+            except Exception:
+                ref = None
+            try:
+                lay = wire.layout(store, msgtype, bytes(bad), ros1=form == "ros1")
+            except wire.MalformedMessageError:
+                lay = None
+            assert (lay is None) == (ref is None), (msgtype, trial, bytes(bad))
+            if lay is not None:
+                row = np.frombuffer(bytes(bad), np.uint8)[None, :]
+                for path_ in lay.leaves:
+                    np.testing.assert_array_equal(
+                        lay.column(row, path_)[0], np.asarray(attr(ref, path_)), err_msg=path_
+                    )
+                for path_, value in lay.strings.items():
+                    assert value == attr(ref, path_), path_
+
+
+@pytest.mark.parametrize("form", ["ros1", "le", "be"])
 def test_image_fields_refuse_what_rosbags_refuses(form: str) -> None:
     store = msgs.typestore(form == "ros1")
     rng = np.random.default_rng(3)
