@@ -201,6 +201,51 @@ def test_blocks_of_steps_equal_single_steps(mode: str) -> None:
     assert np.all(np.abs(b.cov - a.cov) <= 1e-7 * scale)
 
 
+@pytest.mark.parametrize(("kernel", "rtol"), [(None, 1e-7), (("huber", 2.0), 1e-5)])
+def test_blocks_with_a_long_gap_and_robust_wheels(
+    kernel: tuple[str, float] | None, rtol: float
+) -> None:
+    # A step longer than the window (2.5 s of a 1 s lag, e.g. a gap bridged by the wheels)
+    # is a stretch of its own, recorded before the next update marginalises its start;
+    # robust wheel factors (whose weights depend on the residuals) have their covariances
+    # read from iSAM2 pose by pose. Both as step by step, to relinearisation noise
+    # (measured 2e-10 m; covariances 5e-9 relative, 8e-7 with the kernel, whose weights
+    # move with the linearisation points).
+    run, wheel = _run()
+    st = run.steps
+    end = st.stamp_ns_end.copy()
+    end[60:] += 2_500_000_000  # step 60 lasts 2.54 s
+    wm = wheel.motion.copy()
+    wm[100:110] += [0.001, 0.0, 0.005]  # the kernel has residuals to act on
+    one = Smoother(mode="fixed_lag", lag_s=1.0, wheel_kernel=kernel)
+    blocks = Smoother(mode="fixed_lag", lag_s=1.0, wheel_kernel=kernel)
+    for sm in (one, blocks):
+        sm.start(int(st.stamp_ns_start[0]))
+    for k in range(len(st)):
+        one.add_step(
+            int(end[k]),
+            ext_motion=st.motion[k] if st.valid[k] else None,
+            ext_cov=st.cov[k] if st.valid[k] else None,
+            wheel_motion=wm[k],
+            wheel_cov=wheel.cov[k],
+        )
+    for a in range(0, len(st), 50):
+        b = min(len(st), a + 50)
+        blocks.add_steps(
+            end[a:b],
+            ext_motion=st.motion[a:b],
+            ext_cov=st.cov[a:b],
+            ext_valid=st.valid[a:b],
+            wheel_motion=wm[a:b],
+            wheel_cov=wheel.cov[a:b],
+            wheel_valid=np.ones(b - a, dtype=bool),
+        )
+    x, y = one.trajectory(), blocks.trajectory()
+    np.testing.assert_allclose(y.poses, x.poses, atol=1e-8)
+    scale = np.abs(x.cov).max(axis=(1, 2))[:, None, None]
+    assert np.all(np.abs(y.cov - x.cov) <= rtol * scale)
+
+
 def test_recorded_covariances_are_isam2_marginals() -> None:
     # The covariances of a block's poses come from propagating the previous pose's marginal
     # through the steps' factors (chain_covariances); compare with iSAM2's own marginals of
