@@ -47,7 +47,7 @@ import numpy.typing as npt
 
 from calibration import kinematics, se2
 from calibration.errors import InputError
-from fusion.stats import chi2_isf, chi2_sf
+from fusion.stats import chi2_isf, chi2_sf_array
 from fusion.steps import MotionSteps, covariances_ok
 from fusion.wheels import WheelSteps
 
@@ -142,31 +142,40 @@ def contact_jacobian(motion: Array, wheelbase_m: float, *, h: float = 1e-6) -> A
     """``(n, 3, 3)`` Jacobian of ``(g_left, g_right, skid)`` in local coordinates of ``motion``.
 
     Central differences of :func:`calibration.kinematics.contact_distances` along
-    ``motion * Exp(+-h e_i)``: the foundation's definition, differentiated, not re-derived.
+    ``motion * Exp(+-h e_i)``: the foundation's definition, differentiated, not re-derived
+    (the six evaluations in one vectorised pass).
     """
     n = motion.shape[0]
-    J = np.empty((n, 3, 3))
+    d = np.zeros((6, n, 3))
     for i in range(3):
-        d = np.zeros((n, 3))
-        d[:, i] = h
-        plus = kinematics.contact_distances(se2.compose(motion, se2.expmap(d)), wheelbase_m)
-        minus = kinematics.contact_distances(se2.compose(motion, se2.expmap(-d)), wheelbase_m)
-        for r in range(3):
-            J[:, r, i] = (plus[r] - minus[r]) / (2.0 * h)
+        d[i, :, i] = h
+        d[3 + i, :, i] = -h
+    m = np.broadcast_to(motion[None], (6, n, 3)).reshape(-1, 3)
+    dist = kinematics.contact_distances(se2.compose(m, se2.expmap(d.reshape(-1, 3))), wheelbase_m)
+    J = np.empty((n, 3, 3))
+    for r in range(3):
+        v = np.asarray(dist[r]).reshape(6, n)
+        for i in range(3):
+            J[:, r, i] = (v[i] - v[3 + i]) / (2.0 * h)
     return J
 
 
-def measure(ext: MotionSteps, wheel: WheelSteps, wheelbase_m: float) -> SlipMeasurements:
+def measure(
+    ext: MotionSteps, wheel: WheelSteps, wheelbase_m: float, *, checked: bool = False
+) -> SlipMeasurements:
     """Per-step slip, skid, their variances and the joint Mahalanobis test (vectorised).
 
     A step is usable when it is valid, its motion and covariance are finite and the
-    covariance positive definite, and the wheels have data for it.
+    covariance positive definite, and the wheels have data for it. ``checked=True`` says
+    that every valid step of ``ext`` is known to pass those checks (screened input), so they
+    are not repeated.
     """
     n = len(ext)
     if len(wheel) != n:
         raise InputError(f"slip: {n} exteroceptive steps but {len(wheel)} wheel steps")
-    ok = ext.valid & wheel.has_data & np.all(np.isfinite(ext.motion), axis=1)
-    ok &= covariances_ok(ext.cov)
+    ok = ext.valid & wheel.has_data
+    if not checked:
+        ok &= np.all(np.isfinite(ext.motion), axis=1) & covariances_ok(ext.cov)
     nan2 = np.full((n, 2), np.nan)
     ground, slip, enc = nan2.copy(), nan2.copy(), nan2.copy()
     skid, path = np.full(n, np.nan), np.full(n, np.nan)
@@ -196,7 +205,7 @@ def measure(ext: MotionSteps, wheel: WheelSteps, wheelbase_m: float) -> SlipMeas
         C[:, 2, 2] += wheel.lateral_var_m2[idx]
         e = np.stack([slip[idx, 0], slip[idx, 1], -lat], axis=1)
         d2[idx] = np.einsum("ni,ni->n", e, np.linalg.solve(C, e[:, :, None])[:, :, 0])
-    p = np.array([chi2_sf(float(x), 3) if math.isfinite(x) else math.nan for x in d2])
+    p = chi2_sf_array(np.where(np.isfinite(d2), d2, np.nan), 3)
     return SlipMeasurements(
         ext.stamp_ns_start,
         ext.stamp_ns_end,
@@ -326,6 +335,49 @@ class _Store:
         return self.arrays[key][: self.n]
 
 
+class _RowLists:
+    """Columns of detector rows ``lo .. hi - 1`` as Python lists, for the sequential walk
+    (indexing a list costs a fraction of indexing an array element)."""
+
+    def __init__(self, st: _Store, lo: int, hi: int) -> None:
+        self.lo = lo
+        sl = slice(lo, hi)
+        self.starts: list[int] = st["start"][sl].tolist()
+        self.ends: list[int] = st["end"][sl].tolist()
+        self.usable: list[bool] = st["usable"][sl].tolist()
+        enc, gnd, slip = st["enc"][sl], st["ground"][sl], st["slip"][sl]
+        self.enc0, self.enc1 = enc[:, 0].tolist(), enc[:, 1].tolist()
+        self.gnd0, self.gnd1 = gnd[:, 0].tolist(), gnd[:, 1].tolist()
+        self.slip0, self.slip1 = slip[:, 0].tolist(), slip[:, 1].tolist()
+        self.skid: list[float] = st["skid"][sl].tolist()
+        var, qs, qe = st["var"][sl], st["qs"][sl], st["qe"][sl]
+        self.var0, self.var1, self.var2 = (var[:, c].tolist() for c in range(3))
+        self.qs0, self.qs1 = qs[:, 0].tolist(), qs[:, 1].tolist()
+        self.qe0, self.qe1 = qe[:, 0].tolist(), qe[:, 1].tolist()
+        zl = st["z2long"][sl]
+        self.z2long: list[list[float]] = [zl[:, c].tolist() for c in range(3)]
+
+    def store_back(self, st: _Store, base: int, z2: Array) -> None:
+        """Write what the walk computed for rows ``base ..`` (slip, z2, z2long) back."""
+        i = base - self.lo
+        st.arrays["slip"][base : st.n, 0] = self.slip0[i:]
+        st.arrays["slip"][base : st.n, 1] = self.slip1[i:]
+        st.arrays["z2"][base : st.n] = z2
+        for c in range(3):
+            st.arrays["z2long"][base : st.n, c] = self.z2long[c][i:]
+
+
+def _window_starts(starts: IntArray, ends: IntArray, scales_ns: list[int]) -> IntArray | None:
+    """``(m, n_scales)`` index into ``starts`` of the first step of each window: the first
+    step starting at or after ``end - scale - 1`` (``None`` if ``starts`` is not sorted, when
+    the windows are searched one by one)."""
+    if starts.size > 1 and bool(np.any(starts[1:] < starts[:-1])):
+        return None
+    bound = ends[:, None] - np.asarray(scales_ns, dtype=np.int64)[None, :] - 1
+    out: IntArray = np.searchsorted(starts, bound, side="left").astype(np.int64)
+    return out
+
+
 class SlipDetector:
     """Streaming slip detector with windowed accumulation and hysteresis.
 
@@ -373,7 +425,7 @@ class SlipDetector:
     def add(self, meas: SlipMeasurements) -> list[tuple[int, list[Trigger], tuple[bool, ...]]]:
         """Process steps in order; per step its index, new triggers and channels on after it."""
         base = self._store.n
-        z2 = np.full((len(meas), 3), np.nan)
+        m = len(meas)
         self._store.extend(
             start=meas.stamp_ns_start,
             end=meas.stamp_ns_end,
@@ -388,82 +440,135 @@ class SlipDetector:
             d2=meas.d2,
             p=meas.p_value,
             usable=meas.usable,
-            z2=z2,
-            z2long=np.full((len(meas), 3), np.nan),
+            z2=np.full((m, 3), np.nan),
+            z2long=np.full((m, 3), np.nan),
         )
-        out: list[tuple[int, list[Trigger], tuple[bool, ...]]] = []
+        if m == 0:
+            return []
+        # The steps are walked one by one (hysteresis and the slow adaptations are
+        # sequential) on plain Python lists of the rows they read: the block's own and the
+        # few before it that its windows and the adaptation still reach. Same arithmetic in
+        # the same order as on the arrays, so the same numbers, at a fraction of the cost.
+        lo = max(0, min(base - len(self._cum_s), self._run_start, self._adapt_next))
         st = self._store
-        starts, ends = st["start"], st["end"]
-        slip, skid, var = st["slip"], st["skid"], st["var"]
-        qs, qe, usable, z2all = st["qs"], st["qe"], st["usable"], st["z2"]
-        enc, ground = st["enc"], st["ground"]
-        z2long = st["z2long"]
-        for k in range(base, base + len(meas)):
+        hi = base + m
+        rows = _RowLists(st, lo, hi)
+        starts, ends, usable = rows.starts, rows.ends, rows.usable
+        enc0, enc1, gnd0, gnd1 = rows.enc0, rows.enc1, rows.gnd0, rows.gnd1
+        slip0, slip1, skid = rows.slip0, rows.slip1, rows.skid
+        var0, var1, var2 = rows.var0, rows.var1, rows.var2
+        qs0, qs1, qe0, qe1 = rows.qs0, rows.qs1, rows.qe0, rows.qe1
+        zl = rows.z2long
+        # Window starts of every step and scale: the first step of the run that starts
+        # later than ``end - scale - 1`` (one vectorised search; clipped per step below).
+        first = _window_starts(st["start"][lo:hi], st["end"][base:hi], self._scale_ns)
+        first_rows = None if first is None else (first + lo).tolist()
+        all_starts = st["start"]
+        z2_out: list[list[float]] = []
+        out: list[tuple[int, list[Trigger], tuple[bool, ...]]] = []
+        scales = self._scale_ns
+        longest = self._longest_ns
+        cum_s, cum_v = self._cum_s, self._cum_v
+        noise = self._noise
+        enc_scale = self._scale  # updated in place by _adapt_scale
+        for k in range(base, hi):
+            i = k - lo
             triggers: list[Trigger] = []
             stat = [math.nan, math.nan, math.nan]
             best_w = [1, 1, 1]
-            if not usable[k]:
-                self._cum_s.clear()
-                self._cum_v.clear()
+            if not usable[i]:
+                cum_s.clear()
+                cum_v.clear()
                 self._run_start = k + 1
             else:
-                s0, s1, s2 = self._cum_s[-1] if self._cum_s else (0.0, 0.0, 0.0)
-                v0, v1, v2 = self._cum_v[-1] if self._cum_v else (0.0, 0.0, 0.0)
+                s0, s1, s2 = cum_s[-1] if cum_s else (0.0, 0.0, 0.0)
+                v0, v1, v2 = cum_v[-1] if cum_v else (0.0, 0.0, 0.0)
                 # Encoder scale adapted to the recent slip-free driving (a small wheel radius
                 # error would otherwise look like sustained slip over the long windows).
-                slip[k, 0] = self._scale[0] * enc[k, 0] - ground[k, 0]
-                slip[k, 1] = self._scale[1] * enc[k, 1] - ground[k, 1]
-                self._cum_s.append((s0 + slip[k, 0], s1 + slip[k, 1], s2 + skid[k]))
-                self._cum_v.append((v0 + var[k, 0], v1 + var[k, 1], v2 + var[k, 2]))
+                a0 = enc_scale[0] * enc0[i] - gnd0[i]
+                a1 = enc_scale[1] * enc1[i] - gnd1[i]
+                slip0[i], slip1[i] = a0, a1
+                cum_s.append((s0 + a0, s1 + a1, s2 + skid[i]))
+                cum_v.append((v0 + var0[i], v1 + var1[i], v2 + var2[i]))
                 # Drop sums older than the longest window (one spare entry as the base).
-                n_run = k - self._run_start + 1
-                max_keep = int(max(self._scale_ns) / max(1, ends[k] - starts[k])) + 64
-                if len(self._cum_s) > 2 * max_keep:
-                    drop = len(self._cum_s) - max_keep
-                    del self._cum_s[:drop]
-                    del self._cum_v[:drop]
-                offset = k - len(self._cum_s) + 1  # step index of _cum_s[0]
-                end_k = int(ends[k])
-                longest = self._longest_ns
-                full_long = int(0.9 * longest / max(1, int(ends[k] - starts[k])))
-                for scale in self._scale_ns:
-                    a = int(
-                        np.searchsorted(
-                            starts[max(self._run_start, offset) : k + 1], end_k - scale - 1
+                run_start = self._run_start
+                n_run = k - run_start + 1
+                dt = max(1, ends[i] - starts[i])
+                max_keep = int(longest / dt) + 64
+                if len(cum_s) > 2 * max_keep:
+                    drop = len(cum_s) - max_keep
+                    del cum_s[:drop]
+                    del cum_v[:drop]
+                offset = k - len(cum_s) + 1  # step index of cum_s[0]
+                full_long = int(0.9 * longest / dt)
+                floor = max(run_start, offset)
+                hs0, hs1, hs2 = cum_s[k - offset]
+                hv0, hv1, hv2 = cum_v[k - offset]
+                qe_0, qe_1 = qe0[i], qe1[i]
+                n0, n1, n2 = noise
+                st0 = st1 = st2 = math.nan
+                bw0 = bw1 = bw2 = 1
+                row = first_rows[k - base] if first_rows is not None else None
+                # the three channels written out (same operations, in the same order, as
+                # the definition in the module docstring)
+                for si, scale in enumerate(scales):
+                    if row is not None:
+                        a = min(max(row[si], floor), k)
+                    else:
+                        a = floor + int(
+                            np.searchsorted(all_starts[floor : k + 1], ends[i] - scale - 1)
                         )
-                    )
-                    a += max(self._run_start, offset)
-                    a = min(a, k)
+                        a = min(a, k)
                     w = k - a + 1
                     if w > n_run:
                         continue
-                    cs_hi, cv_hi = self._cum_s[k - offset], self._cum_v[k - offset]
-                    if a - 1 - offset >= 0 and a > self._run_start:
-                        cs_lo, cv_lo = self._cum_s[a - 1 - offset], self._cum_v[a - 1 - offset]
+                    if a - 1 - offset >= 0 and a > run_start:
+                        ls0, ls1, ls2 = cum_s[a - 1 - offset]
+                        lv0, lv1, lv2 = cum_v[a - 1 - offset]
                     else:
-                        cs_lo, cv_lo = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
-                    for c in range(3):
-                        num = cs_hi[c] - cs_lo[c]
-                        den = cv_hi[c] - cv_lo[c]
-                        if c < 2:
-                            den += qs[a, c] + qe[k, c]
-                        z = num * num / den if den > 0 else 0.0
-                        if scale == longest and w >= full_long:
-                            z2long[k, c] = z
-                        z /= self._noise[c]
-                        if not (z <= stat[c]):  # also replaces NaN
-                            stat[c] = z
-                            best_w[c] = w
-                z2all[k] = stat
+                        ls0 = ls1 = ls2 = lv0 = lv1 = lv2 = 0.0
+                    ia = a - lo
+                    num = hs0 - ls0
+                    den = (hv0 - lv0) + (qs0[ia] + qe_0)
+                    z0 = num * num / den if den > 0 else 0.0
+                    num = hs1 - ls1
+                    den = (hv1 - lv1) + (qs1[ia] + qe_1)
+                    z1 = num * num / den if den > 0 else 0.0
+                    num = hs2 - ls2
+                    den = hv2 - lv2
+                    z2 = num * num / den if den > 0 else 0.0
+                    if scale == longest and w >= full_long:
+                        zl[0][i], zl[1][i], zl[2][i] = z0, z1, z2
+                    z0 /= n0
+                    z1 /= n1
+                    z2 /= n2
+                    if not (z0 <= st0):  # also replaces NaN
+                        st0, bw0 = z0, w
+                    if not (z1 <= st1):
+                        st1, bw1 = z1, w
+                    if not (z2 <= st2):
+                        st2, bw2 = z2, w
+                stat = [st0, st1, st2]
+                best_w = [bw0, bw1, bw2]
+            z2_out.append(stat)
+            on = self._on
+            z2_on = self.z2_on
+            if not (on[0] or on[1] or on[2]) and not (
+                stat[0] > z2_on or stat[1] > z2_on or stat[2] > z2_on
+            ):
+                # all off and staying off (NaN compares False, as below)
+                self._adapt_scale(k, rows)
+                out.append((k, triggers, (False, False, False)))
+                continue
             for c in range(3):
                 sc = stat[c]
                 if not self._on[c]:
                     if sc == sc and sc > self.z2_on:
                         self._on[c] = True
                         self._below_since[c] = None
-                        first = k - best_w[c] + 1
-                        self._open[c] = _Raw(c, first, k, k, sc)
-                        triggers.append(Trigger(c, first, k))
+                        first_step = k - best_w[c] + 1
+                        self._open[c] = _Raw(c, first_step, k, k, sc)
+                        triggers.append(Trigger(c, first_step, k))
                 else:
                     raw = assert_raw(self._open[c])
                     if sc == sc and sc > self.z2_off:
@@ -473,14 +578,15 @@ class SlipDetector:
                     else:
                         since = self._below_since[c]
                         if since is None:
-                            self._below_since[c] = int(starts[k])
-                        elif int(ends[k]) - since >= self._hold_ns:
+                            self._below_since[c] = starts[i]
+                        elif ends[i] - since >= self._hold_ns:
                             self._close(c)
-            self._adapt_scale(k)
+            self._adapt_scale(k, rows)
             out.append((k, triggers, (self._on[0], self._on[1], self._on[2])))
+        rows.store_back(st, base, np.array(z2_out, dtype=float).reshape(m, 3))
         return out
 
-    def _adapt_scale(self, k: int) -> None:
+    def _adapt_scale(self, k: int, rows: _RowLists) -> None:
         """Fold step ``k - delay`` into the encoder scales and noise levels if slip-free.
 
         Ratio ``c_w = sum |g| / sum(sign(g) e)`` with exponential forgetting over
@@ -489,42 +595,61 @@ class SlipDetector:
         ``sum(g e) / sum(e^2)`` would), from steps old enough that every window containing
         them has been tested, outside any interval (open or closed) of that wheel.
         """
-        if self.config.scale_memory_m <= 0 and self.config.noise_memory_steps <= 0:
+        cfg = self.config
+        memory_m, memory_steps = cfg.scale_memory_m, cfg.noise_memory_steps
+        if memory_m <= 0 and memory_steps <= 0:
             return
-        st = self._store
-        delay_ns = max(self._scale_ns) + self._hold_ns
-        while self._adapt_next <= k and st["end"][k] - st["end"][self._adapt_next] > delay_ns:
-            j = self._adapt_next
-            self._adapt_next += 1
-            if not st["usable"][j]:
+        lo = rows.lo
+        ends = rows.ends
+        delay_ns = self._longest_ns + self._hold_ns
+        end_k = ends[k - lo]
+        j = self._adapt_next
+        if j > k or end_k - ends[j - lo] <= delay_ns:
+            return
+        in_interval = self._in_interval
+        opened = self._open
+        # no interval open or closed yet: every step is outside them
+        quiet = not self._raw and opened[0] is None and opened[1] is None and opened[2] is None
+        noise_mean, noise = self._noise_mean, self._noise
+        sg, se, scale = self._sg, self._se, self._scale
+        usable, starts, z2long = rows.usable, rows.starts, rows.z2long
+        wheel_rows = ((0, rows.enc0, rows.gnd0), (1, rows.enc1, rows.gnd1))
+        beta = 1.0 / memory_steps if memory_steps > 0 else 0.0
+        while j <= k and end_k - ends[j - lo] > delay_ns:
+            i = j - lo
+            step = j
+            j += 1
+            self._adapt_next = j
+            if not usable[i]:
                 continue
-            n_long = int(max(self._scale_ns) / max(1, int(st["end"][j] - st["start"][j]))) + 1
-            if self.config.noise_memory_steps > 0:
-                beta = 1.0 / self.config.noise_memory_steps
+            if memory_steps > 0:
+                n_long = int(self._longest_ns / max(1, ends[i] - starts[i])) + 1
                 for c in (0, 1, 2):
-                    z = float(st["z2long"][j, c])
-                    if (
-                        z == z
-                        and not self._in_interval(c, j)
-                        and not self._in_interval(c, j - n_long)
+                    z = z2long[c][i]
+                    if z == z and (
+                        quiet or (not in_interval(c, step) and not in_interval(c, step - n_long))
                     ):
-                        self._noise_mean[c] += beta * (z - self._noise_mean[c])
-                        self._noise[c] = max(1.0, self._noise_mean[c])
-            for w in (0, 1):
-                if self.config.scale_memory_m <= 0 or self._in_interval(w, j):
+                        noise_mean[c] += beta * (z - noise_mean[c])
+                        noise[c] = max(1.0, noise_mean[c])
+            if memory_m <= 0:
+                continue
+            for w, enc, gnd in wheel_rows:
+                if not quiet and in_interval(w, step):
                     continue
-                e, g = float(st["enc"][j, w]), float(st["ground"][j, w])
+                e, g = enc[i], gnd[i]
                 sign = 1.0 if g >= 0 else -1.0
-                forget = math.exp(-abs(g) / self.config.scale_memory_m)
-                self._sg[w] = forget * self._sg[w] + abs(g)
-                self._se[w] = forget * self._se[w] + sign * e
-                if self._se[w] > 0:
-                    self._scale[w] = self._sg[w] / self._se[w]
+                forget = math.exp(-abs(g) / memory_m)
+                sg[w] = forget * sg[w] + abs(g)
+                se[w] = forget * se[w] + sign * e
+                if se[w] > 0:
+                    scale[w] = sg[w] / se[w]
 
     def _in_interval(self, channel: int, step: int) -> bool:
         raw = self._open[channel]
         if raw is not None and step >= raw.first:
             return True
+        if not self._raw:
+            return False
         for r in reversed(self._raw):
             if r.channel == channel and r.first <= step <= r.last:
                 return True

@@ -33,6 +33,11 @@ def chi2_sf(x: float, dof: int) -> float:
     Exact closed form for integer ``dof`` (module docstring); ``1.0`` for ``x <= 0``.
     """
     _check_dof(dof)
+    return _sf(x, dof)
+
+
+def _sf(x: float, dof: int) -> float:
+    """:func:`chi2_sf` without the argument check."""
     if not x > 0.0:
         return 1.0
     if math.isinf(x):
@@ -44,6 +49,8 @@ def chi2_sf(x: float, dof: int) -> float:
             term *= half / i
             total += term
         return min(1.0, math.exp(-half) * total)
+    if dof == 3:
+        return _sf3(x)
     result = math.erfc(math.sqrt(half))
     if dof > 1:
         term = math.sqrt(x)  # x^(1/2) / 1
@@ -55,15 +62,29 @@ def chi2_sf(x: float, dof: int) -> float:
     return min(1.0, result)
 
 
+_SQRT_2_PI = math.sqrt(2.0 / math.pi)
+
+
+def _sf3(x: float) -> float:
+    """:func:`_sf` for 3 degrees of freedom and ``0 < x < inf`` (the slip test's)."""
+    half = 0.5 * x
+    return min(1.0, math.erfc(math.sqrt(half)) + _SQRT_2_PI * math.exp(-half) * math.sqrt(x))
+
+
 def chi2_sf_array(x: npt.ArrayLike, dof: int) -> Array:
     """:func:`chi2_sf` element-wise; NaN where ``x`` is NaN."""
+    _check_dof(dof)
     a = np.asarray(x, dtype=float)
-    out = np.full(a.shape, np.nan)
-    flat_in, flat_out = a.reshape(-1), out.reshape(-1)
-    for i, v in enumerate(flat_in):
-        if not math.isnan(v):
-            flat_out[i] = chi2_sf(float(v), dof)
-    return out
+    flat = a.reshape(-1).tolist()
+    if dof == 3:
+        inf = math.inf
+        values = [
+            math.nan if v != v else (_sf3(v) if 0.0 < v < inf else (0.0 if v == inf else 1.0))
+            for v in flat
+        ]
+    else:
+        values = [math.nan if v != v else _sf(v, dof) for v in flat]
+    return np.array(values, dtype=float).reshape(a.shape)
 
 
 def chi2_isf(p: float, dof: int) -> float:
