@@ -600,7 +600,9 @@ def _optimise(
 
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)
         for g in np.flatnonzero(active):
-            gauss = gtsam.noiseModel.Gaussian.Covariance(noise.blocks[g])
+            gauss = gtsam.noiseModel.Gaussian.Covariance(
+                noise.blocks[g], False
+            )  # no 'smart' diagonal
             graph.add(
                 gtsam.CustomFactor(
                     gtsam.noiseModel.Robust.Create(kernel, gauss), [KW, KT], make(int(g))

@@ -5,9 +5,10 @@ end), a prior on the first; per step a wheel factor and, when the step is valid,
 exteroceptive factor between consecutive poses; optional absolute factors (a prior on a
 pose, a relative pose between any two such as the paper's surveyed start-to-end pose, a
 return-to-start constraint). Noise models are the steps' covariances in GTSAM's local
-coordinates (``gtsam.noiseModel.Gaussian.Covariance``, which takes a covariance whose
-off-diagonal entries are all below 1e-9 in magnitude for a diagonal one: visiodometry-grade
-covariances, entries of 1e-13 to 1e-11, lose their correlations there).
+coordinates, made with ``gtsam.noiseModel.Gaussian.Covariance(cov, False)``: by default
+("smart") GTSAM takes a covariance whose off-diagonal entries are all below 1e-9 in magnitude
+for a diagonal one, and visiodometry-grade covariances (entries of 1e-13 to 1e-11) would lose
+their correlations there.
 
 Poses come one at a time (:meth:`Smoother.add_step`, one iSAM2 update each) or in blocks
 (:meth:`Smoother.add_steps`, one update per stretch: what the applications use; the same
@@ -139,7 +140,13 @@ def _gaussian(cov: Array, what: str, *, check: bool = True) -> Any:
         problem = covariance_problem(c)
         if problem is not None:
             raise InputError(f"{what}: {problem}")
-    return gtsam.noiseModel.Gaussian.Covariance(c)
+    return covariance_model(c)
+
+
+def covariance_model(cov: Array) -> Any:
+    """The Gaussian noise model of ``cov`` exactly as given (GTSAM's "smart" default would
+    drop correlations smaller than 1e-9 in absolute terms, see the module docstring)."""
+    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float), False)
 
 
 def _window_poses(values: Any, i0: int, i1: int) -> Array:
@@ -213,9 +220,7 @@ def chain_covariances(
     ``base_cov`` the marginal covariance of pose 0, in GTSAM's local coordinates;
     ``factors`` holds, per kind of ``BetweenFactorPose2`` between consecutive poses, the
     measurements ``(m, 3)`` (NaN where a step has none) and their information ``(m, 3, 3)``
-    (zero where none) as the factors' noise models hold it (``model.information()``: not
-    always the inverse of the covariance given, since ``Gaussian.Covariance`` takes a matrix
-    whose off-diagonal entries are all below 1e-9 for a diagonal one).
+    (zero where none) as the factors' noise models hold it (``model.information()``).
 
     Linearised at ``x``, a factor with error ``e = Log(z^-1 h)``, ``h = between(x_k, x_k+1)``,
     constrains ``J (d_k+1 - A_k d_k)`` with ``A_k = Ad(h^-1)`` and ``J`` =
@@ -556,12 +561,10 @@ class Smoother:
         """
         base = self._n_poses - 1
         n = t.size
-        Covariance = gtsam.noiseModel.Gaussian.Covariance
         ev_l, wv_l = ev.tolist(), wv.tolist()
-        ext_models = [Covariance(ec[r]) if ev_l[r] else None for r in range(n)]
-        wheel_models = [Covariance(wc[r]) if wv_l[r] else None for r in range(n)]
-        # each factor's information as GTSAM holds it (it may differ from the inverse of the
-        # covariance given, see chain_covariances)
+        ext_models = [covariance_model(ec[r]) if ev_l[r] else None for r in range(n)]
+        wheel_models = [covariance_model(wc[r]) if wv_l[r] else None for r in range(n)]
+        # each factor's information as GTSAM holds it, for chain_covariances
         info_e = np.zeros((n, 3, 3))
         info_w = np.zeros((n, 3, 3))
         for r in range(n):

@@ -249,8 +249,8 @@ def test_blocks_with_a_long_gap_and_robust_wheels(
 def test_recorded_covariances_are_isam2_marginals() -> None:
     # The covariances of a block's poses come from propagating the previous pose's marginal
     # through the steps' factors (chain_covariances); compare with iSAM2's own marginals of
-    # every pose still in the window, on a chain with correlated covariances (which
-    # Gaussian.Covariance treats as diagonal when every entry is below 1e-9), with wheel
+    # every pose still in the window, on a chain with correlated covariances (tiny ones,
+    # which GTSAM's "smart" Gaussian.Covariance would have made diagonal), with wheel
     # factors as precise as the exteroceptive ones but 2 mm and 10 mrad off (so that the
     # factors' Jacobians are not the identity) and replaced factors. Central differences in
     # the Jacobians limit the agreement to about 1e-10 relative.
@@ -321,3 +321,14 @@ def test_bad_input_to_add_steps() -> None:
     assert sm.n_poses == 1
     with pytest.raises(InputError, match="one motion and covariance per step"):
         sm.replace_wheel_factors([0, 1], z3[:1], eye)
+
+
+def test_small_correlated_covariances_keep_their_correlations() -> None:
+    # Visiodometry steps have covariance entries of 1e-13 to 1e-11 m^2: GTSAM's default
+    # ("smart") Gaussian.Covariance takes every matrix whose off-diagonal entries are below
+    # 1e-9 for a diagonal one and drops a y-heading correlation of 0.5 here.
+    from fusion.smoother import covariance_model
+
+    c = np.array([[4e-12, 0.0, 1.0e-12], [0.0, 1e-12, 0.0], [1.0e-12, 0.0, 1e-12]])
+    np.testing.assert_allclose(covariance_model(c).covariance(), c, rtol=1e-9)
+    np.testing.assert_allclose(covariance_model(c).information() @ c, np.eye(3), atol=1e-6)
