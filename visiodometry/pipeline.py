@@ -1,7 +1,7 @@
 """The streaming pipeline: recording -> shifts -> motion steps -> fusion -> results.
 
 One pass over the recording: frame sets are decoded, tracked and released one at a time
-(the two cameras' trackers run in two threads); the per-step results (a few numbers per
+(each camera tracked in a process of its own); the per-step results (a few numbers per
 step) are collected in blocks, solved for the V-frame motion in a vectorised batch
 (:func:`visiodometry.motion.solve_vis_motion_batch`, the midpoint model), carried to the
 robot frame through ``T_robot_vis`` (paper eq. 5) and handed to the fusion layer
@@ -26,7 +26,7 @@ import traceback
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -37,11 +37,13 @@ from calibration.rig import Rig
 from datasets.errors import DataError
 from datasets.model import Frame, PoseSeries
 from datasets.recording import FramePlan, Recording, RecordingSummary
-from fusion.fuse import Fuser, FusionResult
 from fusion.metrics import TrajectoryMetrics, trajectory_metrics
 from fusion.steps import MotionSteps
 from visiodometry.motion import robot_motion_batch, solve_vis_motion_batch
 from visiodometry.shifts import ShiftEstimate, ShiftTracker
+
+if TYPE_CHECKING:  # fusion.fuse imports gtsam: loaded once the trackers are running
+    from fusion.fuse import Fuser, FusionResult
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -261,8 +263,13 @@ def _camera_worker(
 ) -> None:
     """Track one camera's frames of every set in a process of its own; send estimates."""
     try:
+        import cv2
+
         from datasets import open_recording
 
+        # One core per camera: OpenCV's own thread pool would only contend with the other
+        # camera's process and the fusion in the parent.
+        cv2.setNumThreads(1)
         with open_recording(path, camera_topics=camera_topics) as rec:
             t = ShiftTracker(**tracker)
             buf = _Batch()
@@ -362,6 +369,7 @@ def _track(
     names: list[str],
     tracker: dict[str, Any],
     opts: PipelineOptions,
+    workers: _Workers | None,
 ) -> Iterator[_Estimates]:
     """Track every camera; yields the shared estimates each time more sets are complete.
 
@@ -373,8 +381,6 @@ def _track(
     at 0.85x the speed of one).
     """
     est = _Estimates(len(plan), len(names))
-    count = min(opts.threads, len(names)) if opts.threads > 1 else 0
-    workers = _Workers(recording, plan, names, tracker, count, opts.block_steps) if count else None
     remote = workers.cameras() if workers else set()
     local = [c for c in range(len(names)) if c not in remote]
     try:
@@ -407,7 +413,7 @@ def _track(
             workers.poll(est, wait=True)
         yield est
     finally:
-        if workers:
+        if workers:  # the caller closes them; stop them early on an error here
             workers.close()
 
 
@@ -457,18 +463,6 @@ def run_pipeline(
     period_s = _frame_period_s(summary, recording.camera_topics[names[0]])
     bound = max_shift_px(rig, period_s, opts.max_speed_m_s)
 
-    wheels = recording.wheels if opts.fuse else None
-    fuser: Fuser | None = None
-    if wheels is not None and len(wheels) > 0:
-        left, right = wheels.angles(rig.wheels)
-        fuser = Fuser(rig.wheels, mode=opts.mode, progress=False)
-        fuser.add_wheel_samples(wheels.stamps_ns, left, right)
-    elif opts.fuse:
-        print(
-            f"visiodometry: {recording.path}: no wheel data; visiodometry alone",
-            file=sys.stderr,
-        )
-
     cols = _Columns()
     reasons: list[str] = []
     counts: Counter[str] = Counter()
@@ -484,11 +478,17 @@ def run_pipeline(
     if int(skipped.sum()):
         counts["frame periods skipped"] = int(skipped.sum())
     tracker = {"max_shift_px": bound, "windows": opts.windows}
-    bar = _progress(opts.progress, len(plan))
-    solved = 0  # steps solved so far; step k ends at set k + 1
-    last = len(plan) - 1
+    # The trackers start first (forked before fusion and GTSAM are loaded, which happens
+    # here while they run).
+    count = min(opts.threads, len(names)) if opts.threads > 1 else 0
+    workers = _Workers(recording, plan, names, tracker, count, opts.block_steps) if count else None
+    bar = None
     try:
-        for est in _track(recording, plan, names, tracker, opts):
+        fuser = _fuser(recording, rig, opts)
+        bar = _progress(opts.progress, len(plan))
+        solved = 0  # steps solved so far; step k ends at set k + 1
+        last = len(plan) - 1
+        for est in _track(recording, plan, names, tracker, opts, workers):
             ready = int(est.filled.min()) - 1
             if bar is not None:
                 bar.update(max(ready + 1 - bar.n, 0))
@@ -499,6 +499,8 @@ def run_pipeline(
                 )
                 solved = k1
     finally:
+        if workers is not None:
+            workers.close()
         if bar is not None:
             bar.close()
     t_tracked = time.perf_counter()
@@ -551,6 +553,24 @@ def run_pipeline(
         counts=dict(counts),
         timings_s={"tracking": t_tracked - t_start, "total": t_end - t_start},
     )
+
+
+def _fuser(recording: Recording, rig: Rig, opts: PipelineOptions) -> Fuser | None:
+    """The fusion layer with the recording's wheel samples (None for visiodometry alone)."""
+    wheels = recording.wheels if opts.fuse else None
+    if wheels is not None and len(wheels) > 0:
+        from fusion.fuse import Fuser
+
+        left, right = wheels.angles(rig.wheels)
+        fuser = Fuser(rig.wheels, mode=opts.mode, progress=False)
+        fuser.add_wheel_samples(wheels.stamps_ns, left, right)
+        return fuser
+    if opts.fuse:
+        print(
+            f"visiodometry: {recording.path}: no wheel data; visiodometry alone",
+            file=sys.stderr,
+        )
+    return None
 
 
 def _solve_steps(

@@ -959,20 +959,25 @@ def _newton(
     d = d0.copy()
     H = np.full((2, 2), np.nan)
     n = math.inf
-    T = Qh
     Z = np.full((3, 3), np.nan)
+
+    def residual(d: Array) -> npt.NDArray[np.float32]:
+        eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
+        ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
+        return np.asarray((Qh * ev[:, None] * eu[None, :]).imag)
+
     for _ in range(12):
         eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
         ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
-        T = Qh * ev[:, None] * eu[None, :]
-        # Row sums against (1, 2 pi i fu, -(2 pi fu)^2) times the mirror weights, then
-        # column sums against (1, 2 pi i fv, -(2 pi fv)^2); only real parts are needed.
-        Z = (c.rv @ _matmul_1t(T, c.cu)).real.astype(np.float64)
+        # T = Qh exp(2 pi i f.d) is separable in the phase: row sums of T against
+        # (1, 2 pi i fu, -(2 pi fu)^2) times the mirror weights, then column sums against
+        # (1, 2 pi i fv, -(2 pi fv)^2), are (rv ev) Qh (eu cu); only real parts are needed.
+        Z = ((c.rv * ev[None, :]) @ _matmul_1t(Qh, eu[:, None] * c.cu)).real.astype(np.float64)
         g = np.array([Z[0, 1], Z[1, 0]])
         H = np.array([[Z[0, 2], Z[1, 1]], [Z[1, 1], Z[2, 0]]])
         det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
         if not (H[0, 0] < 0 and det > 0):
-            return d, H, float(Z[0, 0]), False, T.imag
+            return d, H, float(Z[0, 0]), False, residual(d)
         step = np.array([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[0, 1] * g[0]])
         step /= -det
         # Bound the step to stay on the peak's concave cap; the next iteration decides.
@@ -981,15 +986,13 @@ def _newton(
             step *= 0.5 / n
         d = d + step
         if math.hypot(d[0] - d0[0], d[1] - d0[1]) > c.reach:
-            return d, H, float(Z[0, 0]), False, T.imag
+            return d, H, float(Z[0, 0]), False, residual(d)
         if n < 0.1:
             # The correlation peak is symmetric to third order, so from within 0.1 px one
             # Newton step leaves an error of order 0.1^3: stop, and evaluate the residual
             # phases at the final shift for the covariance.
-            eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
-            ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
-            return d, H, float(Z[0, 0]), True, (Qh * ev[:, None] * eu[None, :]).imag
-    return d, H, float("nan"), False, T.imag
+            return d, H, float(Z[0, 0]), True, residual(d)
+    return d, H, float("nan"), False, residual(d)
 
 
 @dataclass
