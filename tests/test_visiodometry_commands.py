@@ -97,6 +97,15 @@ def test_track_and_slip_outputs(recording: Path, true_rig_file: Path, tmp_path: 
     )
     assert (tmp_path / "t" / "trajectory_vis.tum").exists()
     assert not (tmp_path / "t" / "trajectory_fused.tum").exists()
+    # fixed windows: the faster tracker, recorded in the configuration; on this short run
+    # both end within a millimetre of the truth
+    fixed = tmp_path / "tf"
+    argv = ["track", str(recording), "--rig", str(true_rig_file), "-o", str(fixed), "-q"]
+    assert cli.main([*argv, "--windows", "fixed"]) == 0
+    assert yaml.safe_load((fixed / "config.yaml").read_text())["track"]["windows"] == "fixed"
+    for run in ("t", "tf"):
+        end = json.loads((tmp_path / run / "metrics.json").read_text())["methods"]["vis"]
+        assert end["end_translation_m"] < 1e-3, (run, end)
     assert (
         cli.main(
             ["slip", str(recording), "--rig", str(true_rig_file), "-o", str(tmp_path / "s"), "-q"]

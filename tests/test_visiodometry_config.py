@@ -18,6 +18,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max-speed", type=float, default=0.5)
     p.add_argument("--camera-topics", default=None)
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--windows", choices=("aligned", "fixed"), default="aligned")
     add_config_option(p)
     p.set_defaults(verb="smooth")
     return p
@@ -48,5 +49,12 @@ def test_unknown_or_mistyped_keys_are_one_line_errors(tmp_path: Path) -> None:
     cfg.write_text("max-speed: fast\n")
     with pytest.raises(ConfigError, match=r"max-speed: expected a number"):
         resolve(parser().parse_args(["r", "--config", str(cfg)]))
+    cfg.write_text("windows: fast\n")
+    with pytest.raises(ConfigError, match=r"windows: expected one of \['aligned', 'fixed'\]"):
+        resolve(parser().parse_args(["r", "--config", str(cfg)]))
+    cfg.write_text("windows: fixed\n")
+    args = parser().parse_args(["r", "--config", str(cfg)])
+    resolve(args)
+    assert args.windows == "fixed"
     with pytest.raises(ConfigError, match="configuration file not found"):
         resolve(parser().parse_args(["r", "--config", str(tmp_path / "none.yaml")]))

@@ -15,6 +15,7 @@ from typing import Any
 from calibration.errors import ConfigError
 
 _DEFAULTS = "_config_defaults"
+_CHOICES = "_config_choices"
 _SKIP = {"help", "config", "version"}
 
 
@@ -37,15 +38,18 @@ def add_config_option(parser: argparse.ArgumentParser) -> None:
         "command); command-line flags override it",
     )
     defaults: dict[str, Any] = {}
+    choices: dict[str, list[Any]] = {}
     for action in parser._actions:
         if action.dest in _SKIP or action.dest == argparse.SUPPRESS:
             continue
         if isinstance(action, argparse._SubParsersAction):
             continue
         defaults[action.dest] = action.default
+        if action.choices is not None:
+            choices[action.dest] = list(action.choices)
         if action.option_strings:  # positional arguments are always given on the line
             action.default = argparse.SUPPRESS
-    parser.set_defaults(**{_DEFAULTS: defaults})
+    parser.set_defaults(**{_DEFAULTS: defaults, _CHOICES: choices})
 
 
 def _check_type(key: str, value: Any, default: Any, source: str) -> Any:
@@ -64,8 +68,14 @@ def _check_type(key: str, value: Any, default: Any, source: str) -> Any:
     return value
 
 
-def load_config_file(path: str | Path, verb: str, known: Mapping[str, Any]) -> dict[str, Any]:
-    """Option values for ``verb`` from a YAML file; unknown keys are errors (typos)."""
+def load_config_file(
+    path: str | Path,
+    verb: str,
+    known: Mapping[str, Any],
+    choices: Mapping[str, list[Any]] | None = None,
+) -> dict[str, Any]:
+    """Option values for ``verb`` from a YAML file; unknown keys (typos) and values outside an
+    option's ``choices`` are errors."""
     import yaml
 
     p = Path(path)
@@ -93,6 +103,9 @@ def load_config_file(path: str | Path, verb: str, known: Mapping[str, Any]) -> d
                     f"{sorted(k.replace('_', '-') for k in known)}"
                 )
             values[dest] = _check_type(str(key), value, known[dest], where)
+            allowed = (choices or {}).get(dest)
+            if allowed is not None and value not in allowed:
+                raise ConfigError(f"{where}: {key}: expected one of {allowed}, got {value!r}")
     return values
 
 
@@ -103,7 +116,8 @@ def resolve(args: argparse.Namespace) -> dict[str, Any]:
     settings = dict(defaults)
     config_path = given.pop("config", None)
     if config_path:
-        settings.update(load_config_file(config_path, str(args.verb), defaults))
+        choices = getattr(args, _CHOICES, {})
+        settings.update(load_config_file(config_path, str(args.verb), defaults, choices))
     settings.update(given)
     settings.pop("verb", None)
     for key, value in settings.items():

@@ -107,6 +107,8 @@ class PipelineOptions:
             )
         if self.mode not in ("fixed_lag", "full"):
             raise InputError(f"mode: expected 'fixed_lag' or 'full', got {self.mode!r}")
+        if self.windows not in ("aligned", "fixed"):
+            raise InputError(f"windows: expected 'aligned' or 'fixed', got {self.windows!r}")
         if self.threads < 1 or self.block_steps < 1:
             raise InputError("threads and block_steps must be at least 1")
 

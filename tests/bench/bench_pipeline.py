@@ -11,8 +11,8 @@ writing the outputs). Prints a table and ends with exactly one line::
 
 (one line). ``realtime_factor`` is paper-run2's duration over the wall time of its
 ``smooth``; ``peak_rss_mb`` the largest resident set of any process of the two ``smooth``
-runs. Targets (issue 6): both visiodometry heading errors <= 0.25 %, realtime_factor >= 30,
-peak_rss_mb <= 1000.
+runs (each run's own, from ``wait4``). Targets (issue 6): both visiodometry heading
+errors <= 0.25 %, realtime_factor >= 30, peak_rss_mb <= 1000.
 
 Run from the repository root: ``python tests/bench/bench_pipeline.py [--keep DIR]``.
 """
@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -34,21 +33,26 @@ sys.path.insert(0, str(ROOT))
 
 
 def cli(*args: str, quiet: bool = True) -> tuple[float, float]:
-    """Run ``visiodometry`` in a fresh process; wall seconds and peak RSS (MB) of its tree."""
+    """Run ``visiodometry`` in a fresh process; wall seconds and the peak resident set (MB)
+    of that process and its workers."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     # as on a user's machine, modules are compiled once (by the untimed set-up runs)
     env.pop("PYTHONDONTWRITEBYTECODE", None)
     cmd = [sys.executable, "-m", "visiodometry.cli", *args]
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    t = time.perf_counter()
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t
-    if out.returncode != 0:
-        sys.exit(f"bench_pipeline: {' '.join(args[:2])} failed:\n{out.stderr}")
-    if not quiet:
-        print(out.stdout.rstrip())
-    peak_kb = max(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, before)
-    return wall, peak_kb / 1024.0
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        t = time.perf_counter()
+        proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=err, text=True)
+        # wait4: this child's own resource use (its peak RSS covers its waited-for workers)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        if proc.returncode != 0:
+            sys.exit(f"bench_pipeline: {' '.join(args[:2])} failed:\n{err.read()}")
+        if not quiet:
+            print(out.read().rstrip())
+    return wall, usage.ru_maxrss / 1024.0
 
 
 def main() -> int:

@@ -33,7 +33,17 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
         help="fastest plausible ground speed under a camera, bounds the shift search",
     )
     parser.add_argument(
-        "--threads", type=int, default=2, help="threads for the cameras' shift trackers"
+        "--threads",
+        type=int,
+        default=2,
+        help="processes for the cameras' shift trackers (1: all in one)",
+    )
+    parser.add_argument(
+        "--windows",
+        choices=("aligned", "fixed"),
+        default="aligned",
+        help="shift tracker windows: aligned (most accurate, the default) or fixed "
+        "(1.7x faster tracking, about 3x the heading error on the paper's runs)",
     )
     if verb == "smooth":
         parser.add_argument(
@@ -67,6 +77,7 @@ def run_process(args: argparse.Namespace, verb: str) -> int:
         fuse=verb != "track",
         mode="full" if absolute is not None else "fixed_lag",
         threads=args.threads,
+        windows=args.windows,
         progress=not args.quiet,
     )
     with open_from_args(args, rig=rig) as rec:
