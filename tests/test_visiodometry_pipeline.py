@@ -99,3 +99,38 @@ def test_rig_camera_missing_from_recording_is_named(clean_run: Path) -> None:
         )
         with pytest.raises(InputError, match=r"no camera stream for rig camera\(s\) \['front'\]"):
             run_pipeline(rec, rig.with_values(cameras=cams), options=QUIET)
+
+
+def test_trackers_fork_from_a_process_whose_opencv_threads_are_running(clean_run: Path) -> None:
+    # The camera trackers are forked processes; the parent has usually just used OpenCV's
+    # thread pool (simulating, calibrating). The run must finish (a child that touches the
+    # pool's state would wait for threads it does not have) and give the same result.
+    import os
+    import subprocess
+    import sys
+
+    code = f"""
+import cv2, numpy as np
+cv2.setNumThreads(2)
+for _ in range(20):
+    cv2.GaussianBlur(np.ones((2000, 2000), np.float32), (31, 31), 5)
+from datasets import open_recording
+from visiodometry.pipeline import PipelineOptions, run_pipeline
+with open_recording({str(clean_run)!r}) as rec:
+    res = run_pipeline(rec, rec.truth_rig, options=PipelineOptions(threads=2, progress=False))
+print(len(res.steps), int(res.steps.valid.sum()))
+"""
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    n, valid = map(int, out.stdout.split())
+    with open_recording(clean_run) as rec:
+        alone = run_pipeline(rec, rec.truth_rig, options=PipelineOptions(threads=1, progress=False))
+    assert (n, valid) == (len(alone.steps), int(alone.steps.valid.sum()))

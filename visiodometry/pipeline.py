@@ -265,13 +265,10 @@ def _camera_worker(
 ) -> None:
     """Track one camera's frames of every set in a process of its own; send estimates."""
     try:
-        import cv2
-
         from datasets import open_recording
 
-        # One core per camera: OpenCV's own thread pool would only contend with the other
-        # camera's process and the fusion in the parent.
-        cv2.setNumThreads(1)
+        # (No cv2.setNumThreads here: in a child forked while OpenCV's thread pool is up, it
+        # waits forever for the pool's threads, which the child does not have.)
         with open_recording(path, camera_topics=camera_topics) as rec:
             t = ShiftTracker(**tracker)
             buf = _Batch()
