@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from calibration.errors import VisiodometryError
+from calibration.plain import plain
 from calibration.rig import Rig, rig_from_dict, rig_to_dict
 from datasets.errors import DataError
 from datasets.marks import TapeMarks
@@ -94,7 +95,7 @@ class RecordingMetadata:
                     "lengths_m": {f"{a}-{b}": self.survey.lengths_m[(a, b)] for a, b in PAIRS},
                 }
         if self.extra:
-            out["extra"] = _plain(self.extra)
+            out["extra"] = plain(self.extra)
         return out
 
     def to_json(self) -> str:
@@ -172,16 +173,3 @@ class RecordingMetadata:
                 f"{source}: metadata is not valid JSON ({err.msg} at {err.pos})"
             ) from err
         return cls.from_dict(data, source=source)
-
-
-def _plain(value: Any) -> Any:
-    """Numpy values to plain Python, recursively."""
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    return value

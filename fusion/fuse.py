@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from calibration.columns import Columns
 from calibration.errors import InputError
 from calibration.rig import Wheels
 from datasets.trajectory import Trajectory
@@ -72,23 +73,6 @@ class FusionResult:
     replaced_factors: int = 0
     downweighted_steps: int = 0
     config: dict[str, Any] = field(default_factory=dict)
-
-
-class _Rows:
-    """Growable per-step rows of several named columns."""
-
-    def __init__(self) -> None:
-        self.cols: dict[str, list[npt.NDArray[Any]]] = {}
-
-    def add(self, **cols: npt.NDArray[Any]) -> None:
-        for k, v in cols.items():
-            self.cols.setdefault(k, []).append(v)
-
-    def get(self, key: str, shape: tuple[int, ...], dtype: Any = float) -> npt.NDArray[Any]:
-        parts = self.cols.get(key)
-        if not parts:
-            return np.zeros((0, *shape), dtype=dtype)
-        return np.concatenate(parts)
 
 
 class _RecentSteps:
@@ -207,7 +191,7 @@ class Fuser:
         self._start_pose = np.asarray(start_pose, dtype=float)
         self._start_cov = None if start_cov is None else np.asarray(start_cov, dtype=float)
         self.problems = InputProblems()
-        self._rows = _Rows()
+        self._rows = Columns()
         self._n_input = 0
         self._last_end: int | None = None
         # Recent wheel steps (for re-building down-weighted factors), by step index.

@@ -35,6 +35,7 @@ import numpy.typing as npt
 
 from calibration import kinematics
 from calibration.atomic import atomic_dir
+from calibration.plain import plain
 from fusion.fuse import FusionResult
 from fusion.slip import SlipInterval
 
@@ -182,7 +183,7 @@ class SlipReport:
             "summary": wheel_summary(r.intervals),
             "problems": {"counts": dict(r.problems.counts), "examples": list(r.problems.examples)},
             "downweighted_steps": r.downweighted_steps,
-            "config": _plain(self.config),
+            "config": plain(self.config, other=str),
         }
 
     def steps_csv(self) -> str:
@@ -403,20 +404,6 @@ def windowed_ratio(t: dict[str, Any], which: str, n: int = 5, min_m: float = 3e-
     enc, gnd = run_sum(t[f"encoder_{which}_m"]), run_sum(t[f"ground_{which}_m"])
     moved = np.maximum(np.abs(enc), np.abs(gnd)) > min_m
     return np.asarray(np.where(moved, kinematics.slip_ratio(enc, gnd), np.nan))
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.floating,)):
-        return float(value)
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return str(value)
 
 
 def _section_html(s: ReportSection) -> str:

@@ -213,3 +213,9 @@ def test_plain_data_for_yaml_and_json() -> None:
     data = {"a": np.float32(1.5), 2: np.arange(3), "b": [np.int64(4), (float("nan"),)]}
     assert plain(data) == {"a": 1.5, "2": [0, 1, 2], "b": [4, [data["b"][1][0]]]}
     assert json.dumps(plain(data, finite=True)) == '{"a": 1.5, "2": [0, 1, 2], "b": [4, [null]]}'
+    # other values (paths, objects) through ``other``; plain values are kept as they are
+    from pathlib import Path
+
+    odd = {"path": Path("/tmp/x"), "flag": True, "none": None, "n": np.int32(3)}
+    assert plain(odd, other=str) == {"path": "/tmp/x", "flag": True, "none": None, "n": 3}
+    assert plain(odd)["path"] == Path("/tmp/x")

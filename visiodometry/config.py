@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from calibration.errors import ConfigError
+from calibration.plain import plain
 
 _DEFAULTS = "_config_defaults"
 _CHOICES = "_config_choices"
@@ -122,15 +123,7 @@ def resolve(args: argparse.Namespace) -> dict[str, Any]:
     settings.pop("verb", None)
     for key, value in settings.items():
         setattr(args, key, value)
-    return {k: _plain(v) for k, v in sorted(settings.items())}
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
+    return {k: plain(v, other=str) for k, v in sorted(settings.items())}
 
 
 def dump_settings(verb: str, settings: Mapping[str, Any]) -> str:

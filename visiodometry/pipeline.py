@@ -32,6 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from calibration import se2
+from calibration.columns import Columns
 from calibration.errors import ConfigError, InputError, VisiodometryError
 from calibration.rig import Rig
 from datasets.errors import DataError
@@ -166,23 +167,6 @@ class PipelineResult:
             name: trajectory_metrics(poses, self.truth, covariances=self.covariances.get(name))
             for name, poses in self.poses.items()
         }
-
-
-class _Columns:
-    """Per-step rows collected in blocks and concatenated at the end."""
-
-    def __init__(self) -> None:
-        self.parts: dict[str, list[npt.NDArray[Any]]] = {}
-
-    def add(self, **cols: npt.NDArray[Any]) -> None:
-        for key, value in cols.items():
-            self.parts.setdefault(key, []).append(value)
-
-    def get(self, key: str, tail: tuple[int, ...], dtype: Any = float) -> npt.NDArray[Any]:
-        parts = self.parts.get(key)
-        if not parts:
-            return np.zeros((0, *tail), dtype=dtype)
-        return np.concatenate(parts).astype(dtype, copy=False)
 
 
 def max_shift_px(rig: Rig, frame_period_s: float, max_speed_m_s: float) -> float:
@@ -462,7 +446,7 @@ def run_pipeline(
     period_s = _frame_period_s(summary, recording.camera_topics[names[0]])
     bound = max_shift_px(rig, period_s, opts.max_speed_m_s)
 
-    cols = _Columns()
+    cols = Columns()
     reasons: list[str] = []
     counts: Counter[str] = Counter()
     plan = recording.frame_plan()
@@ -580,7 +564,7 @@ def _solve_steps(
     stamps: IntArray,
     skipped: IntArray,
     opts: PipelineOptions,
-    cols: _Columns,
+    cols: Columns,
     reasons: list[str],
     fuser: Fuser | None,
     counts: Counter[str],
