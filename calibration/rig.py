@@ -298,6 +298,56 @@ class Rig:
         return replace(self, **changes)
 
 
+def perturbed(rig: Rig, key: str, delta: float) -> Rig:
+    """A copy of ``rig`` with the parameter named by an ``uncertainty`` key changed by
+    ``delta``.
+
+    Keys: ``cameras[i].scale_m_per_px``, ``.aspect``, ``.shear``, ``.yaw_rad``,
+    ``cameras[i].origin_m[j]``; ``T_robot_vis.x_m``, ``.y_m``, ``.yaw_rad``;
+    ``wheels.radius_left_m``, ``.radius_right_m``, ``.wheelbase_m``.
+
+    Raises
+    ------
+    ConfigError
+        If the key names no such parameter.
+    """
+    import re
+
+    m = re.fullmatch(r"cameras\[(\d+)\]\.(\w+)(?:\[(\d)\])?", key)
+    if m:
+        i, name, j = int(m.group(1)), m.group(2), m.group(3)
+        if i >= len(rig.cameras):
+            raise ConfigError(f"{key}: the rig has {len(rig.cameras)} camera(s)")
+        cam = rig.cameras[i]
+        if name == "origin_m" and j is not None and int(j) < 2:
+            origin = np.array(cam.origin_m, dtype=float)
+            origin[int(j)] += delta
+            new = replace(cam, origin_m=origin)
+        elif name in ("scale_m_per_px", "aspect", "shear", "yaw_rad") and j is None:
+            params = cam.parameters()
+            params[name] = float(params[name]) + delta
+            new = Camera.from_parameters(
+                cam.name,
+                width_px=cam.width_px,
+                height_px=cam.height_px,
+                origin_m=tuple(float(x) for x in cam.origin_m),
+                **params,  # type: ignore[arg-type]
+            )
+        else:
+            raise ConfigError(f"{key}: not a camera parameter")
+        cams = list(rig.cameras)
+        cams[i] = new
+        return replace(rig, cameras=tuple(cams))
+    group, _, name = key.partition(".")
+    if group == "T_robot_vis" and name in ("x_m", "y_m", "yaw_rad"):
+        T = np.array(rig.T_robot_vis, dtype=float)
+        T[("x_m", "y_m", "yaw_rad").index(name)] += delta
+        return replace(rig, T_robot_vis=T)
+    if group == "wheels" and name in ("radius_left_m", "radius_right_m", "wheelbase_m"):
+        return replace(rig, wheels=replace(rig.wheels, **{name: getattr(rig.wheels, name) + delta}))
+    raise ConfigError(f"{key}: not a rig parameter")
+
+
 def default_rig() -> Rig:
     """A rig modelled on the paper's robot (§2, §4).
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -219,3 +220,26 @@ def test_plain_data_for_yaml_and_json() -> None:
     odd = {"path": Path("/tmp/x"), "flag": True, "none": None, "n": np.int32(3)}
     assert plain(odd, other=str) == {"path": "/tmp/x", "flag": True, "none": None, "n": 3}
     assert plain(odd)["path"] == Path("/tmp/x")
+
+
+def test_perturbed_changes_one_named_parameter() -> None:
+    from calibration.rig import perturbed
+
+    rig = default_rig()
+    cam = rig.cameras[1]
+    for name in ("scale_m_per_px", "aspect", "shear", "yaw_rad"):
+        moved = perturbed(rig, f"cameras[1].{name}", 1e-6)
+        before, after = cam.parameters(), moved.cameras[1].parameters()
+        for k in before:
+            expect = float(before[k]) + (1e-6 if k == name else 0.0)
+            assert float(after[k]) == pytest.approx(expect, abs=1e-12), (name, k)
+        assert moved.cameras[0] is rig.cameras[0]
+    moved = perturbed(rig, "cameras[1].origin_m[1]", 0.002)
+    np.testing.assert_allclose(moved.cameras[1].origin_m, cam.origin_m + np.array([0.0, 0.002]))
+    moved = perturbed(rig, "T_robot_vis.yaw_rad", 0.01)
+    np.testing.assert_allclose(moved.T_robot_vis, rig.T_robot_vis + np.array([0.0, 0.0, 0.01]))
+    moved = perturbed(rig, "wheels.wheelbase_m", 0.001)
+    assert moved.wheels.wheelbase_m == pytest.approx(rig.wheels.wheelbase_m + 0.001)
+    for bad in ("cameras[5].aspect", "cameras[0].mirrored", "wheels.ticks_per_rev", "x"):
+        with pytest.raises(ConfigError, match=re.escape(bad)):
+            perturbed(rig, bad, 1.0)

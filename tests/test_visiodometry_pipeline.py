@@ -134,3 +134,32 @@ print(len(res.steps), int(res.steps.valid.sum()))
     with open_recording(clean_run) as rec:
         alone = run_pipeline(rec, rec.truth_rig, options=PipelineOptions(threads=1, progress=False))
     assert (n, valid) == (len(alone.steps), int(alone.steps.valid.sum()))
+
+
+def test_calibration_uncertainty_makes_the_fused_covariances_honest(clean_run: Path) -> None:
+    # Both camera scales wrong by 0.05 % in opposite directions (a heading error of about
+    # 0.07 % of the angle turned, 0.15 mm at the end), with that as the rig's stated
+    # 1-sigma. The per-step covariances cannot know of an error that is the same at every
+    # step: without the propagation the fused NEES is in the thousands (3 is honest); with
+    # it the errors lie inside the covariances.
+    from calibration.rig import perturbed
+
+    with open_recording(clean_run) as rec:
+        true = rec.truth_rig
+        sigma = {}
+        bad = true
+        for i, sign in ((0, 1.0), (1, -1.0)):
+            key = f"cameras[{i}].scale_m_per_px"
+            sigma[key] = 5e-4 * float(true.cameras[i].parameters()["scale_m_per_px"])
+            bad = perturbed(bad, key, sign * sigma[key])
+        bad = bad.with_values(uncertainty=sigma)
+        nees = {}
+        for flag in (False, True):
+            opts = PipelineOptions(progress=False, calibration_uncertainty=flag)
+            res = run_pipeline(rec, bad, options=opts)
+            m = res.metrics()["fused"]
+            nees[flag] = m.mean_nees
+            assert m.end_translation_m > 1e-4  # the calibration error shows
+        assert res.counts["calibration parameters propagated"] == 2
+    assert nees[False] > 100.0, nees
+    assert nees[True] < 6.0, nees

@@ -305,9 +305,10 @@ def report_html(res: Any) -> str:
                 "legs with a turn at the end of each, counter-clockwise in 70 s (1745 frames "
                 "per camera) and clockwise in 118 s (2945 frames), on a plain low-contrast "
                 "carpet. The rig used is the one calibrated below, not the true one. NEES is the "
-                "fused covariances' consistency; above 3 they are too confident: the per-step "
-                "covariances hold the measurement noise but not the calibration's own residual "
-                "errors, which are systematic over a run.",
+                "fused covariances' consistency (3 if honest, above 3 too confident, below "
+                "too cautious). The fused covariances hold the measurement noise of every step "
+                "and, propagated through the motion solve, the calibration's stated "
+                "uncertainty, whose errors are the same at every step and so grow over a run.",
             ],
             tables=[
                 (

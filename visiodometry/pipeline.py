@@ -34,7 +34,7 @@ import numpy.typing as npt
 from calibration import se2
 from calibration.columns import Columns
 from calibration.errors import ConfigError, InputError, VisiodometryError
-from calibration.rig import Rig
+from calibration.rig import Rig, perturbed
 from datasets.errors import DataError
 from datasets.model import Frame, PoseSeries
 from datasets.recording import FramePlan, Recording, RecordingSummary
@@ -83,6 +83,13 @@ class PipelineOptions:
         (most accurate) or ``fixed`` (fastest).
     block_steps
         Steps solved and fused together (vectorised); memory is bounded by it.
+    calibration_uncertainty
+        Add the rig's stated calibration uncertainty (its ``uncertainty`` 1-sigma values of
+        the cameras and of ``T_robot_vis``) to the fused covariances, propagated through
+        the visiodometry solve (:func:`calibration_covariance`). Calibration errors are the
+        same at every step, so they grow with the distance and turning, which the per-step
+        covariances cannot express; without this the fused covariances of a calibrated rig
+        are too small over long runs.
     progress
         Progress bar on stderr.
     """
@@ -95,6 +102,7 @@ class PipelineOptions:
     threads: int = 2
     windows: str = "aligned"
     block_steps: int = 128
+    calibration_uncertainty: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -127,6 +135,7 @@ class Steps:
     shift_px: Array  # (n, c, 2)
     shift_cov_px2: Array  # (n, c, 2, 2)
     shift_valid: BoolArray  # (n, c)
+    shift_point_px: Array  # (n, c, 2) where each shift was measured (ShiftEstimate.point_px)
     quality: Array  # (n, c)
     vis_motion: Array  # (n, 3) V frame
     vis_cov: Array  # (n, 3, 3) V frame, GTSAM tangent convention
@@ -493,6 +502,7 @@ def run_pipeline(
         shift_px=cols.get("shift_px", (nc, 2)),
         shift_cov_px2=cols.get("shift_cov_px2", (nc, 2, 2)),
         shift_valid=cols.get("shift_valid", (nc,), bool),
+        shift_point_px=cols.get("shift_point_px", (nc, 2)),
         quality=cols.get("quality", (nc,)),
         vis_motion=cols.get("vis_motion", (3,)),
         vis_cov=cols.get("vis_cov", (3, 3)),
@@ -520,6 +530,12 @@ def run_pipeline(
         poses["fused"] = _rebase(start, fused.trajectory.poses)
         if fused.trajectory.cov is not None:
             covs["fused"] = fused.trajectory.cov
+            calib = (
+                calibration_covariance(rig, steps, start) if opts.calibration_uncertainty else None
+            )
+            if calib is not None:
+                covs["fused"] = covs["fused"] + _to_local(calib, poses["fused"])
+                counts["calibration parameters propagated"] = len(_propagated_keys(rig))
         if len(poses["fused"]) != len(steps.stamps_ns):
             raise InputError(
                 "fusion produced a different number of poses than steps; "
@@ -611,6 +627,7 @@ def _solve_steps(
         shift_px=shift,
         shift_cov_px2=cov,
         shift_valid=valid,
+        shift_point_px=point,
         quality=est.quality[sl],
         vis_motion=np.where(ok[:, None], batch.motion, np.nan),
         vis_cov=np.where(ok[:, None, None], batch.cov, np.nan),
@@ -628,6 +645,70 @@ def _solve_steps(
         fuser.add_steps(
             MotionSteps(stamps[k0:k1], stamps[k0 + 1 : k1 + 1], safe_motion, safe_cov, ok)
         )
+
+
+def _propagated_keys(rig: Rig) -> list[str]:
+    """The rig uncertainty keys :func:`calibration_covariance` uses (cameras, mounting)."""
+    return [
+        k
+        for k, sigma in rig.uncertainty.items()
+        if (k.startswith("cameras[") or k.startswith("T_robot_vis.")) and sigma > 0
+    ]
+
+
+def calibration_covariance(
+    rig: Rig, steps: Steps, start: npt.ArrayLike = (0.0, 0.0, 0.0)
+) -> Array | None:
+    """Covariance ``(n + 1, 3, 3)`` of the visiodometry trajectory from ``start`` (world
+    frame; zero at the start) due to the rig's calibration uncertainty; ``None`` if the rig
+    states none for its cameras or ``T_robot_vis``.
+
+    Each parameter with a 1-sigma value in ``rig.uncertainty`` is moved by that sigma
+    (:func:`calibration.rig.perturbed`), every step's motion solved again from the same
+    shifts, and the trajectories integrated; the covariance is the sum over parameters of
+    the outer products of the trajectory differences (parameters taken as independent:
+    the rig file holds no correlations, so effects that would cancel, such as equal scale
+    errors of two cameras on the heading, are counted in full). Wheel parameters are left
+    out: the fused trajectory follows the cameras.
+    """
+    keys = _propagated_keys(rig)
+    if not keys or len(steps) == 0:
+        return None
+    ok = steps.valid & np.all(np.isfinite(steps.robot_motion), axis=1)
+    use = steps.shift_valid & ok[:, None]
+    # a step left invalid repeats the previous valid motion, as in the trajectory itself
+    last_valid = np.maximum.accumulate(np.where(ok, np.arange(len(ok)), -1))
+
+    def trajectory(r: Rig) -> Array:
+        # The closed-form solve is enough for differences (the same NEES on the demo's
+        # runs as with the Gauss-Newton refinements, at half the cost).
+        batch = solve_vis_motion_batch(
+            r,
+            steps.shift_px,
+            steps.shift_cov_px2,
+            valid=use,
+            points_px=steps.shift_point_px,
+            iterations=0,
+        )
+        motion = r.vis_to_robot_motion(batch.motion)
+        motion = np.where(last_valid[:, None] >= 0, motion[np.maximum(last_valid, 0)], 0.0)
+        return se2.accumulate(start, np.where(np.isfinite(motion), motion, 0.0))
+
+    base = trajectory(rig)
+    cov = np.zeros((len(base), 3, 3))
+    for key in keys:
+        d = trajectory(perturbed(rig, key, float(rig.uncertainty[key]))) - base
+        d[:, 2] = se2.wrap_angle(d[:, 2])
+        cov += d[:, :, None] * d[:, None, :]
+    return cov
+
+
+def _to_local(cov_world: Array, poses: Array) -> Array:
+    """World-frame pose covariances in each pose's own (GTSAM tangent) coordinates."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    R = np.zeros((len(poses), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, s, -s, c, 1.0
+    return np.asarray(R @ cov_world @ np.transpose(R, (0, 2, 1)))
 
 
 def _integrate_vis(start: Array, steps: Steps, counts: Counter[str]) -> Array:

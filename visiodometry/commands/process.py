@@ -45,6 +45,14 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
         help="shift tracker windows: aligned (most accurate, the default) or fixed "
         "(1.7x faster tracking, about 3x the heading error on the paper's runs)",
     )
+    if verb != "track":
+        parser.add_argument(
+            "--calibration-uncertainty",
+            action=argparse.BooleanOptionalAction,
+            default=True,
+            help="add the rig file's calibration uncertainty (its 1-sigma values of the "
+            "cameras and the mounting) to the fused covariances (default: on)",
+        )
     if verb == "smooth":
         parser.add_argument(
             "--survey",
@@ -78,6 +86,7 @@ def run_process(args: argparse.Namespace, verb: str) -> int:
         mode="full" if absolute is not None else "fixed_lag",
         threads=args.threads,
         windows=args.windows,
+        calibration_uncertainty=bool(getattr(args, "calibration_uncertainty", True)),
         progress=not args.quiet,
     )
     with open_from_args(args, rig=rig) as rec:
