@@ -89,7 +89,8 @@ class PipelineOptions:
         the visiodometry solve (:func:`calibration_covariance`). Calibration errors are the
         same at every step, so they grow with the distance and turning, which the per-step
         covariances cannot express; without this the fused covariances of a calibrated rig
-        are too small over long runs.
+        are too small over long runs. Not with absolute factors (``absolute``), which pin
+        that drift.
     progress
         Progress bar on stderr.
     """
@@ -530,9 +531,10 @@ def run_pipeline(
         poses["fused"] = _rebase(start, fused.trajectory.poses)
         if fused.trajectory.cov is not None:
             covs["fused"] = fused.trajectory.cov
-            calib = (
-                calibration_covariance(rig, steps, start) if opts.calibration_uncertainty else None
-            )
+            # Absolute factors (a surveyed end pose, a return to the start) pin the drift a
+            # calibration error causes, which the propagation cannot know: left out then.
+            propagate = opts.calibration_uncertainty and absolute is None
+            calib = calibration_covariance(rig, steps, start) if propagate else None
             if calib is not None:
                 covs["fused"] = covs["fused"] + _to_local(calib, poses["fused"])
                 counts["calibration parameters propagated"] = len(_propagated_keys(rig))

@@ -51,7 +51,8 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
             action=argparse.BooleanOptionalAction,
             default=True,
             help="add the rig file's calibration uncertainty (its 1-sigma values of the "
-            "cameras and the mounting) to the fused covariances (default: on)",
+            "cameras and the mounting) to the fused covariances (default: on; off with "
+            "absolute constraints such as --survey)",
         )
     if verb == "smooth":
         parser.add_argument(
