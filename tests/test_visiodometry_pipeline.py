@@ -163,3 +163,17 @@ def test_calibration_uncertainty_makes_the_fused_covariances_honest(clean_run: P
         assert res.counts["calibration parameters propagated"] == 2
     assert nees[False] > 100.0, nees
     assert nees[True] < 6.0, nees
+
+
+def test_no_calibration_propagation_with_absolute_factors(clean_run: Path) -> None:
+    # An absolute factor (here a no-op stand-in for a survey) pins the drift a calibration
+    # error causes; the propagation, which cannot know that, is left out then.
+    with open_recording(clean_run) as rec:
+        rig = rec.truth_rig.with_values(uncertainty={"cameras[0].scale_m_per_px": 1e-8})
+        full = PipelineOptions(progress=False, mode="full")
+        free = run_pipeline(rec, rig, options=full)
+        pinned = run_pipeline(rec, rig, options=full, absolute=lambda fuser: None)
+    assert free.counts["calibration parameters propagated"] == 1
+    assert "calibration parameters propagated" not in pinned.counts
+    extra = free.covariances["fused"][-1] - pinned.covariances["fused"][-1]
+    assert np.all(np.linalg.eigvalsh(extra) > -1e-15) and extra[0, 0] + extra[1, 1] > 0
