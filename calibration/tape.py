@@ -110,8 +110,37 @@ class TapeMarks:
         """``(n, 2)`` pixel positions."""
         return np.stack([self.u_px, self.v_px], axis=-1)
 
-    def select(self, rows: npt.NDArray[np.bool_] | IntArray) -> TapeMarks:
-        """The marks of ``rows`` (boolean mask or indices)."""
+    @classmethod
+    def empty(cls) -> TapeMarks:
+        """No marks."""
+        z = np.zeros(0)
+        return cls(
+            placement=np.zeros(0, dtype=str),
+            camera=np.zeros(0, dtype=str),
+            u_px=z,
+            v_px=z,
+            reading_m=z,
+        )
+
+    def select(
+        self,
+        rows: npt.NDArray[np.bool_] | IntArray | None = None,
+        *,
+        placement: str | int | None = None,
+        camera: str | None = None,
+    ) -> TapeMarks:
+        """The marks of ``rows`` (boolean mask or indices; default all), of one
+        ``placement`` (label, or the number of a marks file) and/or one ``camera``."""
+        if rows is None:
+            rows = np.ones(len(self), dtype=bool)
+        if placement is not None or camera is not None:
+            keep = np.zeros(len(self), dtype=bool)
+            keep[rows] = True
+            if placement is not None:
+                keep &= self.placement == str(placement)
+            if camera is not None:
+                keep &= self.camera == str(camera)
+            rows = keep
         return TapeMarks(
             placement=self.placement[rows],
             camera=self.camera[rows],
@@ -122,9 +151,9 @@ class TapeMarks:
 
     @staticmethod
     def concatenate(parts: Sequence[TapeMarks]) -> TapeMarks:
-        """All marks of ``parts`` in order."""
+        """All marks of ``parts`` in order (none: :meth:`empty`)."""
         if not parts:
-            raise InputError("marks: nothing to concatenate")
+            return TapeMarks.empty()
         return TapeMarks(
             placement=np.concatenate([p.placement for p in parts]),
             camera=np.concatenate([p.camera for p in parts]),
@@ -135,7 +164,8 @@ class TapeMarks:
 
 
 class MarksLike(Protocol):
-    """Anything with the five columns of the marks CSV (e.g. ``datasets.marks.TapeMarks``)."""
+    """Anything with the five columns of a marks CSV (placement, camera, u_px, v_px,
+    reading_m)."""
 
     @property
     def placement(self) -> Any: ...

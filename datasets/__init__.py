@@ -15,8 +15,9 @@ The interfaces the rest of the toolkit builds on:
 
 from __future__ import annotations
 
+from calibration.tape import TapeMarks
 from datasets.errors import DataError
-from datasets.marks import TapeMarks, read_marks, write_marks
+from datasets.marks import read_marks, write_marks
 from datasets.metadata import RecordingMetadata
 from datasets.model import FrameSet, PoseSeries, SlipLabel, TapeNote, WarningCounter, WheelSamples
 from datasets.recording import (

@@ -17,6 +17,10 @@ The CSV file has exactly this header and one row per mark::
 the tape reading in metres (a 1 mm graduation reading 41.2 cm is ``0.412``). Readings
 increase along the tape; seen from above, the tape body lies to the right when facing the
 direction of increasing readings (the graduations run from the straight edge into the body).
+
+In memory the marks are a :class:`calibration.tape.TapeMarks` (what the tape calibration
+takes), whose placement labels are text: the file's numbers read as ``"0"``, ``"1"``, ...;
+writing needs labels that are such numbers.
 """
 
 from __future__ import annotations
@@ -24,8 +28,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +35,7 @@ import numpy.typing as npt
 
 from calibration.atomic import write_text_atomic
 from calibration.errors import InputError
+from calibration.tape import TapeMarks
 from datasets.errors import DataError
 
 Array = npt.NDArray[np.float64]
@@ -40,103 +43,28 @@ Array = npt.NDArray[np.float64]
 MARKS_HEADER = ("placement", "camera", "u_px", "v_px", "reading_m")
 
 
-@dataclass(frozen=True, eq=False)
-class TapeMarks:
-    """Tape marks as parallel arrays, one entry per mark (see the module docstring)."""
-
-    placement: npt.NDArray[np.int64]
-    camera: tuple[str, ...]
-    u_px: Array
-    v_px: Array
-    reading_m: Array
-
-    def __post_init__(self) -> None:
-        placement = np.asarray(self.placement, dtype=np.int64).reshape(-1)
-        n = placement.size
-        cols = {}
-        for key in ("u_px", "v_px", "reading_m"):
-            a = np.asarray(getattr(self, key), dtype=float).reshape(-1)
-            if a.size != n:
-                raise InputError(f"tape marks: {key} has {a.size} entries, placement has {n}")
-            if not np.all(np.isfinite(a)):
-                raise InputError(f"tape marks: {key} holds NaN or infinite values")
-            a.setflags(write=False)
-            cols[key] = a
-        camera = tuple(str(c) for c in self.camera)
-        if len(camera) != n:
-            raise InputError(f"tape marks: camera has {len(camera)} entries, placement has {n}")
-        if n and placement.min() < 0:
-            raise InputError("tape marks: placement numbers must be >= 0")
-        placement.setflags(write=False)
-        object.__setattr__(self, "placement", placement)
-        object.__setattr__(self, "camera", camera)
-        for key, a in cols.items():
-            object.__setattr__(self, key, a)
-
-    def __len__(self) -> int:
-        return int(self.placement.size)
-
-    @property
-    def uv_px(self) -> Array:
-        """``(n, 2)`` pixel positions."""
-        return np.stack([self.u_px, self.v_px], axis=-1)
-
-    @classmethod
-    def empty(cls) -> TapeMarks:
-        """No marks."""
-        z = np.zeros(0)
-        return cls(np.zeros(0, dtype=np.int64), (), z, z, z)
-
-    @classmethod
-    def concatenate(cls, parts: Sequence[TapeMarks]) -> TapeMarks:
-        """All marks of ``parts`` in order."""
-        if not parts:
-            return cls.empty()
-        return cls(
-            np.concatenate([p.placement for p in parts]),
-            tuple(c for p in parts for c in p.camera),
-            np.concatenate([p.u_px for p in parts]),
-            np.concatenate([p.v_px for p in parts]),
-            np.concatenate([p.reading_m for p in parts]),
+def _label_number(label: str) -> int:
+    """A placement label as the non-negative integer the marks file holds."""
+    try:
+        p = int(label)
+    except ValueError:
+        p = -1
+    if p < 0 or str(p) != label:
+        raise InputError(
+            f"tape marks: placement {label!r} is not a non-negative integer, which the marks "
+            "file needs; number the placements 0, 1, ..."
         )
-
-    def select(self, *, placement: int | None = None, camera: str | None = None) -> TapeMarks:
-        """The marks of one placement and/or one camera."""
-        keep = np.ones(len(self), dtype=bool)
-        if placement is not None:
-            keep &= self.placement == placement
-        if camera is not None:
-            keep &= np.array([c == camera for c in self.camera], dtype=bool)
-        idx = np.flatnonzero(keep)
-        return TapeMarks(
-            self.placement[idx],
-            tuple(self.camera[i] for i in idx),
-            self.u_px[idx],
-            self.v_px[idx],
-            self.reading_m[idx],
-        )
-
-    def to_rows(self) -> list[dict[str, str]]:
-        """Rows of the CSV file, numbers printed with enough digits to round-trip."""
-        return [
-            {
-                "placement": str(int(p)),
-                "camera": c,
-                "u_px": f"{u:.6f}",
-                "v_px": f"{v:.6f}",
-                "reading_m": f"{r:.6f}",
-            }
-            for p, c, u, v, r in zip(
-                self.placement, self.camera, self.u_px, self.v_px, self.reading_m
-            )
-        ]
+    return p
 
 
 def marks_to_csv(marks: TapeMarks) -> str:
-    """The marks as CSV text (header ``placement,camera,u_px,v_px,reading_m``)."""
+    """The marks as CSV text (header ``placement,camera,u_px,v_px,reading_m``), numbers
+    printed with enough digits to round-trip."""
     lines = [",".join(MARKS_HEADER)]
-    for row in marks.to_rows():
-        lines.append(",".join(row[k] for k in MARKS_HEADER))
+    for p, c, u, v, r in zip(
+        marks.placement, marks.camera, marks.u_px, marks.v_px, marks.reading_m
+    ):
+        lines.append(f"{_label_number(str(p))},{c},{u:.6f},{v:.6f},{r:.6f}")
     return "\n".join(lines) + "\n"
 
 
@@ -203,7 +131,11 @@ def parse_marks(text: str, *, source: str = "marks") -> TapeMarks:
         v.append(values[1])
         r.append(values[2])
     return TapeMarks(
-        np.array(placement, dtype=np.int64), tuple(camera), np.array(u), np.array(v), np.array(r)
+        placement=np.array([str(p) for p in placement], dtype=str),
+        camera=np.array(camera, dtype=str),
+        u_px=np.array(u),
+        v_px=np.array(v),
+        reading_m=np.array(r),
     )
 
 

@@ -17,8 +17,8 @@ import numpy as np
 from calibration.errors import VisiodometryError
 from calibration.plain import plain
 from calibration.rig import Rig, rig_from_dict, rig_to_dict
+from calibration.tape import TapeMarks
 from datasets.errors import DataError
-from datasets.marks import TapeMarks
 from datasets.model import SlipLabel, TapeNote
 from datasets.survey import PAIRS, SurveyLengths
 
@@ -73,7 +73,7 @@ class RecordingMetadata:
             if self.tape_marks is not None:
                 m = self.tape_marks
                 out["tape_marks"] = {
-                    "placement": [int(v) for v in m.placement],
+                    "placement": [str(v) for v in m.placement],
                     "camera": list(m.camera),
                     "u_px": [float(v) for v in m.u_px],
                     "v_px": [float(v) for v in m.v_px],
@@ -134,8 +134,8 @@ class RecordingMetadata:
             if "tape_marks" in data:
                 m = data["tape_marks"]
                 meta.tape_marks = TapeMarks(
-                    np.array(m["placement"], dtype=np.int64),
-                    tuple(m["camera"]),
+                    np.array([str(v) for v in m["placement"]], dtype=str),
+                    np.array([str(c) for c in m["camera"]], dtype=str),
                     np.array(m["u_px"], dtype=float),
                     np.array(m["v_px"], dtype=float),
                     np.array(m["reading_m"], dtype=float),

@@ -37,11 +37,11 @@ import numpy as np
 import numpy.typing as npt
 
 from calibration.rig import Rig
+from calibration.tape import TapeMarks
 from datasets import folder as fmt_folder
 from datasets import messages as msgs
 from datasets import wire
 from datasets.errors import DataError
-from datasets.marks import TapeMarks
 from datasets.metadata import RecordingMetadata
 from datasets.model import (
     Frame,

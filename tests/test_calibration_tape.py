@@ -309,17 +309,14 @@ def test_a_camera_with_one_reading_has_no_scale() -> None:
 
 
 def test_marks_read_from_a_csv_file_calibrate(tmp_path: Path) -> None:
-    # the marks file of datasets.marks, read back, is accepted as it is
-    from datasets.marks import TapeMarks as FileMarks
+    # a marks file (datasets.marks: numbered placements), read back, calibrates as it is
     from datasets.marks import read_marks, write_marks
 
     truth, rng = _truth(9)
     tape = synthetic.synthetic_tape(truth, synthetic.tape_lines(truth, rng), rng)
     m = tape.marks
-    placement = np.array([int(str(p)[1:]) for p in m.placement], dtype=np.int64)
-    write_marks(
-        tmp_path / "marks.csv", FileMarks(placement, tuple(m.camera), m.u_px, m.v_px, m.reading_m)
-    )
+    numbered = [str(int(str(p)[1:])) for p in m.placement]  # "p3" -> "3"
+    write_marks(tmp_path / "marks.csv", TapeMarks(numbered, m.camera, m.u_px, m.v_px, m.reading_m))
     res = _quiet(read_marks(tmp_path / "marks.csv"), default_rig().cameras)
     _check(res.cameras, truth, res.uncertainty)
     with pytest.raises(InputError, match="tape marks: expected the columns placement, camera"):

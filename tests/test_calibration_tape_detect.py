@@ -40,7 +40,7 @@ def _errors(views: object, nominal: Rig) -> tuple[np.ndarray, int, int]:
             if not math.isfinite(known):
                 continue
             det = detect_tape(views.images[p, c], cam, known)  # type: ignore[attr-defined]
-            sel = (m.placement == p) & (np.array(m.camera) == cam.name)
+            sel = (m.placement == str(p)) & (m.camera == cam.name)
             truth = {round(r * 1e4): uv for r, uv in zip(m.reading_m[sel], m.uv_px[sel])}
             assert np.all(np.diff(det.reading_m) > 0)
             for uv, r in zip(det.uv_px, det.reading_m):

@@ -123,7 +123,7 @@ def test_round_trip_is_identical(tmp_path: Path, fmt: str, units: str) -> None:
         )
         assert rec.labels == (SlipLabel(T0, T0 + PERIOD, "left", "spin", 0.1),)
         assert rec.tape_notes == (TapeNote(0, "left", T0, 0.512),)
-        assert rec.tape_marks is not None and rec.tape_marks.camera == ("left", "right")
+        assert rec.tape_marks is not None and tuple(rec.tape_marks.camera) == ("left", "right")
         np.testing.assert_allclose(rec.tape_marks.uv_px, truth["marks"].uv_px, atol=1e-6)
         assert rec.survey is not None
         assert rec.metadata.extra["note"] == "test"

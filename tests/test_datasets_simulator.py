@@ -249,7 +249,7 @@ def test_tape_preset_recording(tmp_path: Path) -> None:
         assert marks is not None and len(marks) > 100
         notes = rec.tape_notes
         sets = list(rec)
-        assert len(sets) == int(marks.placement.max()) + 1
+        assert len(sets) == max(int(p) for p in marks.placement) + 1
         for note in notes:
             fs = sets[note.placement]
             assert fs.stamp_ns == note.stamp_ns

@@ -112,7 +112,7 @@ def test_marks_csv_round_trip(tmp_path: Path, views) -> None:  # type: ignore[no
     assert path.read_text().splitlines()[0] == "placement,camera,u_px,v_px,reading_m"
     back = read_marks(path)
     np.testing.assert_array_equal(back.placement, views.marks.placement)
-    assert back.camera == views.marks.camera
+    np.testing.assert_array_equal(back.camera, views.marks.camera)
     np.testing.assert_allclose(back.uv_px, views.marks.uv_px, atol=1e-6)
     np.testing.assert_allclose(back.reading_m, views.marks.reading_m, atol=1e-6)
 
@@ -143,6 +143,16 @@ def test_missing_marks_file(tmp_path: Path) -> None:
 def test_tape_marks_validate_their_arrays() -> None:
     from calibration.errors import InputError
 
-    with pytest.raises(InputError, match="u_px has 1 entries"):
+    with pytest.raises(InputError, match=r"marks v_px: expected shape \(1\), got \(2,\)"):
         TapeMarks(np.array([0, 0]), ("a", "b"), np.array([1.0]), np.array([1.0, 2.0]), np.zeros(2))
     assert len(TapeMarks.empty()) == 0
+
+
+def test_marks_files_need_numbered_placements(tmp_path: Path) -> None:
+    # the solver's labels may be any text; the marks file numbers its placements
+    from calibration.errors import InputError
+
+    marks = TapeMarks(["p1"], ["left"], [1.0], [2.0], [0.1])
+    with pytest.raises(InputError, match="placement 'p1' is not a non-negative integer"):
+        write_marks(tmp_path / "m.csv", marks)
+    assert not (tmp_path / "m.csv").exists()

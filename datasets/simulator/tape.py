@@ -30,7 +30,7 @@ import numpy.typing as npt
 from calibration import se2
 from calibration.errors import ConfigError
 from calibration.rig import Camera, Rig
-from datasets.marks import TapeMarks
+from calibration.tape import TapeMarks
 from datasets.simulator.camera import CameraRenderer, Sensor, SensorModel
 from datasets.simulator.ground import GroundTexture, hash_u64
 
@@ -297,7 +297,7 @@ def render_tape_views(
                 parts.append(
                     TapeMarks(
                         np.full(readings.size, pi, dtype=np.int64),
-                        (cam.name,) * readings.size,
+                        np.full(readings.size, cam.name),
                         uv[:, 0],
                         uv[:, 1],
                         readings,
