@@ -213,24 +213,13 @@ class _Walker:
                     self.strings[path], pos = self.string(pos)
                 else:
                     pos = self.number(path, pos, sub[0], 1, False)
-            elif kind == _ARRAY_NODE:
-                (sk, ss), length = sub
-                if sk == _BASE_NODE and ss[0] == "string":
-                    values = []
-                    for _ in range(length):
-                        value, pos = self.string(pos)
-                        values.append(value)
-                    self.strings[path] = values
-                elif sk == _BASE_NODE:
-                    pos = self.number(path, pos, ss[0], length, False)
-                else:
-                    for i in range(length):
-                        pos = self.ros1_message(ss, pos, f"{path}.{i}.")
-            else:
-                (sk, ss), _ = sub
+            else:  # fixed-length array, or sequence (length first)
+                (sk, ss), n = sub
                 is_str = sk == _BASE_NODE and ss[0] == "string"
-                minimum = 4 if is_str else _base(ss[0], "<")[0] if sk == _BASE_NODE else 0
-                n, pos = self.count(pos, minimum)
+                dynamic = kind != _ARRAY_NODE
+                if dynamic:
+                    minimum = 4 if is_str else _base(ss[0], "<")[0] if sk == _BASE_NODE else 0
+                    n, pos = self.count(pos, minimum)
                 if is_str:
                     values = []
                     for _ in range(n):
@@ -238,7 +227,7 @@ class _Walker:
                         values.append(value)
                     self.strings[path] = values
                 elif sk == _BASE_NODE:
-                    pos = self.number(path, pos, ss[0], n, True)
+                    pos = self.number(path, pos, ss[0], n, dynamic)
                 else:
                     for i in range(n):
                         pos = self.ros1_message(ss, pos, f"{path}.{i}.")
