@@ -41,6 +41,7 @@ from datasets.marks import marks_to_csv, read_marks
 from datasets.metadata import METADATA_FORMAT, RecordingMetadata
 from datasets.model import PoseSeries, SlipLabel, TapeNote, WheelSamples
 from datasets.survey import read_survey, survey_to_csv
+from datasets.textio import csv_float, csv_int
 
 FOLDER_FORMAT = "visiodometry-folder/1"
 RECORDING_FILE = "recording.yaml"
@@ -173,23 +174,6 @@ def _csv_rows(
     return rows
 
 
-def _int(path: Path, lineno: int, name: str, text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise DataError(f"{path}: line {lineno}: {name} must be an integer, got {text!r}") from None
-
-
-def _float(path: Path, lineno: int, name: str, text: str, *, allow_nan: bool = False) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise DataError(f"{path}: line {lineno}: {name} must be a number, got {text!r}") from None
-    if not allow_nan and not math.isfinite(v):
-        raise DataError(f"{path}: line {lineno}: {name} must be finite, got {text!r}")
-    return v
-
-
 def read_folder_metadata(path: Path) -> RecordingMetadata:
     """The metadata of a folder recording (``recording.yaml`` plus the table files)."""
     import yaml
@@ -223,11 +207,11 @@ def read_folder_metadata(path: Path) -> RecordingMetadata:
         try:
             labels.append(
                 SlipLabel(
-                    _int(labels_path, lineno, "start_ns", a),
-                    _int(labels_path, lineno, "end_ns", b),
+                    csv_int(labels_path, lineno, "start_ns", a),
+                    csv_int(labels_path, lineno, "end_ns", b),
                     wheel,
                     kind,
-                    _float(labels_path, lineno, "slip_ratio", ratio),
+                    csv_float(labels_path, lineno, "slip_ratio", ratio),
                 )
             )
         except VisiodometryError as err:
@@ -240,10 +224,10 @@ def read_folder_metadata(path: Path) -> RecordingMetadata:
     notes_path = path / "tape_notes.csv"
     meta.tape_notes = tuple(
         TapeNote(
-            _int(notes_path, n, "placement", p),
+            csv_int(notes_path, n, "placement", p),
             cam,
-            _int(notes_path, n, "stamp_ns", t),
-            _float(notes_path, n, "reading_m", r),
+            csv_int(notes_path, n, "stamp_ns", t),
+            csv_float(notes_path, n, "reading_m", r),
         )
         for n, (p, cam, t, r) in _csv_rows(
             notes_path, ("placement", "camera", "stamp_ns", "reading_m"), required=False
@@ -259,7 +243,7 @@ def read_frame_index(path: Path, camera: str) -> tuple[npt.NDArray[np.int64], li
     csv_path = path / "cameras" / camera / "frames.csv"
     stamps, files = [], []
     for lineno, (t, name) in _csv_rows(csv_path, ("stamp_ns", "file")):
-        stamps.append(_int(csv_path, lineno, "stamp_ns", t))
+        stamps.append(csv_int(csv_path, lineno, "stamp_ns", t))
         if not name or "/" in name or "\\" in name:
             raise DataError(
                 f"{csv_path}: line {lineno}: file must be a file name in the same folder, "
@@ -277,13 +261,13 @@ def read_folder_wheels(
     stamps, left, right, warnings = [], [], [], []
     ticks = units == "ticks"
     for lineno, (t, lv, rv) in _csv_rows(csv_path, ("stamp_ns", "left", "right")):
-        stamp = _int(csv_path, lineno, "stamp_ns", t)
+        stamp = csv_int(csv_path, lineno, "stamp_ns", t)
         if ticks:
-            lval: float = _int(csv_path, lineno, "left", lv)
-            rval: float = _int(csv_path, lineno, "right", rv)
+            lval: float = csv_int(csv_path, lineno, "left", lv)
+            rval: float = csv_int(csv_path, lineno, "right", rv)
         else:
-            lval = _float(csv_path, lineno, "left", lv, allow_nan=True)
-            rval = _float(csv_path, lineno, "right", rv, allow_nan=True)
+            lval = csv_float(csv_path, lineno, "left", lv, allow_nan=True)
+            rval = csv_float(csv_path, lineno, "right", rv, allow_nan=True)
             if not (math.isfinite(lval) and math.isfinite(rval)):
                 warnings.append(f"{csv_path}: line {lineno}: NaN wheel angle; sample dropped")
                 continue
@@ -307,9 +291,9 @@ def read_folder_poses(path: Path) -> PoseSeries | None:
     rows = _csv_rows(csv_path, ("stamp_ns", "x_m", "y_m", "theta_rad"), required=False)
     if not rows and not csv_path.exists():
         return None
-    stamps = [_int(csv_path, n, "stamp_ns", r[0]) for n, r in rows]
+    stamps = [csv_int(csv_path, n, "stamp_ns", r[0]) for n, r in rows]
     poses = [
-        [_float(csv_path, n, k, v) for k, v in zip(("x_m", "y_m", "theta_rad"), r[1:])]
+        [csv_float(csv_path, n, k, v) for k, v in zip(("x_m", "y_m", "theta_rad"), r[1:])]
         for n, r in rows
     ]
     return PoseSeries(

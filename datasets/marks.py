@@ -26,7 +26,6 @@ writing needs labels that are such numbers.
 from __future__ import annotations
 
 import csv
-import math
 import os
 from pathlib import Path
 
@@ -37,6 +36,7 @@ from calibration.atomic import write_text_atomic
 from calibration.errors import InputError
 from calibration.tape import TapeMarks
 from datasets.errors import DataError
+from datasets.textio import csv_float, read_text
 
 Array = npt.NDArray[np.float64]
 
@@ -114,22 +114,11 @@ def parse_marks(text: str, *, source: str = "marks") -> TapeMarks:
             )
         if not cam:
             raise DataError(f"{source}: line {lineno}: camera name is empty")
-        values = []
-        for name, t in (("u_px", u_text), ("v_px", v_text), ("reading_m", r_text)):
-            try:
-                x = float(t)
-            except ValueError:
-                raise DataError(
-                    f"{source}: line {lineno}: {name} must be a number, got {t!r}"
-                ) from None
-            if not math.isfinite(x):
-                raise DataError(f"{source}: line {lineno}: {name} must be finite, got {t!r}")
-            values.append(x)
         placement.append(p)
         camera.append(cam)
-        u.append(values[0])
-        v.append(values[1])
-        r.append(values[2])
+        u.append(csv_float(source, lineno, "u_px", u_text))
+        v.append(csv_float(source, lineno, "v_px", v_text))
+        r.append(csv_float(source, lineno, "reading_m", r_text))
     return TapeMarks(
         placement=np.array([str(p) for p in placement], dtype=str),
         camera=np.array(camera, dtype=str),
@@ -141,11 +130,4 @@ def parse_marks(text: str, *, source: str = "marks") -> TapeMarks:
 
 def read_marks(path: str | os.PathLike[str]) -> TapeMarks:
     """Read a marks CSV file (see the module docstring for the format)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{p}: marks file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{p}: cannot read marks file ({err})") from err
-    return parse_marks(text, source=str(p))
+    return parse_marks(read_text(path, "marks"), source=str(Path(path)))

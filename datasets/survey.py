@@ -45,6 +45,7 @@ from calibration import se2
 from calibration.atomic import write_text_atomic
 from calibration.errors import InputError
 from datasets.errors import DataError
+from datasets.textio import csv_float, read_text
 
 Array = npt.NDArray[np.float64]
 
@@ -266,12 +267,8 @@ def parse_survey(text: str, *, source: str = "survey", sigma_m: float = 1.0e-3) 
             raise DataError(f"{source}: line {lineno}: {err}") from err
         if key in values:
             raise DataError(f"{source}: line {lineno}: length {a}-{b} given twice")
-        try:
-            values[key] = float(text_v)
-        except ValueError:
-            raise DataError(
-                f"{source}: line {lineno}: length_m must be a number, got {text_v!r}"
-            ) from None
+        # non-finite lengths are refused by SurveyLengths, naming the markers
+        values[key] = csv_float(source, lineno, "length_m", text_v, allow_nan=True)
     try:
         return SurveyLengths(values, sigma_m)
     except InputError as err:
@@ -280,11 +277,4 @@ def parse_survey(text: str, *, source: str = "survey", sigma_m: float = 1.0e-3) 
 
 def read_survey(path: str | os.PathLike[str], *, sigma_m: float = 1.0e-3) -> SurveyLengths:
     """Read a survey lengths CSV file (see the module docstring)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{p}: survey file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{p}: cannot read survey file ({err})") from err
-    return parse_survey(text, source=str(p), sigma_m=sigma_m)
+    return parse_survey(read_text(path, "survey"), source=str(Path(path)), sigma_m=sigma_m)

@@ -28,6 +28,7 @@ import numpy.typing as npt
 from calibration.atomic import write_text_atomic
 from calibration.errors import InputError
 from datasets.errors import DataError
+from datasets.textio import csv_float, csv_int, read_text
 
 Array = npt.NDArray[np.float64]
 
@@ -169,7 +170,7 @@ def parse_tum(text: str, *, source: str = "trajectory") -> Trajectory:
 
 def read_tum(path: str | os.PathLike[str]) -> Trajectory:
     """Read a TUM trajectory file."""
-    return parse_tum(_read_text(path, "trajectory"), source=str(path))
+    return parse_tum(read_text(path, "trajectory"), source=str(path))
 
 
 # --------------------------------------------------------------------------- CSV
@@ -208,23 +209,10 @@ def parse_trajectory_csv(text: str, *, source: str = "trajectory") -> Trajectory
                 f"entries per row, got {len(row)}"
             )
         cells = [c.strip() for c in row]
-        try:
-            t = int(cells[0])
-        except ValueError:
-            raise DataError(
-                f"{source}: line {lineno}: stamp_ns must be an integer, got {cells[0]!r}"
-            ) from None
-        pose = []
-        for name, cell in zip(CSV_HEADER[1:4], cells[1:4]):
-            try:
-                v = float(cell)
-            except ValueError:
-                raise DataError(
-                    f"{source}: line {lineno}: {name} must be a number, got {cell!r}"
-                ) from None
-            if not math.isfinite(v):
-                raise DataError(f"{source}: line {lineno}: {name} must be finite")
-            pose.append(v)
+        t = csv_int(source, lineno, "stamp_ns", cells[0])
+        pose = [
+            csv_float(source, lineno, name, cell) for name, cell in zip(CSV_HEADER[1:4], cells[1:4])
+        ]
         row_has_cov = any(cells[4:])
         if have_cov is None:
             have_cov = row_has_cov
@@ -233,12 +221,7 @@ def parse_trajectory_csv(text: str, *, source: str = "trajectory") -> Trajectory
         if row_has_cov:
             c = np.zeros((3, 3))
             for name, cell, (a, b) in zip(CSV_HEADER[4:], cells[4:], _UPPER):
-                try:
-                    c[a, b] = c[b, a] = float(cell)
-                except ValueError:
-                    raise DataError(
-                        f"{source}: line {lineno}: {name} must be a number, got {cell!r}"
-                    ) from None
+                c[a, b] = c[b, a] = csv_float(source, lineno, name, cell, allow_nan=True)
             if not np.all(np.isfinite(c)):
                 raise DataError(f"{source}: line {lineno}: covariance must be finite")
             covs.append(c)
@@ -255,24 +238,12 @@ def parse_trajectory_csv(text: str, *, source: str = "trajectory") -> Trajectory
 
 def read_trajectory_csv(path: str | os.PathLike[str]) -> Trajectory:
     """Read a trajectory CSV file."""
-    return parse_trajectory_csv(_read_text(path, "trajectory"), source=str(path))
+    return parse_trajectory_csv(read_text(path, "trajectory"), source=str(path))
 
 
 def read_trajectory(path: str | os.PathLike[str]) -> Trajectory:
     """Read a trajectory file: CSV when it starts with the CSV header, otherwise TUM."""
-    text = _read_text(path, "trajectory")
+    text = read_text(path, "trajectory")
     if text.lstrip().startswith(CSV_HEADER[0] + ","):
         return parse_trajectory_csv(text, source=str(path))
     return parse_tum(text, source=str(path))
-
-
-def _read_text(path: str | os.PathLike[str], what: str) -> str:
-    p = Path(path)
-    try:
-        return p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{p}: {what} file not found") from None
-    except IsADirectoryError:
-        raise DataError(f"{p}: is a folder; expected a {what} file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{p}: cannot read {what} file ({err})") from err
