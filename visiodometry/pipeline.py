@@ -41,7 +41,7 @@ from datasets.recording import FramePlan, Recording, RecordingSummary
 from fusion.metrics import TrajectoryMetrics, trajectory_metrics
 from fusion.steps import MotionSteps
 from visiodometry.motion import robot_motion_batch, solve_vis_motion_batch
-from visiodometry.shifts import ShiftEstimate, ShiftTracker
+from visiodometry.shifts import WINDOWS, ShiftEstimate, ShiftTracker
 
 if TYPE_CHECKING:  # fusion.fuse imports gtsam: loaded once the trackers are running
     from fusion.fuse import Fuser, FusionResult
@@ -117,7 +117,7 @@ class PipelineOptions:
             )
         if self.mode not in ("fixed_lag", "full"):
             raise InputError(f"mode: expected 'fixed_lag' or 'full', got {self.mode!r}")
-        if self.windows not in ("aligned", "fixed"):
+        if self.windows not in WINDOWS:
             raise InputError(f"windows: expected 'aligned' or 'fixed', got {self.windows!r}")
         if self.threads < 1 or self.block_steps < 1:
             raise InputError("threads and block_steps must be at least 1")
@@ -366,7 +366,8 @@ def _track(
 ) -> Iterator[_Estimates]:
     """Track every camera; yields the shared estimates each time more sets are complete.
 
-    With ``opts.threads > 1`` the cameras are tracked in processes of their own, each
+    ``workers`` are the tracking processes the caller started (and closes). With
+    ``opts.threads > 1`` the cameras are tracked in processes of their own, each
     reading only its own camera's frames (no frame crosses a process boundary), while this
     process solves and fuses what they send; with fewer processes than cameras, this
     process tracks the first cameras itself. Python threads would not help: the tracker's
@@ -376,38 +377,34 @@ def _track(
     est = _Estimates(len(plan), len(names))
     remote = workers.cameras() if workers else set()
     local = [c for c in range(len(names)) if c not in remote]
-    try:
-        if not local:
-            assert workers is not None
-            while workers.open:
-                workers.poll(est, wait=False, block_once=True)
-                yield est
-            return
-        trackers = {c: ShiftTracker(**tracker) for c in local}
-        bufs = {c: _Batch() for c in local}
-        if len(local) == 1:
-            source: Iterator[tuple[int, list[Frame]]] = (
-                (k, [f]) for k, _, f in recording.set_frames(names[local[0]], plan=plan)
-            )
-        else:
-            source = _sets_in_rig_order(recording, names, local)
-        for k, frames in source:
-            for c, frame in zip(local, frames):
-                bufs[c].add(k, trackers[c].push(frame))
-            if len(bufs[local[0]].rows) >= opts.block_steps:
-                for c in local:
-                    est.put(c, bufs[c].take())
-                if workers:
-                    workers.poll(est, wait=False)
-                yield est
-        for c in local:
-            est.put(c, bufs[c].take())
-        if workers:
-            workers.poll(est, wait=True)
-        yield est
-    finally:
-        if workers:  # the caller closes them; stop them early on an error here
-            workers.close()
+    if not local:
+        assert workers is not None
+        while workers.open:
+            workers.poll(est, wait=False, block_once=True)
+            yield est
+        return
+    trackers = {c: ShiftTracker(**tracker) for c in local}
+    bufs = {c: _Batch() for c in local}
+    if len(local) == 1:
+        source: Iterator[tuple[int, list[Frame]]] = (
+            (k, [f]) for k, _, f in recording.set_frames(names[local[0]], plan=plan)
+        )
+    else:
+        source = _sets_in_rig_order(recording, names, local)
+    for k, frames in source:
+        for c, frame in zip(local, frames):
+            bufs[c].add(k, trackers[c].push(frame))
+        if len(bufs[local[0]].rows) >= opts.block_steps:
+            for c in local:
+                est.put(c, bufs[c].take())
+            if workers:
+                workers.poll(est, wait=False)
+            yield est
+    for c in local:
+        est.put(c, bufs[c].take())
+    if workers:
+        workers.poll(est, wait=True)
+    yield est
 
 
 def _sets_in_rig_order(

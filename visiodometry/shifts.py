@@ -351,6 +351,10 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
     )
 
 
+#: The tracker's window modes (see :class:`ShiftTracker`), the default first.
+WINDOWS = ("aligned", "fixed")
+
+
 class ShiftTracker:
     """Streaming sub-pixel shift estimation between consecutive frames of one camera.
 
@@ -431,7 +435,7 @@ class ShiftTracker:
         if not (math.isfinite(max_std_px) and max_std_px > 0):
             raise InputError(f"max_std_px: expected a positive number, got {max_std_px!r}")
         _window(window, 2, 2)  # validates the name
-        if windows not in ("aligned", "fixed"):
+        if windows not in WINDOWS:
             raise InputError(f"windows: expected 'aligned' or 'fixed', got {windows!r}")
         if windows == "aligned" and window != "hann":
             raise InputError("windows='aligned' uses Hann windows; use windows='fixed' for others")

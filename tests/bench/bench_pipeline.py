@@ -89,10 +89,11 @@ def main() -> int:
     print(f"set-up (simulation and calibration, untimed): {time.perf_counter() - t0:.1f} s")
 
     results = {}
-    walls: list[float] = []
+    run2_walls: list[float] = []
     peak = 0.0
     for run in ("paper-run1", "paper-run2"):
         out = work / f"{run}.smooth"
+        walls = run2_walls if run == "paper-run2" else []
         for _ in range(max(1, args.repeats) if run == "paper-run2" else 1):
             shutil.rmtree(out, ignore_errors=True)
             wall, rss = cli(
@@ -102,9 +103,7 @@ def main() -> int:
             walls.append(wall)
         metrics = json.loads((out / "metrics.json").read_text())["methods"]
         summary = json.loads((out / "summary.json").read_text())
-        results[run] = (metrics, summary["duration_s"], wall if run == "paper-run1" else 0.0)
-    run2_walls = walls[1:]
-    results["paper-run2"] = (*results["paper-run2"][:2], min(run2_walls))
+        results[run] = (metrics, summary["duration_s"], min(walls))
     print()
     print(f"{'run':<11} {'method':<8} {'heading %':>10} {'end mm':>8} {'ATE mm':>8}")
     for run, (metrics, _, _) in results.items():
