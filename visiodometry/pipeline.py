@@ -370,9 +370,9 @@ def _track(
     ``opts.threads > 1`` the cameras are tracked in processes of their own, each
     reading only its own camera's frames (no frame crosses a process boundary), while this
     process solves and fuses what they send; with fewer processes than cameras, this
-    process tracks the first cameras itself. Python threads would not help: the tracker's
-    many small array operations hold the interpreter lock (measured here: two threads ran
-    at 0.85x the speed of one).
+    process tracks the first cameras itself. Python threads would not help: the Python
+    between the tracker's transforms and compiled kernels holds the interpreter lock
+    (measured here: two threads ran at the speed of one).
     """
     est = _Estimates(len(plan), len(names))
     remote = workers.cameras() if workers else set()

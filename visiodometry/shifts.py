@@ -107,14 +107,16 @@ class ShiftEstimate:
 class _Spectrum:
     """What one frame contributes to every pair it is part of (computed once)."""
 
-    X: CArray  # whitened, weighted spectrum sqrt(W) F / |F|
+    X: npt.NDArray[np.float32]  # sqrt(W) F / |F| on the half-plane fu >= 0, (Re, Im) pairs
     energy: float  # spectral energy of the windowed zero-mean frame in the band
     textureless: bool  # below a millionth of the grey level everywhere
     shape: tuple[int, int]
     info: Array  # (7,) moments of the frame's shift information, see _spectrum
 
 
-def _window(kind: str, h: int, w: int) -> npt.NDArray[np.float32]:
+def _window_1d(kind: str, n: int) -> npt.NDArray[np.float32]:
+    """One axis of the separable apodisation window."""
+
     def one(n: int) -> Array:
         x = (np.arange(n) + 0.5) / n
         if kind == "hann":
@@ -125,15 +127,29 @@ def _window(kind: str, h: int, w: int) -> npt.NDArray[np.float32]:
             return np.ones(n)
         raise InputError(f"window: expected 'hann', 'blackman' or 'none', got {kind!r}")
 
-    return np.outer(one(h), one(w)).astype(np.float32)
+    return one(n).astype(np.float32)
+
+
+def _window(kind: str, h: int, w: int) -> npt.NDArray[np.float32]:
+    return np.outer(_window_1d(kind, h), _window_1d(kind, w)).astype(np.float32)
 
 
 @dataclass(frozen=True)
 class _Window:
-    """A separable window ``w2 = v[:, None] * u[None, :]``."""
+    """A separable window ``v[:, None] * u[None, :]`` and its sum of squares."""
 
-    w2: npt.NDArray[np.float32]
+    v: npt.NDArray[np.float32]
+    u: npt.NDArray[np.float32]
     sq_sum: float
+
+    @staticmethod
+    def of(v: npt.NDArray[np.float32], u: npt.NDArray[np.float32]) -> _Window:
+        return _Window(
+            v,
+            u,
+            float(np.square(v, dtype=np.float64).sum())
+            * float(np.square(u, dtype=np.float64).sum()),
+        )
 
 
 def _hann_on(n: int, lo: int, hi: int) -> npt.NDArray[np.float32]:
@@ -167,24 +183,16 @@ def _aligned_pair(geom: _Geometry, p: tuple[int, int]) -> tuple[_Window, _Window
     wa_u, wb_u = _hann_on(geom.w, *au), _hann_on(geom.w, *bu)
     wa_v, wb_v = _hann_on(geom.h, *av), _hann_on(geom.h, *bv)
 
-    def win(v: npt.NDArray[np.float32], u: npt.NDArray[np.float32]) -> _Window:
-        return _Window(
-            np.outer(v, u).astype(np.float32),
-            float(np.square(v, dtype=np.float64).sum())
-            * float(np.square(u, dtype=np.float64).sum()),
-        )
-
     def enbw(x: npt.NDArray[np.float32]) -> float:
         x64 = np.asarray(x, dtype=np.float64)
         return float(len(x64) * np.sum(x64 * x64) / np.sum(x64) ** 2)
 
     out = (
-        win(wa_v, wa_u),
-        win(wb_v, wb_u),
+        _Window.of(wa_v, wa_u),
+        _Window.of(wb_v, wb_u),
         enbw(wa_u) * enbw(wa_v) * _COVARIANCE_SCALE,
     )
-    # A few recent offsets cover steady driving (each pair of windows is 0.5 MB at 256 px).
-    while len(geom.aligned) >= 32:
+    while len(geom.aligned) >= 64:
         geom.aligned.pop(next(iter(geom.aligned)))
     geom.aligned[p] = out
     return out
@@ -260,26 +268,24 @@ class _Geometry:
 
     h: int
     w: int
-    window: npt.NDArray[np.float32]
-    window_sum: float
-    window_sq_sum: float
+    window: _Window  # the fixed, centred window
     rows: npt.NDArray[np.intp]  # FFT-order row indices of the band
     cols: npt.NDArray[np.intp]
     sqrt_weight: npt.NDArray[np.float32]  # (mh, mw)
+    sqrt_w_half: npt.NDArray[np.float32]  # (mh, th): its half-plane fu >= 0
     grad: CArray  # 2 pi i (fu + i fv): spectrum operator of d/du + i d/dv
     tfu: Array  # (mw,) 2 pi fu, radians per pixel
     tfv: Array  # (mh,)
-    tfu32: npt.NDArray[np.float32]
-    au: CArray  # (mw,) 2 pi i fu
-    av: CArray
     inflation: float
     window_curvature: tuple[float, float]  # -d^2/ds^2 log R_w at 0 along u and v, px^-2
     newton: _NewtonConstants
-    mirror_rows: npt.NDArray[np.intp]  # row index of -v for each band row
+    band_mirror: npt.NDArray[np.intp]  # band row of -fv for each band row, -1 if none
+    grad_info: CArray  # grad on the information band
     col0_re: npt.NDArray[np.intp]  # CCS rows of Re F(v, 0) for the band rows
     col0_im: npt.NDArray[np.intp]  # ... of Im F(v, 0) (any row where it is zero)
     col0_sign: npt.NDArray[np.float32]  # 0 where Im is zero, -1 for conj (v > h/2)
     fast_dft: bool  # even sizes: unpack the band from cv2's real (CCS) transform
+    ccs_surface: bool  # even band: the surface's inverse transform from a packed spectrum
     info_band: tuple[int, int]  # rows and columns of the band the information image uses
     candidates: dict[float, tuple[npt.NDArray[np.intp], ...]] = field(default_factory=dict)
     aligned: dict[tuple[int, int], tuple[_Window, _Window, float]] = field(default_factory=dict)
@@ -305,6 +311,7 @@ def _ccs_column0(h: int, rows: npt.NDArray[np.intp]) -> dict[str, Any]:
 
 def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
     win = _window(window, h, w)
+    win_v, win_u = _window_1d(window, h), _window_1d(window, w)
     rows, cols = _band(h, weight_sigma), _band(w, weight_sigma)
     fu = np.fft.fftfreq(w)[cols]
     fv = np.fft.fftfreq(h)[rows]
@@ -324,30 +331,38 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
     weight[:, ~np.isin(-np.round(fu * w), np.round(fu * w)) | (np.abs(fu) >= 0.5)] = 0.0
     mh, mw = len(rows), len(cols)
     tp = 2.0 * np.pi
+    grad = (1j * tp * (fu[None, :] + 1j * fv[:, None])).astype(np.complex64)
+    ih, iw = len(_band(h, weight_sigma, reach=2.5)), len(_band(w, weight_sigma, reach=2.5))
+    ih, iw = min(ih, mh), min(iw, mw)
+
+    def central(m: int, k: int) -> npt.NDArray[np.intp]:  # central k of m FFT-order bins
+        return np.concatenate([np.arange(k - k // 2), np.arange(m - k // 2, m)]).astype(np.intp)
+
+    fv_i = np.round(fv * h).astype(np.int64)
+    pos = {int(f): j for j, f in enumerate(fv_i)}
+    band_mirror = np.array([pos.get(-int(f), -1) for f in fv_i], dtype=np.intp)
     return _Geometry(
         h=h,
         w=w,
-        window=win,
-        window_sum=float(win.sum()),
-        window_sq_sum=float(np.square(win, dtype=np.float64).sum()),
+        window=_Window.of(win_v, win_u),
         rows=rows,
         cols=cols,
         sqrt_weight=np.sqrt(weight).astype(np.float32),
-        grad=(1j * tp * (fu[None, :] + 1j * fv[:, None])).astype(np.complex64),
+        sqrt_w_half=np.ascontiguousarray(np.sqrt(weight)[:, : mw - mw // 2], dtype=np.float32),
+        grad=grad,
         tfu=np.asarray(tp * fu, dtype=np.float64),
         tfv=np.asarray(tp * fv, dtype=np.float64),
-        tfu32=(tp * fu).astype(np.float32),
-        au=(1j * tp * fu).astype(np.complex64),
-        av=(1j * tp * fv).astype(np.complex64),
         inflation=_window_inflation(win),
         window_curvature=_window_curvature(win),
         newton=_newton_constants(
             h, w, np.asarray(tp * fu, np.float64), np.asarray(tp * fv, np.float64), mh, mw
         ),
-        mirror_rows=np.asarray((-rows) % h, dtype=np.intp),
+        band_mirror=band_mirror,
+        grad_info=np.ascontiguousarray(grad[np.ix_(central(mh, ih), central(mw, iw))]),
         **_ccs_column0(h, rows),
         fast_dft=(h % 2 == 0 and w % 2 == 0 and len(cols) // 2 < w // 2),
-        info_band=(len(_band(h, weight_sigma, reach=2.5)), len(_band(w, weight_sigma, reach=2.5))),
+        ccs_surface=(mh % 2 == 0 and mw % 2 == 0),
+        info_band=(ih, iw),
     )
 
 
@@ -359,10 +374,12 @@ class ShiftTracker:
     """Streaming sub-pixel shift estimation between consecutive frames of one camera.
 
     Feed frames one at a time with :meth:`push`; each returns the shift from the previous
-    frame (``None`` for the first frame and after :meth:`reset`). Each frame's spectrum is
-    computed once and reused for the next pair. One instance is safe to use from several
-    threads (a lock serialises its state); two cameras' trackers run in parallel in two
-    threads, since the FFTs release the GIL.
+    frame (``None`` for the first frame and after :meth:`reset`). With ``windows="fixed"``
+    each frame's spectrum is computed once and reused for the next pair; with the default
+    aligned windows, once per pair. One instance is safe to use from several threads (a
+    lock serialises its state), but two trackers in two threads run no faster than in one:
+    the Python between the transforms holds the interpreter lock (use processes, as
+    :mod:`visiodometry.pipeline` does).
 
     Parameters
     ----------
@@ -453,7 +470,7 @@ class ShiftTracker:
         self._lock = threading.Lock()
         self._geom: _Geometry | None = None
         self._prev: _Spectrum | None = None
-        self._prev_img: tuple[npt.NDArray[np.float32], float] | None = None
+        self._prev_img: tuple[npt.NDArray[Any], float] | None = None
         self._last_shift: Array | None = None
         self._last_change: Array = np.zeros(2)
 
@@ -518,13 +535,13 @@ class ShiftTracker:
                 geom = _geometry(img.shape[0], img.shape[1], self.window, self.weight_sigma)
                 self._geom = geom
             if self.windows == "fixed":
-                spec = _spectrum(img, geom)
+                spec = _spectrum(_kept(img), geom)
                 prev, self._prev = self._prev, spec
                 if prev is None:
                     return None
                 return _estimate(prev, spec, geom, self, pred)
             # Aligned windows: keep the frame (float, mean removed) for the next pair.
-            prev_img, self._prev_img = self._prev_img, _centred(img)
+            prev_img, self._prev_img = self._prev_img, _kept(img)
             if prev_img is None:
                 return None
             # The windows follow the shift's recent trend (constant acceleration of the
@@ -551,15 +568,14 @@ def _estimate_aligned(
 ) -> ShiftEstimate:
     """:func:`_estimate` with windows aligned on ``guess`` (refined once if far off).
 
-    ``a`` and ``b`` are :func:`_centred` frames. Both windows see the same ground, so frame
-    b's information moments are frame a's displaced by the offset: only a's are computed.
+    ``a`` and ``b`` are :func:`_kept` frames.
     """
     p = (0, 0) if guess is None else (round(float(guess[0])), round(float(guess[1])))
     est = _invalid("no estimate")
     for _ in range(2):
         wa, wb, inflation = _aligned_pair(geom, p)
-        sa = _spectrum(a[0], geom, wa, centred=a)
-        sb = _spectrum(b[0], geom, wb, centred=b)
+        sa = _spectrum(a, geom, wa)
+        sb = _spectrum(b, geom, wb)
         est = _estimate(sa, sb, geom, opts, pred, inflation=inflation)
         d = est.shift_px
         if not np.all(np.isfinite(d)):
@@ -594,18 +610,6 @@ def _check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
     return frame
 
 
-def _crop_to(F: CArray, mh: int, mw: int) -> CArray:
-    """The central ``mh`` x ``mw`` frequencies of a band spectrum (FFT order)."""
-    h, w = F.shape
-    th, tw = mh - mh // 2, mw - mw // 2
-    out = np.empty((mh, mw), dtype=np.complex64)
-    out[:th, :tw] = F[:th, :tw]
-    out[:th, tw:] = F[:th, w - mw // 2 :]
-    out[th:, :tw] = F[h - mh // 2 :, :tw]
-    out[th:, tw:] = F[h - mh // 2 :, w - mw // 2 :]
-    return out
-
-
 def _crop(F: CArray, geom: _Geometry) -> CArray:
     """The band of ``F`` (FFT order): low rows and columns from both ends, by slicing."""
     mh, mw = len(geom.rows), len(geom.cols)
@@ -620,134 +624,71 @@ def _crop(F: CArray, geom: _Geometry) -> CArray:
     return out
 
 
-def _band_spectrum(g: npt.NDArray[np.float32], geom: _Geometry) -> CArray:
-    """The band of the 2-D spectrum of the real image ``g`` (FFT order).
-
-    cv2's real transform (packed CCS layout) is much faster than the complex one; the band
-    is unpacked from it: columns ``u = 1 .. w/2 - 1`` hold ``(Re, Im)`` pairs for every row,
-    column 0 holds the packed spectrum of the image's mean column, and negative ``u``
-    follow from Hermitian symmetry ``F(v, -u) = conj(F(-v, u))``.
-    """
-    import cv2
-
-    mw = len(geom.cols)
-    U = mw // 2
-    th = mw - U
-    ccs = cv2.dft(g)
-    out = np.empty((len(geom.rows), mw), dtype=np.complex64)
-    # u = 1 .. U: (Re, Im) column pairs, gathered for the band rows and their mirrors.
-    out[:, 1:th] = ccs[geom.rows, 1 : 2 * th - 1].view(np.complex64)
-    out[:, th:] = np.conj(ccs[geom.mirror_rows, 1 : 2 * U + 1].view(np.complex64)[:, ::-1])
-    # u = 0: the packed 1-D spectrum of column 0 (Re at odd, Im at even rows).
-    c0 = ccs[:, 0]
-    out[:, 0] = c0[geom.col0_re] + 1j * (geom.col0_sign * c0[geom.col0_im])
-    return out
-
-
-def _matmul_1t(a: npt.NDArray[Any], b: npt.NDArray[Any]) -> npt.NDArray[Any]:
-    """``a @ b`` in row blocks small enough that BLAS runs them on the calling thread: its
-    thread pool would spin between calls and slow the FFTs around them (measured here:
-    milliseconds instead of microseconds)."""
-    rows = max(1, 8192 // a.shape[1])
-    if a.shape[0] <= rows:
-        return np.asarray(a @ b)
-    out = np.empty((a.shape[0], b.shape[1]), dtype=np.result_type(a, b))
-    for i in range(0, a.shape[0], rows):
-        np.matmul(a[i : i + rows], b, out=out[i : i + rows])
-    return out
-
-
-def _centred(img: npt.NDArray[Any]) -> tuple[npt.NDArray[np.float32], float]:
-    """The frame as float32 minus its mean, and the mean."""
+def _kept(img: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], float]:
+    """The frame (a contiguous copy, as the caller may reuse its buffer) and its mean."""
     import cv2
 
     # The plain mean is enough: what the window leaks of the remaining mean lands within
     # its own half-width of DC, where the weighting is zero.
-    mean = float(cv2.mean(img)[0])
-    # Subtract a scalar and convert to float32 in one pass (the stubs miss scalar operands).
-    subtract: Any = cv2.subtract
-    return subtract(img, (mean, 0.0, 0.0, 0.0), dtype=cv2.CV_32F), mean
+    return np.array(img, order="C", copy=True), float(cv2.mean(img)[0])
 
 
 def _spectrum(
-    img: npt.NDArray[Any],
-    geom: _Geometry,
-    window: _Window | None = None,
-    *,
-    centred: tuple[npt.NDArray[np.float32], float] | None = None,
+    frame: tuple[npt.NDArray[Any], float], geom: _Geometry, window: _Window | None = None
 ) -> _Spectrum:
-    """Window, transform and whiten one frame, and measure where its information lies.
+    """Window, transform and whiten one :func:`_kept` frame, and measure where its
+    information lies. ``window`` is a window for this frame; default the geometry's fixed,
+    centred one.
 
-    ``window`` is a window for this frame; default the geometry's fixed, centred one.
-    ``centred`` is :func:`_centred` of ``img`` when already computed.
+    The band is unpacked from cv2's real transform (packed CCS layout, much faster than
+    the complex one) for even frame sizes: columns ``u = 1 .. w/2 - 1`` hold ``(Re, Im)``
+    pairs for every row, column 0 holds the packed spectrum of the image's mean column, and
+    negative ``u`` follow from Hermitian symmetry ``F(v, -u) = conj(F(-v, u))``.
     """
     import cv2
 
-    g0, mean = centred if centred is not None else _centred(img)
-    if window is None:
-        g = np.multiply(g0, geom.window) if centred is not None else g0
-        if centred is None:
-            np.multiply(g, geom.window, out=g)
-        window_sq_sum = geom.window_sq_sum
-    else:
-        g = np.multiply(g0, window.w2)
-        window_sq_sum = window.sq_sum
+    from visiodometry import _kernels
+
+    img, mean = frame
+    win = geom.window if window is None else window
+    g = np.empty((geom.h, geom.w), dtype=np.float32)
+    _kernels.windowed(img, mean, win.v, win.u, g)
+    mh, mw = len(geom.rows), len(geom.cols)
+    th = geom.newton.th
+    X = np.empty((mh, 2 * th), dtype=np.float32)  # the half-plane fu >= 0, (Re, Im) pairs
     if geom.fast_dft:
-        F = _band_spectrum(g, geom)
+        energy = _kernels.whiten_ccs(
+            cv2.dft(g), geom.rows, geom.col0_re, geom.col0_im, geom.col0_sign, geom.sqrt_w_half, X
+        )
     else:
         F = _crop(cv2.dft(g, flags=cv2.DFT_COMPLEX_OUTPUT).view(np.complex64)[..., 0], geom)
-    return _finish(F, geom, window_sq_sum, mean, (img.shape[0], img.shape[1]))
-
-
-def _finish(
-    F: CArray, geom: _Geometry, window_sq_sum: float, mean: float, shape: tuple[int, int]
-) -> _Spectrum:
-    """Whiten a windowed frame's band spectrum and measure where its information lies."""
-    import cv2
-
-    # Phase normalisation of the cross-power spectrum is separable: whiten each frame once.
-    mag = np.abs(F)
-    # Energy of the frame's texture in the band (a constant frame has none).
-    energy = float(np.vdot(mag, mag).real) if mag.size <= 8192 else float(np.square(mag).sum())
-    np.maximum(mag, np.float32(1e-30), out=mag)
-    np.divide(geom.sqrt_weight, mag, out=mag)
-    X = F * mag
-    # Gradient of the whitened frame, d/du in the real part and d/dv in the imaginary
-    # part (both spectra are Hermitian): its outer product is the local shift information.
-    XG = X * geom.grad
+        energy = _kernels.whiten_band(np.ascontiguousarray(F), geom.sqrt_w_half, X)
+    # The whitened gradient, d/du in the real part and d/dv in the imaginary part (both
+    # spectra are Hermitian): its outer product is the local shift information; its
+    # moments (sums of I and of I times the column and row index) locate it.
     ih, iw = geom.info_band
-    if ih < XG.shape[0] or iw < XG.shape[1]:
-        XG = _crop_to(XG, ih, iw)
-    G = cv2.idft(np.ascontiguousarray(XG).view(np.float32).reshape(*XG.shape, 2))
-    c = np.asarray(G, dtype=np.float32).view(np.complex64)[..., 0]  # gu + i gv
-    gu, gv = np.ascontiguousarray(c.real), np.ascontiguousarray(c.imag)
-    # Moments sum I, sum I x_u, sum I x_v of I = (gu^2, gv^2, gu gv) on the info grid.
-    mu = cv2.moments(np.square(gu))
-    mv = cv2.moments(np.square(gv))
-    muv = cv2.moments(np.multiply(gu, gv))
-    su, sv = geom.w / XG.shape[1], geom.h / XG.shape[0]  # info grid spacing, px
+    XG = np.empty((ih, iw, 2), dtype=np.float32)
+    _kernels.info_gradient(X, geom.band_mirror, mw, geom.grad_info, XG)
+    m = _kernels.info_moments(np.asarray(cv2.idft(XG), dtype=np.float32))
+    su, sv = geom.w / iw, geom.h / ih  # info grid spacing, px
     cu, cv_ = (geom.w - 1) / 2.0, (geom.h - 1) / 2.0
-
-    def first(m: dict[str, float], axis: str) -> float:
-        # sum I x about the image centre, x = index * spacing - centre
-        if axis == "u":
-            return float(su * m["m10"] - cu * m["m00"])
-        return float(sv * m["m01"] - cv_ * m["m00"])
-
+    # sum I, and sum I x about the image centre with x = index * spacing - centre
     info = np.array(
         [
-            mu["m00"],
-            muv["m00"],
-            mv["m00"],
-            first(mu, "v"),
-            first(muv, "u"),
-            first(muv, "v"),
-            first(mv, "u"),
+            m[0],
+            m[1],
+            m[2],
+            sv * m[6] - cv_ * m[0],
+            su * m[4] - cu * m[1],
+            sv * m[7] - cv_ * m[1],
+            su * m[5] - cu * m[2],
         ]
     )
     # Parseval: a frame whose windowed deviations stay below 1e-6 of its grey level.
-    floor = geom.h * geom.w * window_sq_sum * (1e-6 * (1.0 + abs(mean))) ** 2
-    return _Spectrum(X=X, energy=energy, textureless=energy <= floor, shape=shape, info=info)
+    floor = geom.h * geom.w * win.sq_sum * (1e-6 * (1.0 + abs(mean))) ** 2
+    return _Spectrum(
+        X=X, energy=energy, textureless=energy <= floor, shape=(geom.h, geom.w), info=info
+    )
 
 
 def _info_point(info: Array) -> Array:
@@ -790,20 +731,23 @@ def _estimate(
     which need no correction for the window's pull (:func:`_unshrink`)."""
     import cv2
 
+    from visiodometry import _kernels
+
     h, w = geom.h, geom.w
     # A constant frame has nothing to correlate.
     if a.textureless or b.textureless:
         return _invalid("textureless frame: constant grey level, nothing to correlate")
 
-    Q = b.X * np.conj(a.X)  # W(f) C(f) / |C(f)| on the band
-    mh, mw = Q.shape
-    surf = np.asarray(
-        cv2.idft(
-            np.ascontiguousarray(Q).view(np.float32).reshape(mh, mw, 2),
-            flags=cv2.DFT_REAL_OUTPUT,
-        ),
-        dtype=np.float32,
-    )
+    mh, mw = len(geom.rows), len(geom.cols)
+    Q = np.empty((mh, geom.newton.th, 2), dtype=np.float32)  # W C / |C| on the half-plane
+    _kernels.cross_power(a.X, b.X, Q)
+    if geom.ccs_surface:
+        full = np.empty((mh, mw), dtype=np.float32)
+        _kernels.pack_ccs(Q, full)
+    else:
+        full = np.empty((mh, mw, 2), dtype=np.float32)
+        _kernels.hermitian_band(Q, geom.band_mirror, full)
+    surf = np.asarray(cv2.idft(full, flags=cv2.DFT_REAL_OUTPUT), dtype=np.float32)
 
     # Start: the best surface sample within the plausible set (a disk around zero or around
     # the prediction); samples are h/mh by w/mw px apart, well inside the peak's cap.
@@ -827,11 +771,10 @@ def _estimate(
     d0 = _start(surf, iu, iv, geom)
     quality = _psr(surf, iu, iv, float(vals[k]), 5.0 * mw / w, 5.0 * mh / h)
 
-    d, H, peak, converged, wsin = _newton(Q, geom, d0)
+    d, H, peak, converged = _newton(Q, geom, d0)
     if not converged:
-        est = _invalid("sub-pixel fit did not converge at the correlation peak", quality)
-        return est
-    cov = _sandwich(wsin, geom, H, inflation)
+        return _invalid("sub-pixel fit did not converge at the correlation peak", quality)
+    cov = _sandwich(Q, d, geom, H, inflation)
     if inflation is None:
         d = _unshrink(d, H, peak, geom)
     point = _info_point(a.info + b.info)
@@ -946,57 +889,44 @@ def _psr(
 
 
 def _newton(
-    Q: CArray, geom: _Geometry, d0: Array
-) -> tuple[Array, Array, float, bool, npt.NDArray[np.float32]]:
+    Q: npt.NDArray[np.float32], geom: _Geometry, d0: Array
+) -> tuple[Array, Array, float, bool]:
     """Maximise ``S(d) = Re sum_f Q(f) exp(2 pi i f.d)`` from the start ``d0``.
 
-    Over the half-plane ``fu >= 0`` (each column ``fu > 0`` stands for its Hermitian
-    mirror too), ``T = Q exp(2 pi i f.d)`` gives the value, gradient and Hessian as the
-    weighted sums ``Re sum T``, ``Re sum T (2 pi i f)`` and ``Re sum T (2 pi i f)(2 pi i f)^T``:
-    the band-limited correlation is evaluated exactly at continuous ``d``, with no
-    interpolation of a sampled surface and no assumed peak shape. Returns the shift, the
-    Hessian and the value of ``S`` there, whether it converged, and ``W sin r`` (``Im T``)
-    at the shift for the covariance.
+    ``Q`` is the band's cross-power spectrum, real and imaginary parts last. Over the
+    half-plane ``fu >= 0`` (each column ``fu > 0`` stands for its Hermitian mirror too),
+    ``T = Q exp(2 pi i f.d)`` gives the value, gradient and Hessian as the weighted sums
+    ``Re sum T``, ``Re sum T (2 pi i f)`` and ``Re sum T (2 pi i f)(2 pi i f)^T``
+    (:func:`visiodometry._kernels.newton_sums`): the band-limited correlation is evaluated
+    exactly at continuous ``d``, with no interpolation of a sampled surface and no assumed
+    peak shape. Returns the shift, the Hessian and the value of ``S`` there, and whether
+    it converged.
     """
+    from visiodometry import _kernels
+
     c = geom.newton
-    Qh = c.Qh_from(Q)
     d = d0.copy()
     H = np.full((2, 2), np.nan)
-    n = math.inf
-    Z = np.full((3, 3), np.nan)
-
-    def residual(d: Array) -> npt.NDArray[np.float32]:
-        eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
-        ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
-        return np.asarray((Qh * ev[:, None] * eu[None, :]).imag)
-
     for _ in range(12):
-        eu = np.exp((1j * d[0]) * c.tfu).astype(np.complex64)
-        ev = np.exp((1j * d[1]) * c.tfv).astype(np.complex64)
-        # T = Qh exp(2 pi i f.d) is separable in the phase: row sums of T against
-        # (1, 2 pi i fu, -(2 pi fu)^2) times the mirror weights, then column sums against
-        # (1, 2 pi i fv, -(2 pi fv)^2), are (rv ev) Qh (eu cu); only real parts are needed.
-        Z = ((c.rv * ev[None, :]) @ _matmul_1t(Qh, eu[:, None] * c.cu)).real.astype(np.float64)
-        g = np.array([Z[0, 1], Z[1, 0]])
-        H = np.array([[Z[0, 2], Z[1, 1]], [Z[1, 1], Z[2, 0]]])
-        det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
-        if not (H[0, 0] < 0 and det > 0):
-            return d, H, float(Z[0, 0]), False, residual(d)
-        step = np.array([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[0, 1] * g[0]])
-        step /= -det
+        z = _kernels.newton_sums(Q, c.tfu, c.tfv, c.mirror, float(d[0]), float(d[1]))
+        g0, g1 = z[1], z[2]
+        H = np.array([[z[3], z[4]], [z[4], z[5]]])
+        det = z[3] * z[5] - z[4] * z[4]
+        if not (z[3] < 0 and det > 0):
+            return d, H, float(z[0]), False
+        step = np.array([z[5] * g0 - z[4] * g1, z[3] * g1 - z[4] * g0]) / -det
         # Bound the step to stay on the peak's concave cap; the next iteration decides.
         n = float(max(abs(step[0]), abs(step[1])))
         if n > 0.5:
             step *= 0.5 / n
         d = d + step
         if math.hypot(d[0] - d0[0], d[1] - d0[1]) > c.reach:
-            return d, H, float(Z[0, 0]), False, residual(d)
+            return d, H, float(z[0]), False
         if n < 0.1:
             # The correlation peak is symmetric to third order, so from within 0.1 px one
-            # Newton step leaves an error of order 0.1^3: stop, and evaluate the residual
-            # phases at the final shift for the covariance.
-            return d, H, float(Z[0, 0]), True, residual(d)
-    return d, H, float("nan"), False, residual(d)
+            # Newton step leaves an error of order 0.1^3: stop.
+            return d, H, float(z[0]), True
+    return d, H, float("nan"), False
 
 
 @dataclass
@@ -1006,65 +936,41 @@ class _NewtonConstants:
     th: int  # columns 0 .. th-1 of the band hold fu >= 0
     tfu: Array  # (th,) 2 pi fu
     tfv: Array  # (mh,) 2 pi fv
-    cu: CArray  # (th, 3): mirror weight times (1, 2 pi i fu, (2 pi i fu)^2)
-    rv: CArray  # (3, mh): (1, 2 pi i fv, (2 pi i fv)^2)
-    mirror: npt.NDArray[np.float32]  # (th,) 1 for fu = 0, 2 elsewhere
-    tfu2: npt.NDArray[np.float32]
-    tfv2: npt.NDArray[np.float32]
-    tfu32: npt.NDArray[np.float32]
-    tfv32: npt.NDArray[np.float32]
-    sand_u: npt.NDArray[np.float32]  # (th, 3): mirror * ((2 pi fu)^2, 2 pi fu, 1)
+    mirror: Array  # (th,) 1 for fu = 0, 2 elsewhere
     reach: float
-
-    def Qh_from(self, Q: CArray) -> CArray:
-        return np.ascontiguousarray(Q[:, : self.th])
 
 
 def _newton_constants(
     h: int, w: int, tfu_band: Array, tfv_band: Array, mh: int, mw: int
 ) -> _NewtonConstants:
     th = mw - mw // 2
-    tfu = tfu_band[:th]
     mirror = np.full(th, 2.0)
     mirror[0] = 1.0
-    au = 1j * tfu
-    av = 1j * tfv_band
-    cu = np.stack([mirror, mirror * au, mirror * au * au], axis=1).astype(np.complex64)
-    rv = np.stack([np.ones_like(av), av, av * av], axis=0).astype(np.complex64)
     return _NewtonConstants(
         th=th,
-        tfu=tfu,
-        tfv=tfv_band,
-        cu=cu,
-        rv=rv,
-        mirror=mirror.astype(np.float32),
-        tfu2=(tfu**2).astype(np.float32),
-        tfv2=(tfv_band**2).astype(np.float32),
-        tfu32=tfu.astype(np.float32),
-        tfv32=tfv_band.astype(np.float32),
-        sand_u=(mirror[:, None] * np.stack([tfu**2, tfu, np.ones_like(tfu)], 1)).astype(np.float32),
+        tfu=np.ascontiguousarray(tfu_band[:th], dtype=np.float64),
+        tfv=np.ascontiguousarray(tfv_band, dtype=np.float64),
+        mirror=mirror,
         reach=0.75 * math.hypot(w / mw, h / mh) + 1.0,
     )
 
 
 def _sandwich(
-    s: npt.NDArray[np.float32], geom: _Geometry, H: Array, inflation: float | None = None
+    Q: npt.NDArray[np.float32], d: Array, geom: _Geometry, H: Array, inflation: float | None = None
 ) -> Array:
     """Sandwich covariance ``H^-1 B H^-1`` of the shift from the residual phases.
 
     With residual phases ``r_f = arg P(f) + 2 pi f.d`` the estimate solves
-    ``sum_f W(f) sin(r_f) 2 pi f = 0``; ``s = W sin r`` on the half-plane ``fu >= 0``.
-    ``B`` is the covariance of that sum, estimated from the residuals themselves: each
-    Hermitian pair is one independent frequency (the full band counts it twice), and the
-    window's spectral leakage correlates neighbours (``_window_inflation``).
+    ``sum_f W(f) sin(r_f) 2 pi f = 0``; ``W sin r = Im Q exp(2 pi i f.d)`` on the
+    half-plane ``fu >= 0``. ``B`` is the covariance of that sum, estimated from the
+    residuals themselves: each Hermitian pair is one independent frequency (the full band
+    counts it twice), and the window's spectral leakage correlates neighbours
+    (``_window_inflation``).
     """
+    from visiodometry import _kernels
+
     c = geom.newton
-    s2 = s * s
-    # Per row: sum_u mirror (fu^2, fu, 1) s^2; then against (1, fv, fv^2).
-    y = _matmul_1t(s2, c.sand_u)
-    buu = float(y[:, 0].sum())
-    buv = float(y[:, 1] @ c.tfv32)
-    bvv = float(y[:, 2] @ c.tfv2)
+    buu, buv, bvv = _kernels.sandwich_sums(Q, c.tfu, c.tfv, c.mirror, float(d[0]), float(d[1]))
     k = 2.0 * (geom.inflation if inflation is None else inflation)
     b00, b01, b11 = k * buu, k * buv, k * bvv
     det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
