@@ -471,6 +471,9 @@ def run_pipeline(
     # The trackers start first (forked before fusion and GTSAM are loaded, which happens
     # here while they run).
     count = min(opts.threads, len(names)) if opts.threads > 1 else 0
+    if count:
+        # The compiled kernels load here, once, rather than in each tracking process.
+        from visiodometry import _kernels  # noqa: F401
     workers = _Workers(recording, plan, names, tracker, count, opts.block_steps) if count else None
     bar = None
     try:
