@@ -566,3 +566,77 @@ def test_header_stamps_of_many_messages() -> None:
         heads = np.stack([np.frombuffer(r[:HEAD], np.uint8) for r in raws])
         got = msgs.header_stamps_ns(heads, ros1)
         assert got.tolist() == [msgs.raw_header_stamp_ns(r, ros1) for r in raws] == stamps
+
+
+def write_split_bag(path: Path, fmt: str, items: list[tuple[str, str, int, Any]]) -> None:
+    """A rosbag2 split in two storage files (as ``ros2 bag record --max-bag-size`` leaves it):
+    each file has its own connection table, in its own order; one metadata.yaml lists both."""
+    import yaml
+
+    cut = len(items) // 2 + 3
+    halves = [items[:cut], items[cut:]]
+    assert halves[0][0][0] != halves[1][0][0]  # so the files number their topics differently
+    docs = []
+    path.mkdir()
+    for i, half in enumerate(halves):
+        part = path.parent / f"{path.name}.part{i}"
+        write_bag(part, fmt, half)
+        info = yaml.safe_load((part / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        (src,) = info["relative_file_paths"]
+        name = f"{path.name}_{i}{Path(src).suffix}"
+        (part / src).rename(path / name)
+        info["relative_file_paths"] = [name]
+        info["files"][0]["path"] = name
+        docs.append(info)
+    first, second = docs
+    topics = {t["topic_metadata"]["name"]: t for t in first["topics_with_message_count"]}
+    for t in second["topics_with_message_count"]:
+        name = t["topic_metadata"]["name"]
+        if name in topics:
+            topics[name]["message_count"] += t["message_count"]
+        else:
+            topics[name] = t
+    start = min(d["starting_time"]["nanoseconds_since_epoch"] for d in docs)
+    end = max(
+        d["starting_time"]["nanoseconds_since_epoch"] + d["duration"]["nanoseconds"] for d in docs
+    )
+    first.update(
+        relative_file_paths=first["relative_file_paths"] + second["relative_file_paths"],
+        files=first["files"] + second["files"],
+        message_count=first["message_count"] + second["message_count"],
+        topics_with_message_count=list(topics.values()),
+        starting_time={"nanoseconds_since_epoch": start},
+        duration={"nanoseconds": end - start},
+    )
+    text = yaml.safe_dump({"rosbag2_bagfile_information": first}, sort_keys=False)
+    (path / "metadata.yaml").write_text(text)
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "sqlite3"])
+def test_split_rosbag2_reads_as_one_recording(
+    tmp_path: Path, fmt: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    items = messy_items(fmt)
+    whole = target(tmp_path, fmt, "whole")
+    write_bag(whole, fmt, items)
+    split = target(tmp_path, fmt, "split")
+    write_split_bag(split, fmt, items)
+    assert len(list(split.glob("split_*"))) == 2
+    direct = everything(split)
+    assert direct.pop("direct") == "open"
+    monkeypatch.setattr(recording, "_DIRECT", False)
+    slow = everything(split)
+    slow.pop("direct")
+    assert direct == slow
+    monkeypatch.setattr(recording, "_DIRECT", True)
+    want = everything(whole)
+    want.pop("direct")
+    for got in (direct, want):
+        got.pop("summary")  # names its path
+        got.pop("sources"), got.pop("offsets")  # where in which file
+    counts, examples = direct["warnings"]
+    direct["warnings"] = (
+        counts,
+        {k: v.replace(str(split), str(whole)) for k, v in examples.items()},
+    )
+    assert direct == want
