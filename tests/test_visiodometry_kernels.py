@@ -20,30 +20,68 @@ def _half_plane(X: np.ndarray) -> np.ndarray:
     return X.view(np.complex64)
 
 
-@pytest.mark.parametrize("shape", [(256, 256), (240, 320)])
-def test_whitened_half_plane_matches_numpy(shape: tuple[int, int]) -> None:
-    img, geom = _frame_and_geometry(*shape)
-    g = np.empty(shape, np.float32)
-    win = geom.window
-    _kernels.windowed(np.ascontiguousarray(img), float(img.mean()), win.v, win.u, g)
-    assert np.allclose(g, (img - img.mean()) * np.outer(win.v, win.u), atol=1e-3)
+def _periodic_window(kind: str, n: int, c: float) -> np.ndarray:
+    """The window of ``kind`` peaking at pixel ``c``, by its cosine series in space."""
+    a = shifts._SERIES[kind]
+    x = np.arange(n)
+    return a[0] + sum(2 * a[m] * np.cos(2 * np.pi * m * (x - c) / n) for m in range(1, len(a)))
 
-    F = np.fft.fft2(g.astype(np.float64))[np.ix_(geom.rows, geom.cols)]
-    th = geom.newton.th
-    ref = (F * geom.sqrt_weight / np.maximum(np.abs(F), 1e-30))[:, :th]
-    X = np.empty((len(geom.rows), 2 * th), np.float32)
-    energy = _kernels.whiten_ccs(
-        cv2.dft(g), geom.rows, geom.col0_re, geom.col0_im, geom.col0_sign, geom.sqrt_w_half, X
-    )
-    assert np.abs(_half_plane(X) - ref).max() < 1e-5
-    mirror = np.full(th, 2.0)
-    mirror[0] = 1.0
-    ref_energy = float((np.abs(F[:, :th]) ** 2 * mirror).sum())
-    assert energy == pytest.approx(ref_energy, rel=1e-5)
-    # the same from an unpacked band spectrum (the path for odd frame sizes)
-    X2 = np.empty_like(X)
-    e2 = _kernels.whiten_band(np.ascontiguousarray(F.astype(np.complex64)), geom.sqrt_w_half, X2)
-    assert np.abs(X2 - X).max() < 1e-5 and e2 == pytest.approx(energy, rel=1e-5)
+
+@pytest.mark.parametrize(
+    ("shape", "kind", "p"),
+    [
+        ((256, 256), "hann", (21, -3)),
+        ((240, 320), "hann", (-7, 12)),
+        ((256, 256), "blackman", (5, 2)),
+    ],
+)
+def test_frequency_domain_window_and_whitening_match_numpy(
+    shape: tuple[int, int], kind: str, p: tuple[int, int]
+) -> None:
+    img, _ = _frame_and_geometry(*shape)
+    geom = shifts._geometry(*shape, kind, 0.07)
+    mean = float(img.mean())
+    g = np.empty(shape, np.float32)
+    _kernels.centred(np.ascontiguousarray(img), mean, g)
+    assert np.allclose(g, img - mean, atol=1e-4)
+    G = np.fft.fft2(g.astype(np.float64))
+    G[0, 0] = 0.0
+    frame = shifts._transform(img, geom)
+    M, mh, th = geom.series, len(geom.rows), geom.newton.th
+    kv = np.arange(-(mh // 2) - M, mh - mh // 2 + M)
+    ku = np.arange(-M, th + M)
+    ref_u = G[np.ix_(kv % shape[0], ku % shape[1])]
+    assert np.abs(frame.Ur + 1j * frame.Ui - ref_u).max() < 1e-5 * np.abs(G).max()
+
+    for window in shifts._aligned_pair(geom, p) if kind == "hann" else (geom.window,):
+        cv = np.angle(window.tv[0, M - 1] + 1j * window.tv[1, M - 1]) * shape[0] / (2 * np.pi)
+        cu = np.angle(window.tu[0, M - 1] + 1j * window.tu[1, M - 1]) * shape[1] / (2 * np.pi)
+        w2 = np.outer(_periodic_window(kind, shape[0], cv), _periodic_window(kind, shape[1], cu))
+        assert window.sq_sum == pytest.approx(float((w2**2).sum()), rel=1e-9)
+        # the transform removed the exact mean (F(0, 0) = 0), then windowed
+        S = np.fft.fft2((g - g.mean(dtype=np.float64)) * w2)[np.ix_(geom.rows, geom.cols)]
+        ref = (S * geom.sqrt_weight / np.maximum(np.abs(S), 1e-30))[:, :th]
+        spec = shifts._spectrum(frame, geom, window)
+        assert np.abs(_half_plane(spec.X) - ref).max() < 1e-4
+        mirror = np.full(th, 2.0)
+        mirror[0] = 1.0
+        assert spec.energy == pytest.approx(
+            float((np.abs(S[:, :th]) ** 2 * mirror).sum()), rel=1e-4
+        )
+
+
+def test_odd_frames_take_the_complex_transform() -> None:
+    img, _ = _frame_and_geometry(173, 201)
+    geom = shifts._geometry(173, 201, "hann", 0.07)
+    assert not geom.fast_dft
+    frame = shifts._transform(img, geom)
+    G = np.fft.fft2(img.astype(np.float64) - img.mean(dtype=np.float64))
+    G[0, 0] = 0.0
+    M, mh, th = geom.series, len(geom.rows), geom.newton.th
+    kv = np.arange(-(mh // 2) - M, mh - mh // 2 + M)
+    ku = np.arange(-M, th + M)
+    ref = G[np.ix_(kv % 173, ku % 201)]
+    assert np.abs(frame.Ur + 1j * frame.Ui - ref).max() < 1e-5 * np.abs(G).max()
 
 
 def _hermitian_full(Qh: np.ndarray, mirror: np.ndarray, mw: int) -> np.ndarray:

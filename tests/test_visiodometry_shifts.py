@@ -159,18 +159,24 @@ def test_covariance_is_honest_on_held_out_pairs() -> None:
 
 @pytest.mark.parametrize("windows", ["fixed", "aligned"])
 def test_streaming_transforms_per_frame(monkeypatch: pytest.MonkeyPatch, windows: str) -> None:
-    # fixed windows: each frame's spectrum once, reused for both its pairs; aligned
-    # windows: once per pair it is in (twice), plus one refinement pair when the first
+    # Each frame is transformed once, in both modes. Fixed windows: its windowed spectrum
+    # once, reused for both its pairs; aligned windows: windowed (in the frequency domain)
+    # once per pair it is in, plus once more for the refinement of the first pair, whose
     # prediction (zero shift) was off by more than realign_px.
     frames = list(synthetic.frame_sequence("gravel", 5, step_px=(2.5, -1.25)))
-    calls = []
-    real = shifts._spectrum
+    transforms, spectra = [], []
+    real_t, real_s = shifts._transform, shifts._spectrum
 
-    def counting(img: np.ndarray, geom: object, window: object = None, **kw: object) -> object:
-        calls.append(1)
-        return real(img, geom, window, **kw)  # type: ignore[arg-type]
+    def count_t(img: np.ndarray, geom: object) -> object:
+        transforms.append(1)
+        return real_t(img, geom)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(shifts, "_spectrum", counting)
+    def count_s(frame: object, geom: object, window: object = None) -> object:
+        spectra.append(1)
+        return real_s(frame, geom, window)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(shifts, "_transform", count_t)
+    monkeypatch.setattr(shifts, "_spectrum", count_s)
     tracker = ShiftTracker(windows=windows)
     assert tracker.push(frames[0]) is None
     for f in frames[1:]:
@@ -178,7 +184,8 @@ def test_streaming_transforms_per_frame(monkeypatch: pytest.MonkeyPatch, windows
         assert est is not None and est.valid
         assert np.allclose(est.shift_px, (2.5, -1.25), atol=0.05)
     pairs = len(frames) - 1
-    assert len(calls) == (len(frames) if windows == "fixed" else 2 * pairs + 2)
+    assert len(transforms) == len(frames)
+    assert len(spectra) == (len(frames) if windows == "fixed" else 2 * pairs + 2)
     tracker.reset()
     assert tracker.push(frames[0]) is None
 

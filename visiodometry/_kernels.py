@@ -40,79 +40,19 @@ _i_1d = nb.intp[::1]
 
 @_jit(
     [
-        nb.void(nb.uint8[:, ::1], nb.float64, _f32_1d, _f32_1d, _f32_2d),
-        nb.void(nb.uint16[:, ::1], nb.float64, _f32_1d, _f32_1d, _f32_2d),
-        nb.void(nb.int16[:, ::1], nb.float64, _f32_1d, _f32_1d, _f32_2d),
-        nb.void(nb.float32[:, ::1], nb.float64, _f32_1d, _f32_1d, _f32_2d),
-        nb.void(nb.float64[:, ::1], nb.float64, _f32_1d, _f32_1d, _f32_2d),
+        nb.void(nb.uint8[:, ::1], nb.float64, _f32_2d),
+        nb.void(nb.uint16[:, ::1], nb.float64, _f32_2d),
+        nb.void(nb.int16[:, ::1], nb.float64, _f32_2d),
+        nb.void(nb.float32[:, ::1], nb.float64, _f32_2d),
+        nb.void(nb.float64[:, ::1], nb.float64, _f32_2d),
     ]
 )
-def windowed(img, mean, v, u, out):  # type: ignore[no-untyped-def]
-    """``out = (img - mean) * v[:, None] * u[None, :]`` in one pass."""
+def centred(img, mean, out):  # type: ignore[no-untyped-def]
+    """``out = img - mean`` as float32, in one pass."""
     m = np.float32(mean)
     for y in range(img.shape[0]):
-        vy = v[y]
-        if vy == 0.0:
-            for x in range(img.shape[1]):
-                out[y, x] = 0.0
-            continue
         for x in range(img.shape[1]):
-            out[y, x] = (np.float32(img[y, x]) - m) * (vy * u[x])
-
-
-@_jit(nb.float64(_f32_2d, _i_1d, _i_1d, _i_1d, _f32_1d, _f32_2d, _f32_2d))
-def whiten_ccs(ccs, rows, col0_re, col0_im, col0_sign, sqrt_weight, Xh):  # type: ignore[no-untyped-def]
-    """The whitened spectrum ``sqrt(W) F / |F|`` on the band's half-plane ``fu >= 0``
-    (``Xh``: rows of the band, ``(Re, Im)`` of its first ``th`` columns interleaved),
-    unpacked from cv2's packed (CCS) real spectrum; returns the band's spectral energy,
-    each Hermitian pair counted twice.
-
-    Column ``u`` in ``1 .. th - 1`` of band row ``j`` is the CCS pair ``(2u - 1, 2u)`` of
-    frame row ``rows[j]``; column 0 is packed down CCS column 0 (``col0_*``, see
-    ``shifts._ccs_column0``).
-    """
-    mh = Xh.shape[0]
-    th = Xh.shape[1] // 2
-    energy = 0.0
-    for j in range(mh):
-        r = rows[j]
-        re = np.float64(ccs[col0_re[j], 0])
-        im = np.float64(col0_sign[j] * ccs[col0_im[j], 0])
-        p = re * re + im * im
-        row = 0.5 * p
-        s = sqrt_weight[j, 0] / max(math.sqrt(p), 1e-30)
-        Xh[j, 0] = re * s
-        Xh[j, 1] = im * s
-        for c in range(1, th):
-            re = np.float64(ccs[r, 2 * c - 1])
-            im = np.float64(ccs[r, 2 * c])
-            p = re * re + im * im
-            row += p
-            s = sqrt_weight[j, c] / max(math.sqrt(p), 1e-30)
-            Xh[j, 2 * c] = re * s
-            Xh[j, 2 * c + 1] = im * s
-        energy += 2.0 * row
-    return energy
-
-
-@_jit(nb.float64(_c64_2d, _f32_2d, _f32_2d))
-def whiten_band(F, sqrt_weight, Xh):  # type: ignore[no-untyped-def]
-    """:func:`whiten_ccs` for a band spectrum ``F`` already unpacked (FFT order)."""
-    mh = Xh.shape[0]
-    th = Xh.shape[1] // 2
-    energy = 0.0
-    for j in range(mh):
-        row = 0.0
-        for c in range(th):
-            re = np.float64(F[j, c].real)
-            im = np.float64(F[j, c].imag)
-            p = re * re + im * im
-            row += p if c else 0.5 * p
-            s = sqrt_weight[j, c] / max(math.sqrt(p), 1e-30)
-            Xh[j, 2 * c] = re * s
-            Xh[j, 2 * c + 1] = im * s
-        energy += 2.0 * row
-    return energy
+            out[y, x] = np.float32(img[y, x]) - m
 
 
 @_jit(nb.void(_f32_2d, _i_1d, nb.intp, _c64_2d, nb.float32[:, :, ::1]))
@@ -318,3 +258,154 @@ def sandwich_sums(Q, tfu, tfv, mirror, du, dv):  # type: ignore[no-untyped-def]
         out[1] += b1 * fv
         out[2] += b2 * fv * fv
     return out
+
+
+@nb.njit(inline="always")
+def _ccs_at(ccs, kv, ku):  # type: ignore[no-untyped-def]
+    """``F(kv, ku)`` (any integers, taken modulo the size) from cv2's packed (CCS) real
+    spectrum of an image of even height and width, as ``(Re, Im)``."""
+    h, w = ccs.shape
+    kv %= h
+    ku %= w
+    sign = 1.0
+    if ku > w // 2:  # F(v, u) = conj F(-v, -u)
+        kv = (h - kv) % h
+        ku = w - ku
+        sign = -1.0
+    if ku == 0 or ku == w // 2:
+        col = 0 if ku == 0 else w - 1
+        if kv == 0:
+            return np.float64(ccs[0, col]), 0.0
+        if kv == h // 2:
+            return np.float64(ccs[h - 1, col]), 0.0
+        if kv < h // 2:
+            return np.float64(ccs[2 * kv - 1, col]), sign * ccs[2 * kv, col]
+        a = h - kv
+        return np.float64(ccs[2 * a - 1, col]), -sign * ccs[2 * a, col]
+    return np.float64(ccs[kv, 2 * ku - 1]), sign * ccs[kv, 2 * ku]
+
+
+@_jit(nb.void(_f32_2d, nb.intp, nb.intp, _f32_2d, _f32_2d))
+def band_from_ccs(ccs, v0, u0, Ur, Ui):  # type: ignore[no-untyped-def]
+    """``Ur + i Ui = F(v0 + r, u0 + c)``: the unwindowed spectrum around the band, in
+    frequency order, from cv2's packed (CCS) real spectrum of an image of even size;
+    ``F(0, 0)`` (the mean) set to zero."""
+    h, w = ccs.shape
+    rows, cols = Ur.shape
+    for r in range(rows):
+        kv = v0 + r
+        hr = kv % h
+        hm = (-kv) % h
+        for c in range(cols):
+            ku = u0 + c
+            if 0 < ku < w // 2:
+                Ur[r, c] = ccs[hr, 2 * ku - 1]
+                Ui[r, c] = ccs[hr, 2 * ku]
+            elif 0 < -ku < w // 2:  # F(v, u) = conj F(-v, -u)
+                Ur[r, c] = ccs[hm, -2 * ku - 1]
+                Ui[r, c] = -ccs[hm, -2 * ku]
+            elif kv == 0 and ku == 0:
+                Ur[r, c] = 0.0
+                Ui[r, c] = 0.0
+            else:
+                re, im = _ccs_at(ccs, kv, ku)
+                Ur[r, c] = re
+                Ui[r, c] = im
+
+
+@_jit(nb.void(_c64_2d, nb.intp, nb.intp, _f32_2d, _f32_2d))
+def band_from_complex(F, v0, u0, Ur, Ui):  # type: ignore[no-untyped-def]
+    """:func:`band_from_ccs` from a full complex spectrum (odd frame sizes)."""
+    h, w = F.shape
+    for r in range(Ur.shape[0]):
+        for c in range(Ur.shape[1]):
+            kv, ku = v0 + r, u0 + c
+            z = F[kv % h, ku % w]
+            zero = kv == 0 and ku == 0
+            Ur[r, c] = 0.0 if zero else z.real
+            Ui[r, c] = 0.0 if zero else z.imag
+
+
+@_jit(nb.float64(_f32_2d, _f32_2d, _f32_2d, _f32_2d, _f32_2d, _f32_2d, _f32_2d, _f32_2d))
+def window_whiten(Ur, Ui, taps_v, taps_u, sqrt_weight, tr, ti, Xh):  # type: ignore[no-untyped-def]
+    """Window and whiten a frame in the frequency domain: ``Xh`` (the band's half-plane
+    ``fu >= 0``, ``(Re, Im)`` pairs) is ``sqrt(W) S / |S|`` with ``S`` the spectrum of the
+    frame times the window ``v(y) u(x)``; returns the band's spectral energy of ``S``, each
+    Hermitian pair counted twice.
+
+    The window is a cosine series per axis, ``u(x) = sum_m a_|m| exp(2 pi i m (x - c) / n)``
+    (Hann: ``a_0 = 1/2``, ``a_1 = 1/4``), so ``S(k) = sum_m t[m] F(k - m)`` per axis with
+    the taps ``t[m] = a_|m| exp(-2 pi i m c / n)`` (``taps_*``: real and imaginary rows,
+    index ``m + M``). ``Ur + i Ui`` is :func:`band_from_ccs`'s unwindowed spectrum, rows
+    from ``-mh // 2 - M``, columns from ``-M``; ``tr``, ``ti`` scratch of its rows by
+    ``th``.
+    """
+    mh = Xh.shape[0]
+    th = Xh.shape[1] // 2
+    M = taps_u.shape[1] // 2
+    rows = Ur.shape[0]
+    # along u
+    if M == 1:  # Hann: three taps, written out so that the loop over c vectorises
+        a0, b0 = taps_u[0, 0], taps_u[1, 0]  # m = -1: U column c + 2
+        a1, b1 = taps_u[0, 1], taps_u[1, 1]
+        a2, b2 = taps_u[0, 2], taps_u[1, 2]  # m = +1: U column c
+        for r in range(rows):
+            for c in range(th):
+                x0, y0 = Ur[r, c + 2], Ui[r, c + 2]
+                x1, y1 = Ur[r, c + 1], Ui[r, c + 1]
+                x2, y2 = Ur[r, c], Ui[r, c]
+                tr[r, c] = a0 * x0 - b0 * y0 + a1 * x1 - b1 * y1 + a2 * x2 - b2 * y2
+                ti[r, c] = a0 * y0 + b0 * x0 + a1 * y1 + b1 * x1 + a2 * y2 + b2 * x2
+    else:
+        for r in range(rows):
+            for c in range(th):
+                xr = np.float32(0.0)
+                xi = np.float32(0.0)
+                for k in range(2 * M + 1):
+                    a, b = taps_u[0, k], taps_u[1, k]
+                    x, y = Ur[r, c + 2 * M - k], Ui[r, c + 2 * M - k]
+                    xr += a * x - b * y
+                    xi += a * y + b * x
+                tr[r, c] = xr
+                ti[r, c] = xi
+    energy = 0.0
+    half = mh // 2
+    sr = np.empty(th, np.float32)
+    si = np.empty(th, np.float32)
+    for j in range(mh):
+        kv = j if j < mh - half else j - mh
+        r0 = kv + half + M
+        if M == 1:
+            a0, b0 = taps_v[0, 0], taps_v[1, 0]  # m = -1: row r0 + 1
+            a1, b1 = taps_v[0, 1], taps_v[1, 1]
+            a2, b2 = taps_v[0, 2], taps_v[1, 2]
+            for c in range(th):
+                x0, y0 = tr[r0 + 1, c], ti[r0 + 1, c]
+                x1, y1 = tr[r0, c], ti[r0, c]
+                x2, y2 = tr[r0 - 1, c], ti[r0 - 1, c]
+                sr[c] = a0 * x0 - b0 * y0 + a1 * x1 - b1 * y1 + a2 * x2 - b2 * y2
+                si[c] = a0 * y0 + b0 * x0 + a1 * y1 + b1 * x1 + a2 * y2 + b2 * x2
+        else:
+            for c in range(th):
+                xr = np.float32(0.0)
+                xi = np.float32(0.0)
+                for k in range(2 * M + 1):
+                    a, b = taps_v[0, k], taps_v[1, k]
+                    x, y = tr[r0 - (k - M), c], ti[r0 - (k - M), c]
+                    xr += a * x - b * y
+                    xi += a * y + b * x
+                sr[c] = xr
+                si[c] = xi
+        row = 0.0
+        for c in range(th):
+            re = np.float64(sr[c])
+            im = np.float64(si[c])
+            p = re * re + im * im
+            row += p
+            s = sqrt_weight[j, c] / max(math.sqrt(p), 1e-30)
+            Xh[j, 2 * c] = re * s
+            Xh[j, 2 * c + 1] = im * s
+        re0 = np.float64(sr[0])
+        im0 = np.float64(si[0])
+        energy += 2.0 * row - (re0 * re0 + im0 * im0)
+    return energy

@@ -4,11 +4,13 @@ The paper (§2.1) estimates the translation between consecutive ground images wi
 normalised phase correlation (Kuglin and Hines, 1975) to the nearest pixel. This module
 keeps the method and makes it sub-pixel, honest about its uncertainty and robust:
 
-1. Each frame: the mean is removed, a Hann window applied (so the image edges do not
-   correlate), the spectrum computed once (cv2's real transform) and kept only on the band
-   of frequencies the weighting uses, whitened (phase normalisation of the cross-power
-   spectrum is separable into the two frames), and the frame's shift information
-   (outer products of the whitened image's gradient) summarised by its first moments.
+1. Each frame: the spectrum computed once (cv2's real transform), with the mean removed,
+   and kept on the band of frequencies the weighting uses; a Hann window applied to it
+   (so the image edges do not correlate) as a 3-tap filter in the frequency domain, where
+   it costs far less than another transform, for each window the frame needs; whitened
+   (phase normalisation of the cross-power spectrum is separable into the two frames);
+   and the frame's shift information (outer products of the whitened image's gradient)
+   summarised by its first moments.
 2. Each pair: the weighted, phase-normalised cross-power spectrum
    ``Q = W(f) C(f) / |C(f)|``, ``C = F_b conj(F_a)``, with ``W`` a Gaussian in spatial
    frequency that suppresses the high frequencies where noise, blur and rotation destroy
@@ -134,63 +136,65 @@ def _window(kind: str, h: int, w: int) -> npt.NDArray[np.float32]:
     return np.outer(_window_1d(kind, h), _window_1d(kind, w)).astype(np.float32)
 
 
+#: Each window kind as a cosine series ``w(x) = sum_m a_|m| exp(2 pi i m (x - c) / n)``
+#: peaking at ``c``: ``(a_0, a_1, ...)``. Centred (``c = n/2 - 1/2``) they are
+#: :func:`_window_1d`'s windows exactly.
+_SERIES = {"hann": (0.5, 0.25), "blackman": (0.42, 0.25, 0.04), "none": (1.0,)}
+
+
 @dataclass(frozen=True)
 class _Window:
-    """A separable window ``v[:, None] * u[None, :]`` and its sum of squares."""
+    """A separable window ``v(y) u(x)`` applied in the frequency domain: per axis the taps
+    ``t[m] = a_|m| exp(-2 pi i m c / n)`` of its cosine series (``_SERIES``), so that the
+    windowed spectrum is ``sum_m t[m] F(k - m)``; and the window's sum of squares."""
 
-    v: npt.NDArray[np.float32]
-    u: npt.NDArray[np.float32]
+    tv: npt.NDArray[np.float32]  # (2, 2M + 1): real and imaginary parts
+    tu: npt.NDArray[np.float32]
     sq_sum: float
 
     @staticmethod
-    def of(v: npt.NDArray[np.float32], u: npt.NDArray[np.float32]) -> _Window:
-        return _Window(
-            v,
-            u,
-            float(np.square(v, dtype=np.float64).sum())
-            * float(np.square(u, dtype=np.float64).sum()),
-        )
+    def at(kind: str, h: int, w: int, cv: float, cu: float) -> _Window:
+        """The window of ``kind`` peaking at pixel ``(cu, cv)`` (circularly)."""
+        a = np.array(_SERIES[kind])
+        m = np.arange(-(len(a) - 1), len(a))
+        coef = a[np.abs(m)]
+
+        def taps(c: float, n: int) -> npt.NDArray[np.float32]:
+            t = coef * np.exp(-2j * np.pi * m * c / n)
+            return np.ascontiguousarray(np.stack([t.real, t.imag]), dtype=np.float32)
+
+        # Parseval for a cosine series: sum_x w(x)^2 = n sum_m a_|m|^2.
+        energy = float(np.sum(coef**2))
+        return _Window(taps(cv, h), taps(cu, w), h * energy * w * energy)
 
 
-def _hann_on(n: int, lo: int, hi: int) -> npt.NDArray[np.float32]:
-    """A Hann window over pixels ``lo .. hi - 1`` of ``n`` (zero elsewhere)."""
-    out = np.zeros(n, dtype=np.float32)
-    x = (np.arange(hi - lo) + 0.5) / (hi - lo)
-    out[lo:hi] = np.sin(np.pi * x) ** 2
-    return out
-
-
-def _aligned_pair(geom: _Geometry, p: tuple[int, int]) -> tuple[_Window, _Window, float]:
+def _aligned_pair(geom: _Geometry, p: tuple[int, int]) -> tuple[_Window, _Window]:
     """Windows for a pair whose content moved by about ``p = (pu, pv)`` pixels.
 
-    Frame a's window covers the part of the image whose content is still in view in frame
-    b, and frame b's the same ground, ``p`` further on: both weight the same ground points
-    alike, so the correlation has no pull towards zero shift (a fixed, centred window
-    weights content that moved by ``d`` by ``w(x) w(x + d)``, which biases the peak by
-    0.03-0.15 % of the shift, depending on the texture). Returns the two windows and the
-    covariance inflation of their spectral leakage (:func:`_window_inflation`).
+    Frame a's window is centred on the part of the image whose content is still in view in
+    frame b, and frame b's on the same ground, ``p`` further on: ``w_b(x) = w_a(x - p)``,
+    so both weight the same ground points alike and the correlation has no pull towards
+    zero shift (a fixed, centred window weights content that moved by ``d`` by
+    ``w(x) w(x + d)``, which biases the peak by 0.03-0.15 % of the shift, depending on
+    the texture). The windows are Hann windows of the full frame size, periodic, so that
+    they apply to the frame's one spectrum as 3-tap filters (``_Window``); the strip that
+    enters or leaves the view is where they are close to zero (below 2 % at the paper's
+    21 px per frame).
     """
     hit = geom.aligned.pop(p, None)
     if hit is not None:
         geom.aligned[p] = hit  # most recently used last
         return hit
 
-    def span(n: int, d: int) -> tuple[tuple[int, int], tuple[int, int]]:
-        lo, hi = max(0, -d), n - max(0, d)
-        return (lo, hi), (lo + d, hi + d)
+    def centres(n: int, d: int) -> tuple[float, float]:
+        lo, hi = max(0, -d), n - max(0, d)  # frame a's pixels whose content stays in view
+        c = 0.5 * (lo + hi - 1)
+        return c, c + d
 
-    (au, bu), (av, bv) = span(geom.w, p[0]), span(geom.h, p[1])
-    wa_u, wb_u = _hann_on(geom.w, *au), _hann_on(geom.w, *bu)
-    wa_v, wb_v = _hann_on(geom.h, *av), _hann_on(geom.h, *bv)
-
-    def enbw(x: npt.NDArray[np.float32]) -> float:
-        x64 = np.asarray(x, dtype=np.float64)
-        return float(len(x64) * np.sum(x64 * x64) / np.sum(x64) ** 2)
-
+    (au, bu), (av, bv) = centres(geom.w, p[0]), centres(geom.h, p[1])
     out = (
-        _Window.of(wa_v, wa_u),
-        _Window.of(wb_v, wb_u),
-        enbw(wa_u) * enbw(wa_v) * _COVARIANCE_SCALE,
+        _Window.at(geom.window_kind, geom.h, geom.w, av, au),
+        _Window.at(geom.window_kind, geom.h, geom.w, bv, bu),
     )
     while len(geom.aligned) >= 64:
         geom.aligned.pop(next(iter(geom.aligned)))
@@ -281,37 +285,17 @@ class _Geometry:
     newton: _NewtonConstants
     band_mirror: npt.NDArray[np.intp]  # band row of -fv for each band row, -1 if none
     grad_info: CArray  # grad on the information band
-    col0_re: npt.NDArray[np.intp]  # CCS rows of Re F(v, 0) for the band rows
-    col0_im: npt.NDArray[np.intp]  # ... of Im F(v, 0) (any row where it is zero)
-    col0_sign: npt.NDArray[np.float32]  # 0 where Im is zero, -1 for conj (v > h/2)
-    fast_dft: bool  # even sizes: unpack the band from cv2's real (CCS) transform
+    window_kind: str
+    series: int  # M: the windows' taps run over m = -M .. M
+    fast_dft: bool  # even sizes: the spectrum from cv2's real (packed CCS) transform
     ccs_surface: bool  # even band: the surface's inverse transform from a packed spectrum
     info_band: tuple[int, int]  # rows and columns of the band the information image uses
     candidates: dict[float, tuple[npt.NDArray[np.intp], ...]] = field(default_factory=dict)
-    aligned: dict[tuple[int, int], tuple[_Window, _Window, float]] = field(default_factory=dict)
-
-
-def _ccs_column0(h: int, rows: npt.NDArray[np.intp]) -> dict[str, Any]:
-    """Where cv2's packed (CCS) layout keeps ``F(v, 0)`` for each band row ``v``."""
-    k = h // 2
-    re = np.zeros(len(rows), dtype=np.intp)
-    im = np.zeros(len(rows), dtype=np.intp)
-    sign = np.zeros(len(rows), dtype=np.float32)
-    for j, v in enumerate(rows):
-        a = int(v) if v <= k else h - int(v)  # F(-a, 0) = conj F(a, 0)
-        if a == 0:
-            re[j] = 0
-        elif h % 2 == 0 and a == k:
-            re[j] = h - 1
-        else:
-            re[j], im[j] = 2 * a - 1, 2 * a
-            sign[j] = 1.0 if v <= k else -1.0
-    return {"col0_re": re, "col0_im": im, "col0_sign": sign}
+    aligned: dict[tuple[int, int], tuple[_Window, _Window]] = field(default_factory=dict)
 
 
 def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
     win = _window(window, h, w)
-    win_v, win_u = _window_1d(window, h), _window_1d(window, w)
     rows, cols = _band(h, weight_sigma), _band(w, weight_sigma)
     fu = np.fft.fftfreq(w)[cols]
     fv = np.fft.fftfreq(h)[rows]
@@ -344,7 +328,7 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
     return _Geometry(
         h=h,
         w=w,
-        window=_Window.of(win_v, win_u),
+        window=_Window.at(window, h, w, 0.5 * (h - 1), 0.5 * (w - 1)),
         rows=rows,
         cols=cols,
         sqrt_weight=np.sqrt(weight).astype(np.float32),
@@ -359,8 +343,9 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
         ),
         band_mirror=band_mirror,
         grad_info=np.ascontiguousarray(grad[np.ix_(central(mh, ih), central(mw, iw))]),
-        **_ccs_column0(h, rows),
-        fast_dft=(h % 2 == 0 and w % 2 == 0 and len(cols) // 2 < w // 2),
+        window_kind=window,
+        series=len(_SERIES[window]) - 1,
+        fast_dft=(h % 2 == 0 and w % 2 == 0),
         ccs_surface=(mh % 2 == 0 and mw % 2 == 0),
         info_band=(ih, iw),
     )
@@ -374,10 +359,11 @@ class ShiftTracker:
     """Streaming sub-pixel shift estimation between consecutive frames of one camera.
 
     Feed frames one at a time with :meth:`push`; each returns the shift from the previous
-    frame (``None`` for the first frame and after :meth:`reset`). With ``windows="fixed"``
-    each frame's spectrum is computed once and reused for the next pair; with the default
-    aligned windows, once per pair. One instance is safe to use from several threads (a
-    lock serialises its state), but two trackers in two threads run no faster than in one:
+    frame (``None`` for the first frame and after :meth:`reset`). Each frame is transformed
+    once; with ``windows="fixed"`` its windowed spectrum is reused for the next pair, with
+    the default aligned windows each pair windows it anew. One instance is safe to use from
+    several threads (a lock serialises its state), but two trackers in two threads run no
+    faster than in one:
     the Python between the transforms holds the interpreter lock (use processes, as
     :mod:`visiodometry.pipeline` does).
 
@@ -392,7 +378,7 @@ class ShiftTracker:
         With a predicted shift, the peak is searched within this radius of the prediction
         (and still within ``max_shift_px`` of zero).
     window : {'hann', 'blackman', 'none'}
-        Apodisation window.
+        Apodisation window (periodic, of the frame's size).
     weight_sigma : float
         Standard deviation, in cycles per pixel, of the Gaussian spectral weighting.
     min_quality : float
@@ -407,9 +393,9 @@ class ShiftTracker:
         shift, and is refined once when it was more than ``realign_px`` off). There is
         then no pull of the window towards zero shift, and no model of it is needed: the
         remaining bias is about 0.002 % of the shift, and the scatter on textured ground
-        drops about fivefold. Each frame is transformed once per pair it is in.
-        ``fixed``: one centred window and one transform per frame, reused for both pairs
-        (faster), with the pull removed by a model (:func:`_unshrink`) that leaves a
+        drops about fivefold. Each frame's spectrum is windowed once per pair it is in.
+        ``fixed``: one centred window per frame, reused for both pairs (faster), with the
+        pull removed by a model (:func:`_unshrink`) that leaves a
         texture-dependent bias of up to 0.15 % of the shift.
     realign_px : float
         Largest accepted difference between the aligned windows' offset and the shift.
@@ -454,8 +440,6 @@ class ShiftTracker:
         _window(window, 2, 2)  # validates the name
         if windows not in WINDOWS:
             raise InputError(f"windows: expected 'aligned' or 'fixed', got {windows!r}")
-        if windows == "aligned" and window != "hann":
-            raise InputError("windows='aligned' uses Hann windows; use windows='fixed' for others")
         if not (math.isfinite(realign_px) and realign_px >= 0.5):
             raise InputError(f"realign_px: expected a number >= 0.5 px, got {realign_px!r}")
         self.windows = windows
@@ -470,7 +454,8 @@ class ShiftTracker:
         self._lock = threading.Lock()
         self._geom: _Geometry | None = None
         self._prev: _Spectrum | None = None
-        self._prev_img: tuple[npt.NDArray[Any], float] | None = None
+        self._prev_frame: _Frame | None = None  # aligned windows: the previous transform
+        self._prev_shape: tuple[int, ...] = ()
         self._last_shift: Array | None = None
         self._last_change: Array = np.zeros(2)
 
@@ -478,7 +463,7 @@ class ShiftTracker:
         """Forget the previous frame; the next :meth:`push` returns ``None``."""
         with self._lock:
             self._prev = None
-            self._prev_img = None
+            self._prev_frame = None
             self._last_shift = None
             self._last_change = np.zeros(2)
 
@@ -521,8 +506,8 @@ class ShiftTracker:
                 self._prev.shape
                 if self._prev is not None
                 else None
-                if self._prev_img is None
-                else self._prev_img[0].shape
+                if self._prev_frame is None
+                else self._prev_shape
             )
             if prev_shape is not None and prev_shape != img.shape:
                 raise InputError(
@@ -535,20 +520,21 @@ class ShiftTracker:
                 geom = _geometry(img.shape[0], img.shape[1], self.window, self.weight_sigma)
                 self._geom = geom
             if self.windows == "fixed":
-                spec = _spectrum(_kept(img), geom)
+                spec = _spectrum(_transform(img, geom), geom)
                 prev, self._prev = self._prev, spec
                 if prev is None:
                     return None
                 return _estimate(prev, spec, geom, self, pred)
             # Aligned windows: keep the frame (float, mean removed) for the next pair.
-            prev_img, self._prev_img = self._prev_img, _kept(img)
-            if prev_img is None:
+            prev_frame, self._prev_frame = self._prev_frame, _transform(img, geom)
+            self._prev_shape = img.shape
+            if prev_frame is None:
                 return None
             # The windows follow the shift's recent trend (constant acceleration of the
             # robot), which keeps them within realign_px through starts and stops.
             last = self._last_shift
             guess = pred if pred is not None else None if last is None else last + self._last_change
-            est = _estimate_aligned(prev_img, self._prev_img, geom, self, pred, guess)
+            est = _estimate_aligned(prev_frame, self._prev_frame, geom, self, pred, guess)
             if est.valid:
                 if last is not None:
                     self._last_change = est.shift_px - last
@@ -559,8 +545,8 @@ class ShiftTracker:
 
 
 def _estimate_aligned(
-    a: tuple[npt.NDArray[np.float32], float],
-    b: tuple[npt.NDArray[np.float32], float],
+    a: _Frame,
+    b: _Frame,
     geom: _Geometry,
     opts: ShiftTracker,
     pred: Array | None,
@@ -568,15 +554,15 @@ def _estimate_aligned(
 ) -> ShiftEstimate:
     """:func:`_estimate` with windows aligned on ``guess`` (refined once if far off).
 
-    ``a`` and ``b`` are :func:`_kept` frames.
+    ``a`` and ``b`` are the frames' transforms: a refinement only windows them again.
     """
     p = (0, 0) if guess is None else (round(float(guess[0])), round(float(guess[1])))
     est = _invalid("no estimate")
     for _ in range(2):
-        wa, wb, inflation = _aligned_pair(geom, p)
+        wa, wb = _aligned_pair(geom, p)
         sa = _spectrum(a, geom, wa)
         sb = _spectrum(b, geom, wb)
-        est = _estimate(sa, sb, geom, opts, pred, inflation=inflation)
+        est = _estimate(sa, sb, geom, opts, pred, aligned=True)
         d = est.shift_px
         if not np.all(np.isfinite(d)):
             return est
@@ -610,59 +596,57 @@ def _check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
     return frame
 
 
-def _crop(F: CArray, geom: _Geometry) -> CArray:
-    """The band of ``F`` (FFT order): low rows and columns from both ends, by slicing."""
-    mh, mw = len(geom.rows), len(geom.cols)
-    if mh == geom.h and mw == geom.w:
-        return F
-    th, tw = mh - mh // 2, mw - mw // 2
-    out = np.empty((mh, mw), dtype=np.complex64)
-    out[:th, :tw] = F[:th, :tw]
-    out[:th, tw:] = F[:th, geom.w - mw // 2 :]
-    out[th:, :tw] = F[geom.h - mh // 2 :, :tw]
-    out[th:, tw:] = F[geom.h - mh // 2 :, geom.w - mw // 2 :]
-    return out
+@dataclass(frozen=True)
+class _Frame:
+    """One frame's transform: its unwindowed spectrum around the band (frequency order,
+    ``mh + 2M`` rows from ``-mh // 2 - M`` and ``th + 2M`` columns from ``-M``; the mean
+    removed), from which every window it needs is applied (:func:`_spectrum`)."""
+
+    Ur: npt.NDArray[np.float32]
+    Ui: npt.NDArray[np.float32]
+    mean: float
 
 
-def _kept(img: npt.NDArray[Any]) -> tuple[npt.NDArray[Any], float]:
-    """The frame (a contiguous copy, as the caller may reuse its buffer) and its mean."""
-    import cv2
-
-    # The plain mean is enough: what the window leaks of the remaining mean lands within
-    # its own half-width of DC, where the weighting is zero.
-    return np.array(img, order="C", copy=True), float(cv2.mean(img)[0])
-
-
-def _spectrum(
-    frame: tuple[npt.NDArray[Any], float], geom: _Geometry, window: _Window | None = None
-) -> _Spectrum:
-    """Window, transform and whiten one :func:`_kept` frame, and measure where its
-    information lies. ``window`` is a window for this frame; default the geometry's fixed,
-    centred one.
-
-    The band is unpacked from cv2's real transform (packed CCS layout, much faster than
-    the complex one) for even frame sizes: columns ``u = 1 .. w/2 - 1`` hold ``(Re, Im)``
-    pairs for every row, column 0 holds the packed spectrum of the image's mean column, and
-    negative ``u`` follow from Hermitian symmetry ``F(v, -u) = conj(F(-v, u))``.
-    """
+def _transform(img: npt.NDArray[Any], geom: _Geometry) -> _Frame:
+    """The one transform of a frame (cv2's real transform, packed CCS layout, for even
+    sizes; its complex transform otherwise)."""
     import cv2
 
     from visiodometry import _kernels
 
-    img, mean = frame
-    win = geom.window if window is None else window
+    # The exact mean is removed in the spectrum (F(0, 0) = 0); removing the plain mean
+    # first keeps the float32 transform's rounding down.
+    mean = float(cv2.mean(img)[0])
     g = np.empty((geom.h, geom.w), dtype=np.float32)
-    _kernels.windowed(img, mean, win.v, win.u, g)
+    _kernels.centred(np.ascontiguousarray(img), mean, g)
+    M = geom.series
+    mh, th = len(geom.rows), geom.newton.th
+    Ur = np.empty((mh + 2 * M, th + 2 * M), dtype=np.float32)
+    Ui = np.empty_like(Ur)
+    v0, u0 = -(mh // 2) - M, -M
+    if geom.fast_dft:
+        _kernels.band_from_ccs(cv2.dft(g), v0, u0, Ur, Ui)
+    else:
+        F = cv2.dft(g, flags=cv2.DFT_COMPLEX_OUTPUT).view(np.complex64)[..., 0]
+        _kernels.band_from_complex(np.ascontiguousarray(F), v0, u0, Ur, Ui)
+    return _Frame(Ur, Ui, mean)
+
+
+def _spectrum(frame: _Frame, geom: _Geometry, window: _Window | None = None) -> _Spectrum:
+    """Window and whiten one frame in the frequency domain, and measure where its
+    information lies. ``window`` is a window for this frame; default the geometry's fixed,
+    centred one."""
+    import cv2
+
+    from visiodometry import _kernels
+
+    win = geom.window if window is None else window
     mh, mw = len(geom.rows), len(geom.cols)
     th = geom.newton.th
     X = np.empty((mh, 2 * th), dtype=np.float32)  # the half-plane fu >= 0, (Re, Im) pairs
-    if geom.fast_dft:
-        energy = _kernels.whiten_ccs(
-            cv2.dft(g), geom.rows, geom.col0_re, geom.col0_im, geom.col0_sign, geom.sqrt_w_half, X
-        )
-    else:
-        F = _crop(cv2.dft(g, flags=cv2.DFT_COMPLEX_OUTPUT).view(np.complex64)[..., 0], geom)
-        energy = _kernels.whiten_band(np.ascontiguousarray(F), geom.sqrt_w_half, X)
+    tr = np.empty((frame.Ur.shape[0], th), dtype=np.float32)
+    ti = np.empty_like(tr)
+    energy = _kernels.window_whiten(frame.Ur, frame.Ui, win.tv, win.tu, geom.sqrt_w_half, tr, ti, X)
     # The whitened gradient, d/du in the real part and d/dv in the imaginary part (both
     # spectra are Hermitian): its outer product is the local shift information; its
     # moments (sums of I and of I times the column and row index) locate it.
@@ -685,7 +669,7 @@ def _spectrum(
         ]
     )
     # Parseval: a frame whose windowed deviations stay below 1e-6 of its grey level.
-    floor = geom.h * geom.w * win.sq_sum * (1e-6 * (1.0 + abs(mean))) ** 2
+    floor = geom.h * geom.w * win.sq_sum * (1e-6 * (1.0 + abs(frame.mean))) ** 2
     return _Spectrum(
         X=X, energy=energy, textureless=energy <= floor, shape=(geom.h, geom.w), info=info
     )
@@ -725,10 +709,10 @@ def _estimate(
     opts: ShiftTracker,
     pred: Array | None,
     *,
-    inflation: float | None = None,
+    aligned: bool = False,
 ) -> ShiftEstimate:
-    """The shift between two frames' spectra. ``inflation`` is given for aligned windows,
-    which need no correction for the window's pull (:func:`_unshrink`)."""
+    """The shift between two frames' spectra. Aligned windows need no correction for the
+    window's pull (:func:`_unshrink`)."""
     import cv2
 
     from visiodometry import _kernels
@@ -774,8 +758,8 @@ def _estimate(
     d, H, peak, converged = _newton(Q, geom, d0)
     if not converged:
         return _invalid("sub-pixel fit did not converge at the correlation peak", quality)
-    cov = _sandwich(Q, d, geom, H, inflation)
-    if inflation is None:
+    cov = _sandwich(Q, d, geom, H)
+    if not aligned:
         d = _unshrink(d, H, peak, geom)
     point = _info_point(a.info + b.info)
 
@@ -955,9 +939,7 @@ def _newton_constants(
     )
 
 
-def _sandwich(
-    Q: npt.NDArray[np.float32], d: Array, geom: _Geometry, H: Array, inflation: float | None = None
-) -> Array:
+def _sandwich(Q: npt.NDArray[np.float32], d: Array, geom: _Geometry, H: Array) -> Array:
     """Sandwich covariance ``H^-1 B H^-1`` of the shift from the residual phases.
 
     With residual phases ``r_f = arg P(f) + 2 pi f.d`` the estimate solves
@@ -971,7 +953,7 @@ def _sandwich(
 
     c = geom.newton
     buu, buv, bvv = _kernels.sandwich_sums(Q, c.tfu, c.tfv, c.mirror, float(d[0]), float(d[1]))
-    k = 2.0 * (geom.inflation if inflation is None else inflation)
+    k = 2.0 * geom.inflation
     b00, b01, b11 = k * buu, k * buv, k * bvv
     det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
     i00, i01, i11 = H[1, 1] / det, -H[0, 1] / det, H[0, 0] / det
