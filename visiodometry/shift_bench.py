@@ -173,6 +173,12 @@ def speed(texture: str, *, n_frames: int = 60, repeats: int = 20) -> tuple[float
 
     cv2 gets its frames already converted to float32 and its window made once (it rejects
     uint8); ours gets the raw uint8 frames and converts them itself.
+
+    cv2.phaseCorrelate's rate depends on the allocator's state: on this machine about 1040
+    pairs/s in a process that has not yet freed a large array, 1600-1700 once one has been
+    (glibc then serves cv2's large temporaries from its heap instead of fresh, zeroed
+    pages; our tracker's rate barely changes). Both run in the same state here, and after
+    the imports and :func:`evaluate` it is cv2's fast one: the ratio is the conservative one.
     """
     import cv2
 
