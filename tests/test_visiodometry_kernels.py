@@ -53,10 +53,22 @@ def test_frequency_domain_window_and_whitening_match_numpy(
     ref_u = G[np.ix_(kv % shape[0], ku % shape[1])]
     assert np.abs(frame.Ur + 1j * frame.Ui - ref_u).max() < 1e-5 * np.abs(G).max()
 
-    for window in shifts._aligned_pair(geom, p) if kind == "hann" else (geom.window,):
-        cv = np.angle(window.tv[0, M - 1] + 1j * window.tv[1, M - 1]) * shape[0] / (2 * np.pi)
-        cu = np.angle(window.tu[0, M - 1] + 1j * window.tu[1, M - 1]) * shape[1] / (2 * np.pi)
-        w2 = np.outer(_periodic_window(kind, shape[0], cv), _periodic_window(kind, shape[1], cu))
+    # The windows, by where they must be: the fixed one is the spatial window the fixed
+    # mode always had; frame a's aligned window is centred on its pixels whose content
+    # stays in view (content moves by p), frame b's on the same ground, p further on.
+    h, w = shape
+    fixed = shifts._window(kind, h, w)
+    a_u = 0.5 * (max(0, -p[0]) + w - max(0, p[0]) - 1)
+    a_v = 0.5 * (max(0, -p[1]) + h - max(0, p[1]) - 1)
+    wa, wb = shifts._aligned_pair(geom, p)
+    for window, (cv, cu) in (
+        (geom.window, (0.5 * (h - 1), 0.5 * (w - 1))),
+        (wa, (a_v, a_u)),
+        (wb, (a_v + p[1], a_u + p[0])),
+    ):
+        w2 = np.outer(_periodic_window(kind, h, cv), _periodic_window(kind, w, cu))
+        if window is geom.window:
+            assert np.abs(w2 - fixed).max() < 1e-6
         assert window.sq_sum == pytest.approx(float((w2**2).sum()), rel=1e-9)
         # the transform removed the exact mean (F(0, 0) = 0), then windowed
         S = np.fft.fft2((g - g.mean(dtype=np.float64)) * w2)[np.ix_(geom.rows, geom.cols)]
@@ -139,39 +151,62 @@ def test_correlation_surface_and_information_gradient_match_numpy(size: int) -> 
         assert m[6 + k] == pytest.approx(ry, rel=1e-5)
 
 
-def test_newton_and_sandwich_sums_match_numpy() -> None:
+def test_newton_and_sandwich_sums_match_the_whole_band() -> None:
+    # The kernels sum over the half-plane fu >= 0 with mirror weights; the definitions sum
+    # over the whole (Hermitian) band: S(d) = Re sum_f Q(f) exp(2 pi i f.d) and its
+    # derivatives, and sum_f (Im Q exp(2 pi i f.d))^2 f f^T (the sandwich's B before its
+    # factors).
     _, geom = _frame_and_geometry()
     c = geom.newton
     rng = np.random.default_rng(5)
-    mh, th = len(geom.rows), c.th
-    Qh = (rng.normal(size=(mh, th)) + 1j * rng.normal(size=(mh, th))).astype(np.complex64)
+    mh, mw, th = len(geom.rows), len(geom.cols), c.th
+    spec = np.fft.fft2(rng.normal(size=(mh, mw))) * geom.sqrt_weight  # Hermitian
+    Qh = np.ascontiguousarray(spec[:, :th]).astype(np.complex64)
     Q = np.ascontiguousarray(np.stack([Qh.real, Qh.imag], axis=-1), dtype=np.float32)
+    full = _hermitian_full(Qh, geom.band_mirror, mw)
     d = np.array([3.7, -1.2])
-    fu, fv = c.tfu[None, :], c.tfv[:, None]
-    T = Qh.astype(np.complex128) * np.exp(1j * (fu * d[0] + fv * d[1])) * c.mirror[None, :]
+    fu, fv = geom.tfu[None, :], geom.tfv[:, None]
+    T = full * np.exp(1j * (fu * d[0] + fv * d[1]))
+    assert abs(T.imag.sum()) < 1e-6 * np.abs(T).sum()  # the whole band's sum is real
     expected = [
         T.real.sum(),
-        (T * 1j * fu).real.sum(),
-        (T * 1j * fv).real.sum(),
-        -(T * fu * fu).real.sum(),
-        -(T * fu * fv).real.sum(),
-        -(T * fv * fv).real.sum(),
+        -(T.imag * fu).sum(),
+        -(T.imag * fv).sum(),
+        -(T.real * fu * fu).sum(),
+        -(T.real * fu * fv).sum(),
+        -(T.real * fv * fv).sum(),
     ]
     got = _kernels.newton_sums(Q, c.tfu, c.tfv, c.mirror, *d)
     assert np.allclose(got, expected, rtol=1e-5, atol=1e-6 * np.abs(expected).max())
-    s2 = (T.imag / c.mirror[None, :]) ** 2 * c.mirror[None, :]
-    expected_b = [(s2 * fu * fu).sum(), (s2 * fu * fv).sum(), (s2 * fv * fv).sum()]
+    s2 = T.imag**2
+    expected_b = [(s2 * x * y).sum() for x, y in ((fu, fu), (fu, fv), (fv, fv))]
     got_b = _kernels.sandwich_sums(Q, c.tfu, c.tfv, c.mirror, *d)
     assert np.allclose(got_b, expected_b, rtol=1e-5)
 
 
 @pytest.mark.parametrize(
+    ("dtype", "offset"),
+    [(np.uint8, 0), (np.uint16, 0), (np.int16, -128), (np.float32, 0.0), (np.float64, 1e7)],
+)
+def test_centring_of_every_frame_type(dtype: type, offset: float) -> None:
+    img = (synthetic.texture("grass")[:64, :80] + offset).astype(dtype)
+    mean = float(img.mean(dtype=np.float64))
+    out = np.empty(img.shape, np.float32)
+    ro = img.copy()
+    ro.setflags(write=False)
+    _kernels.centred(ro, mean, out)
+    assert np.abs(out - (img.astype(np.float64) - mean)).max() < 1e-4
+
+
+@pytest.mark.parametrize(
     ("size", "sigma"),
-    [((150, 150), 0.07), ((101, 101), 0.2)],
+    [((150, 150), 0.07), ((101, 101), 0.2), ((64, 150), 0.07)],
 )
 def test_odd_bands_give_the_same_shift_accuracy(size: tuple[int, int], sigma: float) -> None:
-    # Band sizes the packed inverse transform cannot take (75 of 150 px; the whole odd
-    # frame at a wide weighting) go through the Hermitian band instead.
+    # Band sizes the packed inverse transform cannot take (75 of 150 px, with 32 of 64 px
+    # across in the last case; the whole odd frame at a wide weighting) go through the
+    # Hermitian band instead, as accurate as an even band (0.05 px is the limit the
+    # photo tests use).
     ground = synthetic.texture("gravel")
     s = np.array([2.4, -1.7])
     a = synthetic.render_frame(ground, centre_px=(255.5, 255.5), angle_rad=0.0, size_px=size)

@@ -208,6 +208,35 @@ def test_aligned_windows_remove_the_pull_towards_zero() -> None:
     assert np.std(errs["aligned"]) < np.std(errs["fixed"])
 
 
+def test_read_only_and_offset_frames_give_the_same_shift() -> None:
+    # A frame may be a view of a read-only buffer (np.frombuffer, a read-only memory map);
+    # a float frame may sit on a large offset (the mean is removed in float64).
+    a, b = render_pair(PairSpec("gravel", (4.2, -2.6), noise_dn=1.0))
+    for windows in ("aligned", "fixed"):
+        ref = estimate_shift(a, b, windows=windows).shift_px
+        ro = [np.frombuffer(x.tobytes(), np.uint8).reshape(x.shape) for x in (a, b)]
+        assert not ro[0].flags.writeable
+        assert np.array_equal(estimate_shift(*ro, windows=windows).shift_px, ref)
+        off = [x.astype(np.float64) + 1e7 for x in (a, b)]
+        assert np.allclose(estimate_shift(*off, windows=windows).shift_px, ref, atol=1e-4)
+    # the paper's method takes float frames too
+    as_float = paper_integer_shift(a.astype(np.float64), b.astype(np.float64))
+    assert np.array_equal(as_float, paper_integer_shift(a, b))
+    assert np.abs(as_float - (4.2, -2.6)).max() <= 1
+
+
+@pytest.mark.parametrize("window", ["blackman", "none"])
+def test_aligned_windows_of_other_kinds(window: str) -> None:
+    # Any window kind applies in the frequency domain; aligned, a Blackman window is as
+    # accurate as Hann, and even no window at all stays within a tenth of a pixel.
+    for k, shift in enumerate([(6.3, -2.2), (-11.5, 4.75), (0.4, 14.2)]):
+        spec = PairSpec("grass", shift, noise_dn=1.0, seed=k)
+        est = estimate_shift(*render_pair(spec), window=window)
+        assert est.valid
+        err = np.abs(est.shift_px - true_shift_at(spec, est.point_px)).max()
+        assert err < (0.02 if window == "blackman" else 0.1), (shift, err)
+
+
 def test_dtypes_give_the_same_shift() -> None:
     a, b = render_pair(PairSpec("grass", (3.3, 1.1), noise_dn=1.0))
     ref = estimate_shift(a, b).shift_px
@@ -284,6 +313,8 @@ def test_frames_of_different_size_raise() -> None:
         (np.zeros((8, 8), np.uint8), "at least"),
         (np.full((32, 32), np.nan), "NaN"),
         (np.full((32, 32), np.inf, np.float32), "NaN or infinite"),
+        (np.full((32, 32), 2e30), "within"),
+        (np.full((32, 32), -1e35, np.float32), "within"),
         (np.zeros((32, 32), complex), "uint8, uint16 or float"),
         (np.zeros((32, 32), dtype=object), "uint8, uint16 or float"),
         ("not an image", "2-D"),

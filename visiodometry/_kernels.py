@@ -7,7 +7,8 @@ spectrum and Newton's sums. The transforms themselves stay in OpenCV. Compiled o
 machine (numba caches the machine code next to this file) with explicit signatures, so
 importing this module loads them and no call ever compiles.
 
-Sums accumulate in float64; array elements stay float32 / complex64 as in the transforms.
+Long sums accumulate in float64 (short ones, over a row or three taps, in float32); array
+elements stay float32 / complex64 as in the transforms.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ _FAST = {"nsz", "arcp", "contract", "reassoc"}
 
 def _jit(signatures: Any) -> Any:
     """Compiled ahead of the first call for exactly ``signatures``, cached on disk, and
-    free of the interpreter lock (two cameras' trackers may run in two threads)."""
+    free of the interpreter lock while they run."""
     return nb.njit(
         signatures, cache=True, nogil=True, error_model="numpy", boundscheck=False, fastmath=_FAST
     )
@@ -38,21 +39,22 @@ _f64_1d = nb.float64[::1]
 _i_1d = nb.intp[::1]
 
 
-@_jit(
-    [
-        nb.void(nb.uint8[:, ::1], nb.float64, _f32_2d),
-        nb.void(nb.uint16[:, ::1], nb.float64, _f32_2d),
-        nb.void(nb.int16[:, ::1], nb.float64, _f32_2d),
-        nb.void(nb.float32[:, ::1], nb.float64, _f32_2d),
-        nb.void(nb.float64[:, ::1], nb.float64, _f32_2d),
+def _frame_types() -> list[Any]:
+    """The frame types the tracker passes on (read-only arrays too: a frame may be a view
+    of a read-only buffer)."""
+    return [
+        nb.void(nb.types.Array(t, 2, "C", readonly=True), nb.float64, _f32_2d)
+        for t in (nb.uint8, nb.uint16, nb.int16, nb.float32, nb.float64)
     ]
-)
+
+
+@_jit(_frame_types())
 def centred(img, mean, out):  # type: ignore[no-untyped-def]
-    """``out = img - mean`` as float32, in one pass."""
-    m = np.float32(mean)
+    """``out = img - mean`` as float32, in one pass (the difference taken in float64, so a
+    large offset costs no precision)."""
     for y in range(img.shape[0]):
         for x in range(img.shape[1]):
-            out[y, x] = np.float32(img[y, x]) - m
+            out[y, x] = np.float32(np.float64(img[y, x]) - mean)
 
 
 @_jit(nb.void(_f32_2d, _i_1d, nb.intp, _c64_2d, nb.float32[:, :, ::1]))
@@ -337,7 +339,7 @@ def window_whiten(Ur, Ui, taps_v, taps_u, sqrt_weight, tr, ti, Xh):  # type: ign
     (Hann: ``a_0 = 1/2``, ``a_1 = 1/4``), so ``S(k) = sum_m t[m] F(k - m)`` per axis with
     the taps ``t[m] = a_|m| exp(-2 pi i m c / n)`` (``taps_*``: real and imaginary rows,
     index ``m + M``). ``Ur + i Ui`` is :func:`band_from_ccs`'s unwindowed spectrum, rows
-    from ``-mh // 2 - M``, columns from ``-M``; ``tr``, ``ti`` scratch of its rows by
+    from ``-(mh // 2) - M``, columns from ``-M``; ``tr``, ``ti`` scratch of its rows by
     ``th``.
     """
     mh = Xh.shape[0]

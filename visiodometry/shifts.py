@@ -5,9 +5,10 @@ normalised phase correlation (Kuglin and Hines, 1975) to the nearest pixel. This
 keeps the method and makes it sub-pixel, honest about its uncertainty and robust:
 
 1. Each frame: the spectrum computed once (cv2's real transform), with the mean removed,
-   and kept on the band of frequencies the weighting uses; a Hann window applied to it
-   (so the image edges do not correlate) as a 3-tap filter in the frequency domain, where
-   it costs far less than another transform, for each window the frame needs; whitened
+   and kept on the band of frequencies the weighting uses; a window (Hann by default, so
+   the image edges do not correlate) applied to it in the frequency domain, where a
+   periodic window is a short filter (3 taps for Hann) that costs far less than another
+   transform, for each window the frame needs; whitened
    (phase normalisation of the cross-power spectrum is separable into the two frames);
    and the frame's shift information (outer products of the whitened image's gradient)
    summarised by its first moments.
@@ -52,6 +53,9 @@ Array = npt.NDArray[np.float64]
 CArray = npt.NDArray[np.complex64]
 
 _MIN_SIZE = 16
+#: Largest accepted magnitude of a float pixel: a float32 transform of a frame sums up to
+#: millions of them.
+_MAX_GREY = 1e30
 #: Pixel types passed to cv2 as they are; others are converted to float32 first.
 _CV_TYPES: frozenset[np.dtype[Any]] = frozenset(
     np.dtype(t) for t in (np.uint8, np.uint16, np.int16, np.float32, np.float64)
@@ -176,10 +180,11 @@ def _aligned_pair(geom: _Geometry, p: tuple[int, int]) -> tuple[_Window, _Window
     so both weight the same ground points alike and the correlation has no pull towards
     zero shift (a fixed, centred window weights content that moved by ``d`` by
     ``w(x) w(x + d)``, which biases the peak by 0.03-0.15 % of the shift, depending on
-    the texture). The windows are Hann windows of the full frame size, periodic, so that
-    they apply to the frame's one spectrum as 3-tap filters (``_Window``); the strip that
-    enters or leaves the view is where they are close to zero (below 2 % at the paper's
-    21 px per frame).
+    the texture). The windows are of the tracker's kind (Hann by default), of the full
+    frame size and periodic, so that they apply to the frame's one spectrum as short
+    filters (``_Window``; 3 taps for Hann); the strip that enters or leaves the view is
+    where they are close to zero (a Hann window stays below 2 % there at the paper's 21 px
+    per frame).
     """
     hit = geom.aligned.pop(p, None)
     if hit is not None:
@@ -475,7 +480,8 @@ class ShiftTracker:
         Parameters
         ----------
         frame : array, 2-D
-            uint8, uint16 or float grey levels, the same size as the previous frame.
+            uint8, uint16, int16 or float grey levels (other numeric types are converted
+            to float32), the same size as the previous frame.
         predicted_shift_px : array (2,), optional
             Expected shift (e.g. from wheel odometry or the previous step); the peak is then
             searched within ``search_radius_px`` of it. Useful on periodic ground whose
@@ -484,10 +490,10 @@ class ShiftTracker:
         Raises
         ------
         InputError
-            If the frame is not a 2-D numeric array of at least 16x16 pixels, holds NaN or
-            infinity, or differs in size from the previous frame (call :meth:`reset` first
-            to change size), or if the prediction is not two finite numbers. The tracker's
-            state is unchanged by a rejected frame.
+            If the frame is not a 2-D numeric array of at least 16x16 pixels, holds NaN,
+            infinity or magnitudes over 1e30, or differs in size from the previous frame
+            (call :meth:`reset` first to change size), or if the prediction is not two
+            finite numbers. The tracker's state is unchanged by a rejected frame.
         """
         img = _check_frame(frame)
         pred = None
@@ -525,7 +531,7 @@ class ShiftTracker:
                 if prev is None:
                     return None
                 return _estimate(prev, spec, geom, self, pred)
-            # Aligned windows: keep the frame (float, mean removed) for the next pair.
+            # Aligned windows: keep the transform for the next pair.
             prev_frame, self._prev_frame = self._prev_frame, _transform(img, geom)
             self._prev_shape = img.shape
             if prev_frame is None:
@@ -590,17 +596,26 @@ def _check_frame(frame: npt.ArrayLike) -> npt.NDArray[Any]:
         raise InputError(f"frame: expected uint8, uint16 or float pixels, got {frame.dtype}")
     if frame.dtype not in _CV_TYPES:
         frame = np.asarray(frame, dtype=np.float32)
-    if frame.dtype.kind == "f" and not math.isfinite(float(frame.sum(dtype=np.float64))):
-        # NaN or infinity anywhere makes the sum non-finite (so does overflow near 1e308).
-        raise InputError("frame: NaN or infinite pixel values; expected finite grey levels")
+    if frame.dtype.kind == "f":
+        import cv2
+
+        if not math.isfinite(float(frame.sum(dtype=np.float64))):
+            # NaN or infinity anywhere makes the sum non-finite (so does overflow near 1e308).
+            raise InputError("frame: NaN or infinite pixel values; expected finite grey levels")
+        lo, hi, _, _ = cv2.minMaxLoc(frame)
+        if max(-lo, hi) > _MAX_GREY:
+            raise InputError(
+                f"frame: pixel values up to {max(-lo, hi):.3g}; expected grey levels within "
+                f"+-{_MAX_GREY:g} (the transforms are float32)"
+            )
     return frame
 
 
 @dataclass(frozen=True)
 class _Frame:
     """One frame's transform: its unwindowed spectrum around the band (frequency order,
-    ``mh + 2M`` rows from ``-mh // 2 - M`` and ``th + 2M`` columns from ``-M``; the mean
-    removed), from which every window it needs is applied (:func:`_spectrum`)."""
+    ``mh + 2M`` rows from ``-(mh // 2) - M`` and ``th + 2M`` columns from ``-M``; the mean
+    removed), to which every window it needs is applied (:func:`_spectrum`)."""
 
     Ur: npt.NDArray[np.float32]
     Ui: npt.NDArray[np.float32]
@@ -989,8 +1004,8 @@ def paper_integer_shift(frame_a: npt.ArrayLike, frame_b: npt.ArrayLike) -> Array
     """
     import cv2
 
-    a = _check_frame(frame_a)
-    b = _check_frame(frame_b)
+    a = np.asarray(_check_frame(frame_a), dtype=np.float32)
+    b = np.asarray(_check_frame(frame_b), dtype=np.float32)
     if a.shape != b.shape:
         raise InputError(f"frame_b: size {b.shape} differs from frame_a's {a.shape}")
     Fa = cv2.dft(a - np.float32(a.mean()), flags=cv2.DFT_COMPLEX_OUTPUT).view(np.complex64)
