@@ -203,18 +203,25 @@ def everything(path: Path) -> dict[str, Any]:
     return out
 
 
+def read_both_ways(path: Path, monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
+    """:func:`everything`, read directly; asserts it is what rosbags reads."""
+    direct = everything(path)
+    assert direct.pop("direct") == "open"
+    monkeypatch.setattr(recording, "_DIRECT", False)
+    slow = everything(path)
+    slow.pop("direct")
+    monkeypatch.setattr(recording, "_DIRECT", True)
+    assert direct == slow
+    return direct
+
+
 @pytest.mark.parametrize("fmt", BAG_FORMATS)
 def test_direct_reading_is_the_rosbags_reading(
     tmp_path: Path, fmt: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     path = target(tmp_path, fmt)
     write_bag(path, fmt, messy_items(fmt))
-    direct = everything(path)
-    assert direct.pop("direct") == "open"
-    monkeypatch.setattr(recording, "_DIRECT", False)
-    slow = everything(path)
-    slow.pop("direct")
-    assert direct == slow
+    direct = read_both_ways(path, monkeypatch)
     # the irregularities are there to be matched
     counts = direct["warnings"][0]
     assert counts["NaN wheel angle"] == 1 and counts["missing wheel joint"] == 1
@@ -622,13 +629,7 @@ def test_split_rosbag2_reads_as_one_recording(
     split = target(tmp_path, fmt, "split")
     write_split_bag(split, fmt, items)
     assert len(list(split.glob("split_*"))) == 2
-    direct = everything(split)
-    assert direct.pop("direct") == "open"
-    monkeypatch.setattr(recording, "_DIRECT", False)
-    slow = everything(split)
-    slow.pop("direct")
-    assert direct == slow
-    monkeypatch.setattr(recording, "_DIRECT", True)
+    direct = read_both_ways(split, monkeypatch)
     want = everything(whole)
     want.pop("direct")
     for got in (direct, want):

@@ -57,7 +57,15 @@ def test_frequency_domain_window_and_whitening_match_numpy(
     # mode always had; frame a's aligned window is centred on its pixels whose content
     # stays in view (content moves by p), frame b's on the same ground, p further on.
     h, w = shape
-    fixed = shifts._window(kind, h, w)
+
+    def spatial(n: int) -> np.ndarray:  # the windows by their textbook formulas
+        x = (np.arange(n) + 0.5) / n
+        if kind == "hann":
+            return np.sin(np.pi * x) ** 2
+        return 0.42 - 0.5 * np.cos(2 * np.pi * x) + 0.08 * np.cos(4 * np.pi * x)
+
+    fixed = np.outer(spatial(h), spatial(w))
+    assert np.abs(shifts._window(kind, h, w) - fixed).max() < 1e-6
     a_u = 0.5 * (max(0, -p[0]) + w - max(0, p[0]) - 1)
     a_v = 0.5 * (max(0, -p[1]) + h - max(0, p[1]) - 1)
     wa, wb = shifts._aligned_pair(geom, p)

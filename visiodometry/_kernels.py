@@ -174,6 +174,17 @@ def hermitian_band(Q, mirror, out):  # type: ignore[no-untyped-def]
                 out[j, c, 1] = 0.0
 
 
+@nb.njit(inline="always")
+def _phases(d, f, weight):  # type: ignore[no-untyped-def]
+    """``weight exp(i d f)`` as its real and imaginary parts."""
+    re = np.empty(f.shape[0])
+    im = np.empty(f.shape[0])
+    for k in range(f.shape[0]):
+        re[k] = math.cos(d * f[k]) * weight[k]
+        im[k] = math.sin(d * f[k]) * weight[k]
+    return re, im
+
+
 @_jit(nb.float64[::1](nb.float32[:, :, ::1], _f64_1d, _f64_1d, _f64_1d, nb.float64, nb.float64))
 def newton_sums(Q, tfu, tfv, mirror, du, dv):  # type: ignore[no-untyped-def]
     """Value, gradient and Hessian of ``S(d) = Re sum_f Q(f) exp(2 pi i f.d)`` over the
@@ -186,11 +197,7 @@ def newton_sums(Q, tfu, tfv, mirror, du, dv):  # type: ignore[no-untyped-def]
     ``exp(2 pi i fv dv)``.
     """
     th = tfu.shape[0]
-    er = np.empty(th)
-    ei = np.empty(th)
-    for k in range(th):
-        er[k] = math.cos(du * tfu[k]) * mirror[k]
-        ei[k] = math.sin(du * tfu[k]) * mirror[k]
+    er, ei = _phases(du, tfu, mirror)
     out = np.zeros(6)
     for j in range(Q.shape[0]):
         a0r = 0.0
@@ -232,11 +239,7 @@ def sandwich_sums(Q, tfu, tfv, mirror, du, dv):  # type: ignore[no-untyped-def]
     """``(B_uu, B_uv, B_vv)``: ``B_xy = sum mirror (2 pi fx)(2 pi fy) s^2`` over the
     half-plane, with the residual ``s = Im Q exp(2 pi i f.d)`` (see ``shifts._sandwich``)."""
     th = tfu.shape[0]
-    er = np.empty(th)
-    ei = np.empty(th)
-    for k in range(th):
-        er[k] = math.cos(du * tfu[k])
-        ei[k] = math.sin(du * tfu[k])
+    er, ei = _phases(du, tfu, np.ones(th))
     out = np.zeros(3)
     for j in range(Q.shape[0]):
         fv = tfv[j]

@@ -8,10 +8,10 @@ keeps the method and makes it sub-pixel, honest about its uncertainty and robust
    and kept on the band of frequencies the weighting uses; a window (Hann by default, so
    the image edges do not correlate) applied to it in the frequency domain, where a
    periodic window is a short filter (3 taps for Hann) that costs far less than another
-   transform, for each window the frame needs; whitened
-   (phase normalisation of the cross-power spectrum is separable into the two frames);
-   and the frame's shift information (outer products of the whitened image's gradient)
-   summarised by its first moments.
+   transform, for each window the frame needs; whitened (phase normalisation of the
+   cross-power spectrum is separable into the two frames); and the frame's shift
+   information (outer products of the whitened image's gradient) summarised by its first
+   moments.
 2. Each pair: the weighted, phase-normalised cross-power spectrum
    ``Q = W(f) C(f) / |C(f)|``, ``C = F_b conj(F_a)``, with ``W`` a Gaussian in spatial
    frequency that suppresses the high frequencies where noise, blur and rotation destroy
@@ -116,34 +116,35 @@ class _Spectrum:
     X: npt.NDArray[np.float32]  # sqrt(W) F / |F| on the half-plane fu >= 0, (Re, Im) pairs
     energy: float  # spectral energy of the windowed zero-mean frame in the band
     textureless: bool  # below a millionth of the grey level everywhere
-    shape: tuple[int, int]
     info: Array  # (7,) moments of the frame's shift information, see _spectrum
 
 
-def _window_1d(kind: str, n: int) -> npt.NDArray[np.float32]:
-    """One axis of the separable apodisation window."""
+#: Each window kind as a cosine series ``w(x) = sum_m a_|m| exp(2 pi i m (x - c) / n)``
+#: peaking at ``c``: ``(a_0, a_1, ...)``. Centred (``c = n/2 - 1/2``) Hann is
+#: ``sin^2(pi (x + 1/2) / n)`` and Blackman ``0.42 - 0.5 cos(2 pi x') + 0.08 cos(4 pi x')``
+#: with ``x' = (x + 1/2) / n``.
+_SERIES = {"hann": (0.5, 0.25), "blackman": (0.42, 0.25, 0.04), "none": (1.0,)}
 
-    def one(n: int) -> Array:
-        x = (np.arange(n) + 0.5) / n
-        if kind == "hann":
-            return np.asarray(np.sin(np.pi * x) ** 2)
-        if kind == "blackman":
-            return np.asarray(0.42 - 0.5 * np.cos(2 * np.pi * x) + 0.08 * np.cos(4 * np.pi * x))
-        if kind == "none":
-            return np.ones(n)
-        raise InputError(f"window: expected 'hann', 'blackman' or 'none', got {kind!r}")
 
-    return one(n).astype(np.float32)
+def _series(kind: str) -> tuple[float, ...]:
+    try:
+        return _SERIES[kind]
+    except KeyError:
+        raise InputError(f"window: expected 'hann', 'blackman' or 'none', got {kind!r}") from None
 
 
 def _window(kind: str, h: int, w: int) -> npt.NDArray[np.float32]:
-    return np.outer(_window_1d(kind, h), _window_1d(kind, w)).astype(np.float32)
+    """The centred spatial window of ``kind``, its cosine series evaluated on the pixels."""
 
+    def one(n: int) -> Array:
+        a = _series(kind)
+        theta = 2.0 * np.pi * (np.arange(n) - 0.5 * (n - 1)) / n
+        w = np.full(n, a[0])
+        for m in range(1, len(a)):
+            w += 2.0 * a[m] * np.cos(m * theta)
+        return w
 
-#: Each window kind as a cosine series ``w(x) = sum_m a_|m| exp(2 pi i m (x - c) / n)``
-#: peaking at ``c``: ``(a_0, a_1, ...)``. Centred (``c = n/2 - 1/2``) they are
-#: :func:`_window_1d`'s windows exactly.
-_SERIES = {"hann": (0.5, 0.25), "blackman": (0.42, 0.25, 0.04), "none": (1.0,)}
+    return np.outer(one(h), one(w)).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -159,7 +160,7 @@ class _Window:
     @staticmethod
     def at(kind: str, h: int, w: int, cv: float, cu: float) -> _Window:
         """The window of ``kind`` peaking at pixel ``(cu, cv)`` (circularly)."""
-        a = np.array(_SERIES[kind])
+        a = np.array(_series(kind))
         m = np.arange(-(len(a) - 1), len(a))
         coef = a[np.abs(m)]
 
@@ -349,7 +350,7 @@ def _geometry(h: int, w: int, window: str, weight_sigma: float) -> _Geometry:
         band_mirror=band_mirror,
         grad_info=np.ascontiguousarray(grad[np.ix_(central(mh, ih), central(mw, iw))]),
         window_kind=window,
-        series=len(_SERIES[window]) - 1,
+        series=len(_series(window)) - 1,
         fast_dft=(h % 2 == 0 and w % 2 == 0),
         ccs_surface=(mh % 2 == 0 and mw % 2 == 0),
         info_band=(ih, iw),
@@ -368,9 +369,8 @@ class ShiftTracker:
     once; with ``windows="fixed"`` its windowed spectrum is reused for the next pair, with
     the default aligned windows each pair windows it anew. One instance is safe to use from
     several threads (a lock serialises its state), but two trackers in two threads run no
-    faster than in one:
-    the Python between the transforms holds the interpreter lock (use processes, as
-    :mod:`visiodometry.pipeline` does).
+    faster than in one: the Python between the transforms holds the interpreter lock (use
+    processes, as :mod:`visiodometry.pipeline` does).
 
     Parameters
     ----------
@@ -397,11 +397,11 @@ class ShiftTracker:
         predicted shift on; the prediction is ``predicted_shift_px``, else the previous
         shift, and is refined once when it was more than ``realign_px`` off). There is
         then no pull of the window towards zero shift, and no model of it is needed: the
-        remaining bias is about 0.002 % of the shift, and the scatter on textured ground
-        drops about fivefold. Each frame's spectrum is windowed once per pair it is in.
+        remaining bias is within 0.01 % of the shift, and the scatter on textured ground
+        drops three- to sixfold. Each frame's spectrum is windowed once per pair it is in.
         ``fixed``: one centred window per frame, reused for both pairs (faster), with the
-        pull removed by a model (:func:`_unshrink`) that leaves a
-        texture-dependent bias of up to 0.15 % of the shift.
+        pull removed by a model (:func:`_unshrink`) that leaves a texture-dependent bias
+        of up to 0.15 % of the shift.
     realign_px : float
         Largest accepted difference between the aligned windows' offset and the shift.
 
@@ -460,7 +460,7 @@ class ShiftTracker:
         self._geom: _Geometry | None = None
         self._prev: _Spectrum | None = None
         self._prev_frame: _Frame | None = None  # aligned windows: the previous transform
-        self._prev_shape: tuple[int, ...] = ()
+        self._shape: tuple[int, ...] | None = None  # the previous frame's, if one is kept
         self._last_shift: Array | None = None
         self._last_change: Array = np.zeros(2)
 
@@ -469,6 +469,7 @@ class ShiftTracker:
         with self._lock:
             self._prev = None
             self._prev_frame = None
+            self._shape = None
             self._last_shift = None
             self._last_change = np.zeros(2)
 
@@ -508,13 +509,7 @@ class ShiftTracker:
                     f"got {predicted_shift_px!r}"
                 )
         with self._lock:
-            prev_shape = (
-                self._prev.shape
-                if self._prev is not None
-                else None
-                if self._prev_frame is None
-                else self._prev_shape
-            )
+            prev_shape = self._shape
             if prev_shape is not None and prev_shape != img.shape:
                 raise InputError(
                     f"frame: size {img.shape[1]}x{img.shape[0]} differs from the previous "
@@ -525,6 +520,7 @@ class ShiftTracker:
             if geom is None or (geom.h, geom.w) != img.shape:
                 geom = _geometry(img.shape[0], img.shape[1], self.window, self.weight_sigma)
                 self._geom = geom
+            self._shape = img.shape
             if self.windows == "fixed":
                 spec = _spectrum(_transform(img, geom), geom)
                 prev, self._prev = self._prev, spec
@@ -533,7 +529,6 @@ class ShiftTracker:
                 return _estimate(prev, spec, geom, self, pred)
             # Aligned windows: keep the transform for the next pair.
             prev_frame, self._prev_frame = self._prev_frame, _transform(img, geom)
-            self._prev_shape = img.shape
             if prev_frame is None:
                 return None
             # The windows follow the shift's recent trend (constant acceleration of the
@@ -685,9 +680,7 @@ def _spectrum(frame: _Frame, geom: _Geometry, window: _Window | None = None) -> 
     )
     # Parseval: a frame whose windowed deviations stay below 1e-6 of its grey level.
     floor = geom.h * geom.w * win.sq_sum * (1e-6 * (1.0 + abs(frame.mean))) ** 2
-    return _Spectrum(
-        X=X, energy=energy, textureless=energy <= floor, shape=(geom.h, geom.w), info=info
-    )
+    return _Spectrum(X=X, energy=energy, textureless=energy <= floor, info=info)
 
 
 def _info_point(info: Array) -> Array:
