@@ -78,7 +78,9 @@ def _robust_sigma(values: Array) -> float:
     return float(1.4826 * np.median(np.abs(values - np.median(values))))
 
 
-def _select(manoeuvres: Sequence[Manoeuvre], kind: str, good: npt.NDArray[np.bool_]) -> Array:
+def _select(
+    manoeuvres: Sequence[Manoeuvre], kind: str, good: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.int64]:
     idx = [np.arange(m.start, m.stop) for m in manoeuvres if m.kind == kind]
     rows = np.concatenate(idx) if idx else np.zeros(0, dtype=np.int64)
     return rows[good[rows]].astype(np.int64)

@@ -19,7 +19,8 @@ _SMALL = 1e-4
 def wrap_angle(angle_rad: npt.ArrayLike) -> Array:
     """Wrap angles to ``[-pi, pi)``."""
     a = np.asarray(angle_rad, dtype=float)
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+    wrapped: Array = (a + np.pi) % (2.0 * np.pi) - np.pi
+    return wrapped
 
 
 def rot2(angle_rad: float) -> Array:

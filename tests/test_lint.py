@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -23,10 +24,14 @@ def _tool(name: str) -> list[str]:
 
 
 def test_ruff_clean() -> None:
-    out = subprocess.run([*_tool("ruff"), "check", "."], cwd=ROOT, capture_output=True, text=True)
+    out = subprocess.run(
+        [*_tool("ruff"), "check", "--no-cache", "."], cwd=ROOT, capture_output=True, text=True
+    )
     assert out.returncode == 0, out.stdout + out.stderr
 
 
 def test_mypy_clean() -> None:
-    out = subprocess.run([*_tool("mypy")], cwd=ROOT, capture_output=True, text=True)
+    out = subprocess.run(
+        [*_tool("mypy"), "--cache-dir", os.devnull], cwd=ROOT, capture_output=True, text=True
+    )
     assert out.returncode == 0, out.stdout + out.stderr

@@ -131,7 +131,8 @@ def _filtered_noise(
 
 def _band_limit(f: np.ndarray, nyquist_cpm: float) -> np.ndarray:
     """A smooth low-pass that is ~1e-3 at the camera's Nyquist frequency."""
-    return np.exp(-((f / (0.38 * nyquist_cpm)) ** 2))
+    gain: np.ndarray = np.exp(-((f / (0.38 * nyquist_cpm)) ** 2))
+    return gain
 
 
 def _carpet_source(rng: np.random.Generator, size: int, texel_m: float) -> FloatImage:
