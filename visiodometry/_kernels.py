@@ -4,8 +4,12 @@ Each kernel fuses what would otherwise be a chain of whole-array numpy operation
 frequency band (each a pass over memory with its own temporary): windowing, unpacking
 OpenCV's packed real spectrum, whitening, the information image's moments, the cross-power
 spectrum and Newton's sums. The transforms themselves stay in OpenCV. Compiled once per
-machine (numba caches the machine code next to this file) with explicit signatures, so
-importing this module loads them and no call ever compiles.
+machine with explicit signatures, so importing this module loads them and no call ever
+compiles. The machine code is cached in the user's cache folder
+(``$XDG_CACHE_HOME/visiodometry/numba``, by default ``~/.cache/visiodometry/numba``), not next
+to this file, which in an editable install is inside the source checkout; ``NUMBA_CACHE_DIR``,
+when set, takes precedence as numba documents, and where neither is writable numba falls back
+to its own default.
 
 Long sums accumulate in float64 (short ones, over a row or three taps, in float32); array
 elements stay float32 / complex64 as in the transforms.
@@ -14,10 +18,24 @@ elements stay float32 / complex64 as in the transforms.
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import numba as nb
 import numpy as np
+
+
+def _user_cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "visiodometry", "numba")
+
+
+# numba picks a function's cache folder when it is decorated: set ours for this module's
+# kernels only, and give numba's setting back at the end of the module.
+# (numba's config attributes are set at run time: getattr/setattr keep the type checker quiet)
+_CACHE_DIR_BEFORE = getattr(nb.config, "CACHE_DIR", "")
+if not _CACHE_DIR_BEFORE:
+    setattr(nb.config, "CACHE_DIR", _user_cache_dir())  # noqa: B010
 
 # Reassociation lets LLVM vectorise the reductions; no "nnan"/"ninf": inputs are checked
 # finite, but these flags must never turn a NaN test into a no-op.
@@ -414,3 +432,6 @@ def window_whiten(Ur, Ui, taps_v, taps_u, sqrt_weight, tr, ti, Xh):  # type: ign
         im0 = np.float64(si[0])
         energy += 2.0 * row - (re0 * re0 + im0 * im0)
     return energy
+
+
+setattr(nb.config, "CACHE_DIR", _CACHE_DIR_BEFORE)  # noqa: B010
