@@ -48,8 +48,12 @@ _UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
-    """Rotation about z (rad) of a unit quaternion: the planar heading of a 3-D orientation."""
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    """Rotation about z (rad) of a quaternion: the planar heading of a 3-D orientation.
+
+    The quaternion need not be of unit length (a file's rounded digits): the formula is
+    homogeneous, the heading of the normalised quaternion, as evo reads it.
+    """
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
 def quaternion_from_yaw(theta_rad: float) -> tuple[float, float, float, float]:
