@@ -9,16 +9,46 @@ poses ``(x, y, theta)``, row ``k`` of both at the same time):
   runs turn one way only, where this equals its start-to-end heading change);
 * end-pose error: the start-to-end relative pose of the estimate against the truth's
   (translation in m, heading in rad), what the paper's survey measures (§4.1);
-* ATE: evo's APE on the translation part, RMSE of ``|p_est - p_gt|`` after an alignment:
-  ``origin`` (default; evo's ``--align_origin``: the estimate's first pose is moved onto
-  the truth's), ``se2`` (evo's ``--align`` in the plane: least-squares rotation and
-  translation of the positions, Umeyama/Horn without scale) or ``none``;
-* RPE per metre: evo's RPE, translation part, with ``--delta 1 --delta_unit m``: pairs of
-  poses one metre of ground-truth path apart (evo's ``filter_pairs_by_path``, consecutive
-  pairs), error ``(Q_i^-1 Q_j)^-1 (P_i^-1 P_j)``, RMSE of its translation (m per metre);
+* ATE: evo's APE (``evo_ape``, ``--pose_relation trans_part``), the RMSE of
+  ``|p_est - p_gt|`` after an alignment of the estimate (:data:`ALIGNMENTS`);
+* RPE: evo's RPE (``evo_rpe --delta 1 --delta_unit m``, translation part): pose pairs
+  ``(i, j)`` about one metre of path apart, error ``E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)``
+  (``Q`` the truth, ``P`` the estimate), RMSE of ``|t(E)|`` (m per metre of path);
 * drift: end position error (after origin alignment) over the path length, in %;
 * NEES: ``delta^T P^-1 delta`` with ``delta = Log(est^-1 gt)`` in the estimate's local
   coordinates (GTSAM's convention for marginals); for honest covariances its mean is 3.
+
+ATE and RPE follow evo 1.38 (``evo/core/metrics.py``, ``filters.py``, ``geometry.py``,
+``main_ape.py``, ``main_rpe.py``) and agree with it to 1e-6 relative or better
+(``tests/test_metrics_evo.py`` runs evo itself), with evo's defaults:
+
+* **no alignment** by default (evo's default; this module's default was ``origin`` before).
+  ``origin`` is ``--align_origin`` (the estimate's first pose moved onto the truth's),
+  ``se2`` is ``--align`` (Umeyama's least-squares fit of the positions, no scale),
+  ``sim2`` is ``--align --correct_scale`` (with scale) and ``scale`` is
+  ``--correct_scale`` alone (the positions scaled about the world origin by Umeyama's
+  scale, nothing else). evo fits 3-D positions with ``z = 0``; its fit is a rotation
+  about z, except where the estimate fits the truth better as a mirror image: then its
+  3-D rotation turns the estimate over, and the ATE does not show the mirror (on a nearly
+  straight run that is a matter of noise). This module computes the same fit in the plane
+  (:func:`align`), turned-over case included, and refuses, as evo does, positions that
+  do not determine a rotation (a straight line: "degenerate covariance rank");
+* RPE pairs taken on the **estimate's** path (evo's default; this module used the truth's
+  before); ``pairs_from_reference`` takes them on the truth's (``--pairs_from_reference``).
+  Consecutive pairs as evo's ``filter_pairs_by_path``: the pair list starts at pose 0,
+  the path is summed step by step (``|p_k - p_k-1|`` of the 3-D positions with ``z = 0``)
+  and a pose ends a pair when the sum since the last one reaches ``delta_m`` (``>=``).
+  The sums are formed with exactly evo's floating-point operations, so that a path whose
+  pair boundaries fall exactly on a metre (a knife edge) chooses the same pairs; on the
+  same input values, that is: positions rounded to a file's 9 decimals are other values.
+  ``all_pairs`` is evo's ``--all_pairs``: from every pose, the pose whose path distance is
+  nearest ``delta_m``, kept when within ``rel_delta_tol * delta_m`` (``--delta_tol``);
+* the alignment is applied before the pairs are chosen, as evo does; its rigid part
+  cancels in the RPE, so only a scale is applied (:func:`rpe_translation`).
+
+The trajectories are planar: z, roll and pitch of a 3-D file are ignored where evo would
+use them. Associating poses by time (evo's ``sync``) is the caller's work; ``visiodometry
+evaluate`` does it as evo does.
 """
 
 from __future__ import annotations
@@ -39,7 +69,15 @@ from fusion.stats import chi2_isf
 
 Array = npt.NDArray[np.float64]
 
-ALIGNMENTS = ("origin", "se2", "none")
+#: Alignments of the estimate to the truth before ATE and RPE, as evo's flags say them.
+ALIGNMENTS = ("none", "origin", "se2", "sim2", "scale")
+EVO_ALIGNMENT_FLAGS = {
+    "none": "",
+    "origin": "--align_origin",
+    "se2": "--align",
+    "sim2": "--align --correct_scale",
+    "scale": "--correct_scale",
+}
 
 
 def _pair(est: npt.ArrayLike, gt: npt.ArrayLike) -> tuple[Array, Array]:
@@ -84,50 +122,207 @@ def end_pose_error(est: npt.ArrayLike, gt: npt.ArrayLike) -> tuple[float, float]
     return float(np.hypot(err[0], err[1])), float(abs(se2.wrap_angle(err[2])))
 
 
-def align(est: npt.ArrayLike, gt: npt.ArrayLike, method: str = "origin") -> Array:
-    """The estimate aligned to the truth (``origin``, ``se2`` or ``none``; module docstring)."""
+def _umeyama(x: Array, y: Array, with_scale: bool) -> tuple[Array, Array, float]:
+    """Umeyama's fit ``y ~ s M x + t`` of ``(n, 2)`` points as evo computes it: ``(M, t, s)``.
+
+    evo's ``geometry.umeyama_alignment`` on 3-D positions with ``z = 0``: means, ``C = 1/n
+    sum (y - my)(x - mx)^T``, ``R = U S V^T`` from the SVD of ``C``. Its third singular
+    value is 0, so the sign correction ``S`` costs nothing and the in-plane block of ``R``
+    is the best orthogonal 2x2 map ``M``: a rotation, or a mirror image when that fits
+    better (``R`` then turns the plane over). ``s = trace(D S) / sigma_x^2``, the sum of the
+    two in-plane singular values over the estimate's variance (1 without ``with_scale``).
+    evo refuses fewer than two singular values above machine epsilon (absolute, m^2), a
+    straight or motionless trajectory; so does this.
+    """
+    mx, my = x.mean(axis=0), y.mean(axis=0)
+    xc, yc = x - mx, y - my
+    C = yc.T @ xc / x.shape[0]
+    # singular values of a 2x2 matrix: d1 + d2 and |d1 - d2| are these two, the larger
+    # being d1 + d2; which one it is says whether the best orthogonal map is a rotation
+    rotation = math.hypot(C[0, 0] + C[1, 1], C[1, 0] - C[0, 1])
+    mirror = math.hypot(C[0, 0] - C[1, 1], C[0, 1] + C[1, 0])
+    if abs(rotation - mirror) / 2.0 <= np.finfo(float).eps:
+        raise InputError(
+            "alignment: the positions lie on a line or at one point, so they do not determine "
+            "a rotation (evo refuses them too: degenerate covariance rank); use no alignment "
+            "or the origin alignment"
+        )
+    if rotation >= mirror:
+        M = se2.rot2(math.atan2(C[1, 0] - C[0, 1], C[0, 0] + C[1, 1]))
+    else:
+        a = math.atan2(C[0, 1] + C[1, 0], C[0, 0] - C[1, 1])
+        M = np.array([[math.cos(a), math.sin(a)], [math.sin(a), -math.cos(a)]])
+    s = max(rotation, mirror) / float(np.mean(np.sum(xc**2, axis=1))) if with_scale else 1.0
+    return M, my - s * (M @ mx), s
+
+
+def align(est: npt.ArrayLike, gt: npt.ArrayLike, method: str = "none") -> Array:
+    """The estimate aligned to the truth, as evo aligns it before APE and RPE.
+
+    Parameters
+    ----------
+    est, gt : (n, 3) array_like
+        Poses ``(x_m, y_m, theta_rad)`` at the same stamps.
+    method : str
+        One of :data:`ALIGNMENTS` (module docstring): ``none`` (evo's default),
+        ``origin``, ``se2``, ``sim2`` or ``scale``.
+
+    Returns
+    -------
+    (n, 3) ndarray
+        The estimate's poses in the truth's frame; a scale multiplies positions only. Where
+        evo's fit turns the estimate over (a mirror image in the plane), positions are
+        mirrored and each heading is that of the turned-over pose's x axis.
+    """
     e, g = _pair(est, gt)
+    if method not in ALIGNMENTS:
+        raise InputError(f"metrics: alignment must be one of {ALIGNMENTS}, got {method!r}")
     if method == "none":
         return e
     if method == "origin":
-        T = se2.compose(g[0], se2.inverse(e[0]))
-    elif method == "se2":
-        me, mg = e[:, :2].mean(axis=0), g[:, :2].mean(axis=0)
-        H = (e[:, :2] - me).T @ (g[:, :2] - mg)
-        angle = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
-        R = se2.rot2(angle)
-        t = mg - R @ me
-        T = np.array([t[0], t[1], angle])
-    else:
-        raise InputError(f"metrics: alignment must be one of {ALIGNMENTS}, got {method!r}")
-    return se2.compose(T, e)
+        return se2.compose(se2.compose(g[0], se2.inverse(e[0])), e)
+    M, t, s = _umeyama(e[:, :2], g[:, :2], with_scale=method != "se2")
+    if method == "scale":
+        return np.column_stack((s * e[:, :2], e[:, 2]))
+    xy = (s * e[:, :2]) @ M.T + t
+    angle = math.atan2(M[1, 0], M[0, 0])
+    mirrored = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0] < 0
+    heading = angle - e[:, 2] if mirrored else angle + e[:, 2]
+    return np.column_stack((xy, se2.wrap_angle(heading)))
 
 
-def ate_rmse(est: npt.ArrayLike, gt: npt.ArrayLike, *, alignment: str = "origin") -> float:
-    """Absolute trajectory error, translation RMSE in metres (evo APE; module docstring)."""
+def _rmse(err: Array) -> float:
+    """evo's ``rmse`` statistic, ``sqrt(mean(err^2))``; NaN for no errors."""
+    return float(np.sqrt(np.mean(err**2))) if err.size else math.nan
+
+
+def ape_translation(est: npt.ArrayLike, gt: npt.ArrayLike, *, alignment: str = "none") -> Array:
+    """Per-pose APE translation errors ``|p_est - p_gt|`` (m) after ``alignment``.
+
+    evo's ``APE`` with ``PoseRelation.translation_part``; the default is evo's (no
+    alignment; module docstring).
+    """
     e = align(est, gt, alignment)
     g = np.asarray(gt, dtype=float)
-    return float(np.sqrt(np.mean(np.sum((e[:, :2] - g[:, :2]) ** 2, axis=1))))
+    return np.asarray(np.linalg.norm(e[:, :2] - g[:, :2], axis=1))
 
 
-def path_pairs(gt: npt.ArrayLike, delta_m: float) -> list[tuple[int, int]]:
-    """Consecutive pose pairs ``delta_m`` of path apart (evo's ``filter_pairs_by_path``)."""
-    g = np.asarray(gt, dtype=float)
-    steps = np.linalg.norm(np.diff(g[:, :2], axis=0), axis=1)
-    ids: list[int] = []
+def ate_rmse(est: npt.ArrayLike, gt: npt.ArrayLike, *, alignment: str = "none") -> float:
+    """Absolute trajectory error: RMSE of :func:`ape_translation` (m; evo APE ``rmse``)."""
+    return _rmse(ape_translation(est, gt, alignment=alignment))
+
+
+def _positions_xyz(poses: npt.ArrayLike) -> Array:
+    p = np.asarray(poses, dtype=float)
+    return np.column_stack((p[:, 0], p[:, 1], np.zeros(p.shape[0])))
+
+
+def path_pairs(
+    poses: npt.ArrayLike,
+    delta_m: float = 1.0,
+    *,
+    all_pairs: bool = False,
+    rel_delta_tol: float = 0.1,
+) -> list[tuple[int, int]]:
+    """Pose pairs ``delta_m`` of path apart: evo's ``filter_pairs_by_path``.
+
+    Parameters
+    ----------
+    poses : (n, 3) array_like
+        The trajectory whose path chooses the pairs (evo: the estimate by default).
+    delta_m : float
+        Path distance between the poses of a pair, metres (> 0).
+    all_pairs : bool
+        evo's ``--all_pairs``: a pair from every pose to the pose whose path distance is
+        nearest ``delta_m``, if within ``rel_delta_tol * delta_m``. Otherwise consecutive
+        pairs from pose 0 (module docstring).
+    rel_delta_tol : float
+        evo's ``--delta_tol``, used with ``all_pairs`` only.
+
+    Returns
+    -------
+    list of (int, int)
+        Index pairs ``(i, j)``, ``i < j``, in the order evo lists them.
+    """
+    if not (math.isfinite(delta_m) and delta_m > 0):
+        raise InputError(f"RPE: the pair distance must be metres > 0, got {delta_m}")
+    if not (math.isfinite(rel_delta_tol) and rel_delta_tol >= 0):
+        raise InputError(f"RPE: the relative pair tolerance must be >= 0, got {rel_delta_tol}")
+    p = _positions_xyz(poses)
+    if p.shape[0] < 2:
+        return []
+    if all_pairs:
+        return _all_path_pairs(p, delta_m, delta_m * rel_delta_tol)
+    # evo: current_path += float(np.linalg.norm(p_k - p_k-1)) for each 3-vector, reset to 0
+    # at each pair end. The same operations in the same order give the same float sums;
+    # a vectorised norm or np.hypot differs in the last bit and moves knife-edge pairs.
+    steps = p[1:] - p[:-1]
+    ids = [0]
     current = 0.0
-    for i, d in enumerate(steps, start=1):
-        current += float(d)
+    for k in range(1, p.shape[0]):
+        current += float(np.linalg.norm(steps[k - 1]))
         if current >= delta_m:
-            ids.append(i)
+            ids.append(k)
             current = 0.0
     return list(itertools.pairwise(ids))
 
 
-def rpe_translation(est: npt.ArrayLike, gt: npt.ArrayLike, *, delta_m: float = 1.0) -> Array:
-    """Per-pair RPE translation errors (m) for pairs ``delta_m`` of path apart (evo RPE)."""
+def _all_path_pairs(p: Array, delta_m: float, tol_m: float) -> list[tuple[int, int]]:
+    # evo: distances = accumulated_distances(positions); for each i, the first j > i
+    # minimising |(d_j - d_i) - delta|, kept if <= tol. The distances never decrease, so
+    # only the j whose d_j lies within tol (plus rounding) of d_i + delta can qualify: the
+    # same arithmetic on that window finds evo's j without evo's O(n^2) search.
+    d = np.concatenate((np.array([0]), np.cumsum(np.linalg.norm(p[:-1] - p[1:], axis=1))))
+    pad = 8.0 * np.finfo(float).eps * (d[-1] + delta_m + tol_m)
+    lo = np.searchsorted(d, d + (delta_m - tol_m) - pad, side="left")
+    hi = np.searchsorted(d, d + (delta_m + tol_m) + pad, side="right")
+    pairs = []
+    for i in range(d.size - 1):
+        start = max(int(lo[i]), i + 1)
+        if hi[i] <= start:
+            continue
+        off = np.abs((d[start : hi[i]] - d[i]) - delta_m)
+        k = int(np.argmin(off))
+        if off[k] <= tol_m:
+            pairs.append((i, start + k))
+    return pairs
+
+
+def rpe_translation(
+    est: npt.ArrayLike,
+    gt: npt.ArrayLike,
+    *,
+    delta_m: float = 1.0,
+    pairs_from_reference: bool = False,
+    all_pairs: bool = False,
+    rel_delta_tol: float = 0.1,
+    alignment: str = "none",
+) -> Array:
+    """Per-pair RPE translation errors (m) for pairs ``delta_m`` of path apart.
+
+    evo's ``RPE`` with ``PoseRelation.translation_part``, ``delta_unit`` metres: the
+    estimate aligned as :func:`align` (evo's default: not at all), pairs from
+    :func:`path_pairs` on the estimate's path (evo's default) or, with
+    ``pairs_from_reference``, on the truth's; the error of pair ``(i, j)`` is the
+    translation of ``(Q_i^-1 Q_j)^-1 (P_i^-1 P_j)``. Empty when no pair exists (evo
+    refuses such a trajectory).
+
+    The rigid part of any alignment cancels in ``P_i^-1 P_j`` (evo's too, a 3-D rotation
+    that turns the estimate over included), so only the scale of ``sim2`` and ``scale``
+    is applied: the estimate's positions times Umeyama's scale (the same pairs and errors
+    as evo's, whose aligned path lengths differ only by rounding).
+    """
     e, g = _pair(est, gt)
-    pairs = path_pairs(g, delta_m)
+    if alignment in ("sim2", "scale"):
+        e = align(e, g, "scale")
+    elif alignment not in ALIGNMENTS:
+        raise InputError(f"metrics: alignment must be one of {ALIGNMENTS}, got {alignment!r}")
+    pairs = path_pairs(
+        g if pairs_from_reference else e,
+        delta_m,
+        all_pairs=all_pairs,
+        rel_delta_tol=rel_delta_tol,
+    )
     if not pairs:
         return np.zeros(0)
     i = np.array([p[0] for p in pairs])
@@ -136,10 +331,27 @@ def rpe_translation(est: npt.ArrayLike, gt: npt.ArrayLike, *, delta_m: float = 1
     return np.asarray(np.hypot(E[:, 0], E[:, 1]))
 
 
-def rpe_rmse(est: npt.ArrayLike, gt: npt.ArrayLike, *, delta_m: float = 1.0) -> float:
+def rpe_rmse(
+    est: npt.ArrayLike,
+    gt: npt.ArrayLike,
+    *,
+    delta_m: float = 1.0,
+    pairs_from_reference: bool = False,
+    all_pairs: bool = False,
+    rel_delta_tol: float = 0.1,
+    alignment: str = "none",
+) -> float:
     """RMSE of :func:`rpe_translation` (m per ``delta_m`` of path; NaN if no pair)."""
-    err = rpe_translation(est, gt, delta_m=delta_m)
-    return float(np.sqrt(np.mean(err**2))) if err.size else math.nan
+    err = rpe_translation(
+        est,
+        gt,
+        delta_m=delta_m,
+        pairs_from_reference=pairs_from_reference,
+        all_pairs=all_pairs,
+        rel_delta_tol=rel_delta_tol,
+        alignment=alignment,
+    )
+    return _rmse(err)
 
 
 def drift_pct(est: npt.ArrayLike, gt: npt.ArrayLike) -> float:
@@ -162,25 +374,50 @@ def nees(est: npt.ArrayLike, gt: npt.ArrayLike, covariances: npt.ArrayLike) -> A
     return np.asarray(np.einsum("ni,ni->n", d, np.linalg.solve(P, d[:, :, None])[:, :, 0]))
 
 
+#: The evo command (``evo_ape``/``evo_rpe tum GT EST`` plus flags) that computes each ATE and
+#: RPE field of :class:`TrajectoryMetrics` (its ``rmse``).
+EVO_EQUIVALENTS = {
+    "ate_rmse_m_align_none": ("evo_ape", ""),
+    "ate_rmse_m_align_origin": ("evo_ape", "--align_origin"),
+    "ate_rmse_m_align_se2": ("evo_ape", "--align"),
+    "rpe_rmse_m_per_m_pairs_est": ("evo_rpe", "--delta 1 --delta_unit m"),
+    "rpe_rmse_m_per_m_pairs_gt": ("evo_rpe", "--delta 1 --delta_unit m --pairs_from_reference"),
+}
+
+
 @dataclass(frozen=True)
 class TrajectoryMetrics:
-    """The metrics of one estimate against ground truth (module docstring)."""
+    """The metrics of one estimate against ground truth (module docstring).
+
+    Each ATE and RPE field says its alignment or pairing in its name: ATE (m) without
+    alignment (evo's default), with the origin alignment and with the ``se2`` (Umeyama)
+    alignment; RPE per metre of path (m/m) with the pairs taken on the estimate's path
+    (evo's default) and on the truth's, with the numbers of pairs. :data:`EVO_EQUIVALENTS`
+    gives the evo command of each.
+    """
 
     heading_error_pct: float
     end_translation_m: float
     end_heading_rad: float
-    ate_rmse_m: float
-    rpe_rmse_m_per_m: float
+    ate_rmse_m_align_none: float
+    ate_rmse_m_align_origin: float
+    ate_rmse_m_align_se2: float
+    rpe_rmse_m_per_m_pairs_est: float
+    rpe_rmse_m_per_m_pairs_gt: float
+    rpe_pairs_est: int
+    rpe_pairs_gt: int
     drift_pct: float
     path_length_m: float
     total_turned_rad: float
     mean_nees: float
     nees_within_95: float
-    alignment: str
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain values for JSON."""
-        return asdict(self)
+        """Plain values for JSON, with the two angles also in degrees."""
+        d = asdict(self)
+        d["end_heading_deg"] = math.degrees(self.end_heading_rad)
+        d["total_turned_deg"] = math.degrees(self.total_turned_rad)
+        return d
 
 
 def trajectory_metrics(
@@ -188,12 +425,13 @@ def trajectory_metrics(
     gt: npt.ArrayLike,
     *,
     covariances: npt.ArrayLike | None = None,
-    alignment: str = "origin",
     skip_first_nees: int = 1,
 ) -> TrajectoryMetrics:
     """All trajectory metrics at once; NEES only with ``covariances``.
 
     ``skip_first_nees`` poses are left out of the NEES (the first pose's prior is exact).
+    The ``se2`` ATE is NaN when the positions do not determine a rotation (a robot that
+    never moves); the RPE is NaN when no pair of poses is a metre of path apart.
     """
     e, g = _pair(est, gt)
     t_m, t_h = end_pose_error(e, g)
@@ -203,18 +441,28 @@ def trajectory_metrics(
         v = nees(e, g, covariances)[skip_first_nees:]
         mean_nees = float(np.mean(v))
         within = float(np.mean(v <= chi2_isf(0.05, 3)))
+    try:
+        ate_se2 = ate_rmse(e, g, alignment="se2")
+    except InputError:
+        ate_se2 = math.nan
+    rpe_est = rpe_translation(e, g)
+    rpe_gt = rpe_translation(e, g, pairs_from_reference=True)
     return TrajectoryMetrics(
         heading_error_pct=heading_error_pct(e, g) if turned > 0 else math.nan,
         end_translation_m=t_m,
         end_heading_rad=t_h,
-        ate_rmse_m=ate_rmse(e, g, alignment=alignment),
-        rpe_rmse_m_per_m=rpe_rmse(e, g, delta_m=1.0),
+        ate_rmse_m_align_none=ate_rmse(e, g, alignment="none"),
+        ate_rmse_m_align_origin=ate_rmse(e, g, alignment="origin"),
+        ate_rmse_m_align_se2=ate_se2,
+        rpe_rmse_m_per_m_pairs_est=_rmse(rpe_est),
+        rpe_rmse_m_per_m_pairs_gt=_rmse(rpe_gt),
+        rpe_pairs_est=int(rpe_est.size),
+        rpe_pairs_gt=int(rpe_gt.size),
         drift_pct=drift_pct(e, g) if path_length_m(g) > 0 else math.nan,
         path_length_m=path_length_m(g),
         total_turned_rad=turned,
         mean_nees=mean_nees,
         nees_within_95=within,
-        alignment=alignment,
     )
 
 

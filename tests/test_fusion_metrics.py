@@ -50,24 +50,54 @@ def test_alignment_and_ate() -> None:
     assert ate_rmse(moved, gt, alignment="origin") == pytest.approx(0.0, abs=1e-12)
     assert ate_rmse(moved, gt, alignment="se2") == pytest.approx(0.0, abs=1e-12)
     assert ate_rmse(moved, gt, alignment="none") > 1.0
+    assert ate_rmse(moved, gt) == ate_rmse(moved, gt, alignment="none")  # evo's default
     # a constant 1 cm offset of every position: RMSE 1 cm without alignment
     off = gt.copy()
     off[:, 1] += 0.01
     assert ate_rmse(off, gt, alignment="none") == pytest.approx(0.01)
     np.testing.assert_allclose(align(moved, gt, "se2")[:, :2], gt[:, :2], atol=1e-12)
+    # 2 % too large about the world origin: the scale alone undoes it; moved as well, the
+    # similarity fit does, while the rigid fit leaves an error
+    big = gt.copy()
+    big[:, :2] *= 1.02
+    assert ate_rmse(big, gt, alignment="scale") == pytest.approx(0.0, abs=1e-12)
+    assert ate_rmse(se2.compose(T, big), gt, alignment="sim2") == pytest.approx(0.0, abs=1e-12)
+    assert ate_rmse(se2.compose(T, big), gt, alignment="se2") > 0.005
+    # a mirror image (a camera's sign error) fits best mirrored back: evo's 3-D fit turns it
+    # over, so positions and headings come back to the truth's and the ATE hides the mirror
+    mirrored = se2.compose(T, gt * [1.0, -1.0, -1.0])
+    np.testing.assert_allclose(align(mirrored, gt, "se2"), gt, atol=1e-12)
     with pytest.raises(InputError, match="alignment"):
         align(moved, gt, "sim3")
+    with pytest.raises(InputError, match="rotation"):
+        align(np.zeros((5, 3)), gt[:5], "se2")
 
 
 def test_rpe_pairs_and_values_follow_evo() -> None:
-    # 12.5 cm steps (exact in binary) along x: pairs where the accumulated path reaches
-    # 1 m (evo's consecutive filter_pairs_by_path: ids 8, 16, ...)
+    # 12.5 cm steps (exact in binary) along x: evo's consecutive filter_pairs_by_path starts
+    # at pose 0 and ends a pair where the path since its start reaches 1 m (>=)
     gt = se2.accumulate(np.zeros(3), np.tile([0.125, 0.0, 0.0], (45, 1)))
-    assert path_pairs(gt, 1.0) == [(8, 16), (16, 24), (24, 32), (32, 40)]
-    # 1 % too long on every step: 1 cm error per metre
+    assert path_pairs(gt, 1.0) == [(0, 8), (8, 16), (16, 24), (24, 32), (32, 40)]
+    # all pairs: from every pose to the one exactly 1 m further
+    assert path_pairs(gt, 1.0, all_pairs=True) == [(i, i + 8) for i in range(38)]
+    # 1 % too long on every step: 1 cm error per metre, on the estimate's or the truth's pairs
     est = se2.accumulate(np.zeros(3), np.tile([0.12625, 0.0, 0.0], (45, 1)))
     assert rpe_rmse(est, gt) == pytest.approx(0.01, rel=1e-9)
+    assert rpe_rmse(est, gt, pairs_from_reference=True) == pytest.approx(0.01, rel=1e-9)
     assert drift_pct(est, gt) == pytest.approx(1.0, rel=1e-9)
+    # 1 % too short: 8 of its steps are 0.99 m, so the estimate's pairs span 9 steps
+    # (1.125 m of truth, 11.25 mm error); the truth's pairs span 8 (10 mm)
+    short = se2.accumulate(np.zeros(3), np.tile([0.12375, 0.0, 0.0], (45, 1)))
+    assert path_pairs(short, 1.0) == [(0, 9), (9, 18), (18, 27), (27, 36), (36, 45)]
+    assert rpe_rmse(short, gt) == pytest.approx(0.01125, rel=1e-9)
+    assert rpe_rmse(short, gt, pairs_from_reference=True) == pytest.approx(0.01, rel=1e-9)
+    # the rigid alignments do not change the RPE; a path shorter than 1 m has no pair
+    moved = se2.compose(np.array([1.0, 2.0, 0.3]), short)
+    for alignment in ("origin", "se2"):
+        assert rpe_rmse(moved, gt, alignment=alignment) == pytest.approx(0.01125, rel=1e-9)
+    assert math.isnan(rpe_rmse(short[:8], gt[:8]))
+    with pytest.raises(InputError, match="metres > 0"):
+        path_pairs(gt, 0.0)
 
 
 def test_nees_of_a_known_error() -> None:
@@ -79,7 +109,9 @@ def test_nees_of_a_known_error() -> None:
         _square(), _square(), covariances=np.repeat(np.eye(3)[None] * 1e-4, 441, 0)
     )
     assert m.mean_nees == pytest.approx(0.0, abs=1e-20) and m.nees_within_95 == 1.0
-    assert m.ate_rmse_m == 0.0
+    assert m.ate_rmse_m_align_none == 0.0
+    assert m.rpe_rmse_m_per_m_pairs_est == pytest.approx(0.0, abs=1e-15)
+    assert (m.rpe_pairs_est, m.rpe_pairs_gt) == (4, 4)  # four 1 m legs
     with pytest.raises(InputError, match="must both be"):
         ate_rmse(np.zeros((3, 3)), np.zeros((4, 3)))
     with pytest.raises(InputError, match="finite"):

@@ -6,7 +6,9 @@ import json
 import math
 import shutil
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -165,3 +167,49 @@ def test_failed_run_keeps_the_previous_output(
         "max_speed",
     )
     assert (out / "trajectory_vis.tum").read_text() == before
+
+
+def test_evaluate_takes_evo_s_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from calibration import se2
+    from datasets import write_tum
+    from datasets.trajectory import Trajectory
+
+    # a 3 m arc at 25 Hz, the estimate 1 % too long and started 5 cm off; the truth at 5 Hz
+    n = 301
+    gt = se2.accumulate(np.zeros(3), np.tile([0.01, 0.0, 0.003], (n - 1, 1)))
+    est = se2.accumulate(np.array([0.05, 0.0, 0.0]), np.tile([0.0101, 0.0, 0.003], (n - 1, 1)))
+    stamps = 1_000_000_000 + 40_000_000 * np.arange(n)
+    write_tum(tmp_path / "est.tum", Trajectory(stamps, est))
+    write_tum(tmp_path / "gt.tum", Trajectory(stamps[::5], gt[::5]))
+    base = ["evaluate", str(tmp_path / "est.tum"), "--gt", str(tmp_path / "gt.tum")]
+
+    def evaluate(*flags: str) -> dict[str, Any]:
+        out = tmp_path / "m.json"
+        assert cli.main([*base, "--max-dt", "0.05", *flags, "-o", str(out)]) == 0
+        data: dict[str, Any] = json.loads(out.read_text())
+        return data
+
+    # as evo, the shorter trajectory drives the association: each truth pose once, though
+    # three estimate poses lie within 50 ms of it
+    plain = evaluate()
+    assert plain["associated"] == len(gt[::5])
+    assert plain["ape"]["alignment"] == "none" and plain["ape"]["evo_ape_flags"] == ""
+    assert plain["ape"]["rmse_m"] == plain["ate_rmse_m_align_none"] > 0.05  # the 5 cm start
+    assert plain["rpe"]["rmse_m"] == plain["rpe_rmse_m_per_m_pairs_est"]
+    assert plain["rpe"]["rmse_m"] == pytest.approx(0.01, rel=0.05)  # 1 % of about a metre
+    assert "(evo_rpe --delta 1 --delta_unit m)" in capsys.readouterr().out
+    aligned = evaluate("-a", "--pairs_from_reference")
+    assert aligned["ape"]["rmse_m"] == aligned["ate_rmse_m_align_se2"] < 0.02
+    assert aligned["rpe"]["rmse_m"] == pytest.approx(aligned["rpe_rmse_m_per_m_pairs_gt"])
+    assert (
+        aligned["rpe"]["evo_rpe_flags"] == "--delta 1 --delta_unit m --pairs_from_reference --align"
+    )
+    origin = evaluate("--align-origin")
+    assert origin["ape"]["rmse_m"] == origin["ate_rmse_m_align_origin"] < plain["ape"]["rmse_m"]
+    half = evaluate("--delta", "0.5", "--delta_unit", "m", "--all_pairs", "--delta_tol", "0.05")
+    assert half["rpe"]["pairs"] > 2 * plain["rpe"]["pairs"]
+    assert half["rpe"]["rmse_m"] == pytest.approx(0.005, rel=0.1)
+    one_line_error(capsys, [*base, "--correct-scale", "--align-origin"], "--correct-scale")
+    one_line_error(capsys, [*base, "--delta", "0"], "--delta: expected metres > 0")
+    with pytest.raises(SystemExit):  # argparse: not allowed together
+        cli.main([*base, "--align", "--align_origin"])

@@ -136,7 +136,7 @@ def _run_rows(res: Any) -> list[list[Any]]:
                     _fmt(m[key].heading_error_pct),
                     _fmt(m[key].end_translation_m * 1e3, 2),
                     _fmt(math.degrees(m[key].end_heading_rad), 4),
-                    _fmt(m[key].ate_rmse_m * 1e3, 2),
+                    _fmt(m[key].ate_rmse_m_align_none * 1e3, 2),
                     _fmt(m[key].drift_pct, 3),
                     _fmt(m[key].mean_nees, 1) if key == "fused" else "",
                 ]

@@ -210,8 +210,13 @@ def main() -> int:
         print(f"  {key:<24} {getattr(scores, key)}")
     print(f"  {'false alarms, 30 min slip-free':<24} {calm_alarms}")
     print("trajectory (fused | wheels only)")
-    for key in ("ate_rmse_m", "rpe_rmse_m_per_m", "drift_pct", "heading_error_pct"):
-        print(f"  {key:<24} {getattr(metrics, key):.6g} | {getattr(wheel_metrics, key):.6g}")
+    for key in (
+        "ate_rmse_m_align_none",
+        "rpe_rmse_m_per_m_pairs_est",
+        "drift_pct",
+        "heading_error_pct",
+    ):
+        print(f"  {key:<26} {getattr(metrics, key):.6g} | {getattr(wheel_metrics, key):.6g}")
     print(f"  {'mean NEES, this run':<24} {metrics.mean_nees:.3f} (one correlated realisation)")
     print(
         f"  {'NEES, 30 x 20 s runs':<24} {np.mean(finals):.3f} +- "

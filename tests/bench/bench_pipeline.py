@@ -111,7 +111,7 @@ def main() -> int:
             d = metrics[m]
             print(
                 f"{run:<11} {m:<8} {d['heading_error_pct']:>10.4f} "
-                f"{d['end_translation_m'] * 1e3:>8.2f} {d['ate_rmse_m'] * 1e3:>8.2f}"
+                f"{d['end_translation_m'] * 1e3:>8.2f} {d['ate_rmse_m_align_none'] * 1e3:>8.2f}"
             )
     for run, (_, duration, wall) in results.items():
         print(

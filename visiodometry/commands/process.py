@@ -162,6 +162,6 @@ def _print_outcome(result: Any, verb: str, path: Any) -> None:
         print(
             f"  {name:<7} heading error {m.heading_error_pct:6.3f} % of "
             f"{math.degrees(m.total_turned_rad):.1f} deg turned, end pose "
-            f"{m.end_translation_m * 1e3:.1f} mm, ATE {m.ate_rmse_m * 1e3:.1f} mm"
+            f"{m.end_translation_m * 1e3:.1f} mm, ATE {m.ate_rmse_m_align_none * 1e3:.1f} mm"
         )
     print(f"wrote {path}", file=sys.stdout)
