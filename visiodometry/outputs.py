@@ -10,7 +10,9 @@ complete or not at all, and an earlier result is replaced only once the new one 
 * ``steps.csv`` (``track``) or ``vis_steps.csv``: per step the shifts, their standard
   deviations and quality per camera, the robot motion and the rigidity check;
 * ``metrics.json``: the metrics of each trajectory against ground truth (when there is
-  some), with the paper's percentage heading error;
+  some), with the paper's percentage heading error, computed from the values the folder's
+  files hold (:func:`metrics_json`): what ``visiodometry evaluate trajectory_<method>.tum
+  --gt ground_truth.tum`` prints, and for every ATE and RPE the evo command that gives it;
 * ``summary.json``: counts (frame sets, invalid steps and why, bridged steps), timings,
   problems, the recording's path and the toolkit version;
 * ``config.yaml``: the resolved configuration of the command.
@@ -20,8 +22,8 @@ from __future__ import annotations
 
 import io
 import json
-import math
 from collections.abc import Iterable, Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +31,13 @@ import numpy as np
 
 from calibration.atomic import atomic_dir
 from calibration.plain import plain
-from datasets.trajectory import Trajectory, csv_text, tum_text
+from datasets.trajectory import (
+    Trajectory,
+    csv_text,
+    parse_trajectory_csv,
+    parse_tum,
+    tum_text,
+)
 from visiodometry.pipeline import PipelineResult
 
 
@@ -84,15 +92,53 @@ def trajectories(result: PipelineResult) -> dict[str, Trajectory]:
     return out
 
 
-def metrics_json(result: PipelineResult) -> dict[str, Any]:
-    """Metrics of every method against ground truth, in the units of their names."""
-    metrics = result.metrics()
-    out: dict[str, Any] = {"format": "visiodometry-metrics/1", "methods": {}}
-    for name, m in metrics.items():
-        d = m.to_dict()
-        d["end_heading_deg"] = math.degrees(m.end_heading_rad)
-        d["total_turned_deg"] = math.degrees(m.total_turned_rad)
-        out["methods"][name] = d
+def run_files(result: PipelineResult) -> dict[str, str]:
+    """The text of every trajectory file of the run: ``trajectory_<method>.tum`` and, where
+    covariances are known, ``trajectory_<method>.csv``; ``ground_truth.tum`` with truth."""
+    files = {}
+    for name, traj in trajectories(result).items():
+        files[f"trajectory_{name}.tum"] = tum_text(traj)
+        if traj.cov is not None:
+            files[f"trajectory_{name}.csv"] = csv_text(traj)
+    if result.truth is not None:
+        files["ground_truth.tum"] = tum_text(Trajectory(result.stamps_ns, result.truth))
+    return files
+
+
+def metrics_json(result: PipelineResult, files: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Metrics of every method against ground truth, in the units of their names.
+
+    Computed from the values the run's files hold (``files``, by default
+    :func:`run_files`), not from the run's full-precision poses: the TUM files round
+    positions to 9 decimals, and an RPE pair whose path length falls on a metre can change
+    with the last digit. So each method's entry is exactly what ``visiodometry evaluate
+    trajectory_<method>.tum --gt ground_truth.tum -o JSON`` writes, with the NEES of
+    ``trajectory_<method>.csv`` (its covariances), and evo's ``evo_ape``/``evo_rpe`` give
+    the ATE and RPE on the same files (to 1e-6 relative) with the flags under ``evo``.
+    """
+    from fusion.metrics import EVO_EQUIVALENTS, trajectory_metrics
+
+    files = run_files(result) if files is None else files
+    out: dict[str, Any] = {
+        "format": "visiodometry-metrics/2",
+        "evo": {
+            key: f"{tool} tum ground_truth.tum trajectory_<method>.tum {flags}".rstrip()
+            for key, (tool, flags) in EVO_EQUIVALENTS.items()
+        },
+        "methods": {},
+    }
+    if "ground_truth.tum" not in files:
+        return out
+    gt = parse_tum(files["ground_truth.tum"], source="ground_truth.tum").poses
+    for name in result.poses:
+        tum = parse_tum(files[f"trajectory_{name}.tum"], source=f"trajectory_{name}.tum")
+        m = trajectory_metrics(tum.poses, gt)
+        csv_name = f"trajectory_{name}.csv"
+        if csv_name in files:
+            csv = parse_trajectory_csv(files[csv_name], source=csv_name)
+            with_cov = trajectory_metrics(csv.poses, gt, covariances=csv.cov)
+            m = replace(m, mean_nees=with_cov.mean_nees, nees_within_95=with_cov.nees_within_95)
+        out["methods"][name] = m.to_dict()
     return out
 
 
@@ -140,18 +186,16 @@ def write_run_folder(
 ) -> Path:
     """Write one command's output folder atomically (module docstring)."""
     target = Path(out_dir)
-    trajs = trajectories(result)
+    files = run_files(result)
     with atomic_dir(target) as tmp:
         for name in methods:
-            if name not in trajs:
-                continue
-            (tmp / f"trajectory_{name}.tum").write_text(tum_text(trajs[name]), encoding="utf-8")
-            if trajs[name].cov is not None:
-                (tmp / f"trajectory_{name}.csv").write_text(csv_text(trajs[name]), encoding="utf-8")
+            for fname in (f"trajectory_{name}.tum", f"trajectory_{name}.csv"):
+                if fname in files:
+                    (tmp / fname).write_text(files[fname], encoding="utf-8")
         if result.truth is not None:
-            gt = Trajectory(result.stamps_ns, result.truth)
-            (tmp / "ground_truth.tum").write_text(tum_text(gt), encoding="utf-8")
-            (tmp / "metrics.json").write_text(json_text(metrics_json(result)), encoding="utf-8")
+            (tmp / "ground_truth.tum").write_text(files["ground_truth.tum"], encoding="utf-8")
+            metrics = metrics_json(result, files)
+            (tmp / "metrics.json").write_text(json_text(metrics), encoding="utf-8")
         name = "steps.csv" if slip_report is None else "vis_steps.csv"
         (tmp / name).write_text(steps_csv(result), encoding="utf-8")
         (tmp / "summary.json").write_text(
