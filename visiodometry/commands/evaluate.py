@@ -107,7 +107,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --all-pairs: largest path distance error of a pair, relative to "
         "--delta (evo's --delta_tol; default 0.1)",
     )
-    parser.add_argument("-o", "--output", metavar="JSON", help="also write the metrics as JSON")
+    parser.add_argument(
+        "-o",
+        "--output",
+        metavar="JSON",
+        help="also write the metrics as JSON: the entries of a run's metrics.json (every ATE "
+        "and RPE by name) and the chosen ATE and RPE with evo's statistics and flags",
+    )
 
 
 def associate(
