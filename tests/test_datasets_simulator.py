@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from calibration import kinematics, se2
@@ -26,7 +27,7 @@ from datasets.simulator.robot import (
     true_rig,
     turn,
 )
-from datasets.simulator.run import T0_NS, prepare, simulate, survey_lengths
+from datasets.simulator.run import T0_NS, SimResult, prepare, simulate, survey_lengths
 
 NOMINAL = default_rig()
 TRUTH = true_rig(NOMINAL)
@@ -209,11 +210,42 @@ def test_survey_of_a_paper_run_gives_its_end_pose() -> None:
 # --------------------------------------------------------------------------- recordings
 
 
-@pytest.mark.parametrize("fmt", ["mcap", "sqlite3", "bag1", "folder"])
-def test_short_simulation_in_every_format(tmp_path: Path, fmt: str) -> None:
-    out = tmp_path / ("run.bag" if fmt == "bag1" else "run")
-    cfg = short_config(drop_rate=0.03, seed=5)
-    res = simulate(out, cfg, format=fmt, quiet=True)
+FORMATS = ("mcap", "sqlite3", "bag1", "folder")
+
+
+def short_run(seed: int = 5, **kw: object) -> SimConfig:
+    """189 frames per camera with dropped frames: long enough for the two cameras'
+    rendering threads to run side by side many times (where shared state would collide)."""
+    return short_config(drop_rate=0.03, seed=seed, **kw)
+
+
+@pytest.fixture(scope="module")
+def short_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, SimResult]]:
+    """The short run in every format and again in mcap; its first second with another seed."""
+    tmp = tmp_path_factory.mktemp("short")
+    runs = {}
+    for key, fmt, cfg in (
+        *((f, f, short_run()) for f in FORMATS),
+        ("again", "mcap", short_run()),
+        ("seed 6", "mcap", short_run(6, n_frames=25)),
+    ):
+        out = tmp / (f"{key}.bag" if fmt == "bag1" else key.replace(" ", "_"))
+        runs[key] = (out, simulate(out, cfg, format=fmt, quiet=True))
+    return runs
+
+
+def decoded_frames(path: Path) -> dict[tuple[str, int], npt.NDArray[np.generic]]:
+    """Every camera's every frame of a recording, by camera name and stamp."""
+    with open_recording(path) as rec:
+        return {(cam, stamp): frame for cam in rec.camera_names for stamp, frame in rec.frames(cam)}
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_short_simulation_in_every_format(
+    short_runs: dict[str, tuple[Path, SimResult]], fmt: str
+) -> None:
+    out, res = short_runs[fmt]
+    cfg = short_run()
     run = prepare(cfg, TRUTH)
     with open_recording(out) as rec:
         assert rec.rig is not None and rec.truth_rig is not None
@@ -239,6 +271,27 @@ def test_short_simulation_in_every_format(tmp_path: Path, fmt: str) -> None:
         np.testing.assert_array_equal(w.stamps_ns, run.enc_t)
         np.testing.assert_array_equal(w.left, run.wheel_left)
     assert res.frames_per_camera == run.frame_t.size
+
+
+def test_same_seed_gives_the_same_frames_in_every_run_and_format(
+    short_runs: dict[str, tuple[Path, SimResult]],
+) -> None:
+    # Byte for byte: the frames are a function of the seed and the configuration alone, not
+    # of the threads' timing (which the output format and the machine's load change).
+    ref = decoded_frames(short_runs["mcap"][0])
+    n_frames = short_runs["mcap"][1].frames_per_camera
+    dropped = short_runs["mcap"][1].extra["frames_dropped"]
+    assert len(ref) == 2 * n_frames - sum(dropped.values())
+    for key in ("again", "sqlite3", "bag1", "folder"):
+        frames = decoded_frames(short_runs[key][0])
+        assert frames.keys() == ref.keys(), key
+        differ = sorted(k for k in ref if not np.array_equal(frames[k], ref[k]))
+        assert not differ, f"{key}: {len(differ)} of {len(ref)} frames differ, first {differ[:3]}"
+    # another seed: another ground and other noise, every frame differs
+    other = decoded_frames(short_runs["seed 6"][0])
+    common = ref.keys() & other.keys()
+    assert len(common) > 40
+    assert all(not np.array_equal(other[k], ref[k]) for k in common)
 
 
 def test_tape_preset_recording(tmp_path: Path) -> None:

@@ -201,7 +201,8 @@ def simulate(
     poses_end = motion.pose_at(frame_t + half)
 
     cams = truth.cameras
-    # one texture per camera: each camera renders in its own thread
+    # Per camera its own renderer, texture and sensor, holding mutable state (the ground
+    # window and tile cache, the noise buffer): each is used by one thread, frame by frame.
     renderers = [
         CameraRenderer(
             c,
@@ -241,9 +242,15 @@ def simulate(
     bar = _progress(n_frames, cfg.name, quiet)
     # The cameras render in parallel threads (OpenCV and NumPy release the GIL), each with
     # one OpenCV thread: on a shared 2-core machine that beats OpenCV's own splitting.
+    # One worker per camera, not a shared pool: a shared pool would start a camera's next
+    # frame on the other worker while its previous one still renders, the two then share
+    # the camera's state, and the frames depend on the threads' timing. With one worker
+    # per camera its frames render one after the other, in order, whatever the timing.
     threads_before = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    pool = ThreadPoolExecutor(max_workers=min(len(cams), os.cpu_count() or 1))
+    workers = [
+        ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"render-{c.name}") for c in cams
+    ]
 
     def render(i: int, Ts: Any, Tv: Any, Te: Any, t_s: float, k: int) -> Any:
         b = image_motion_px(cams[i], Ts, Tv, Te)
@@ -302,7 +309,7 @@ def simulate(
                 Te = se2.compose(poses_end[k], T_rv)
                 t_s = (t - T0_NS) * 1e-9
                 jobs = [
-                    (i, pool.submit(render, i, Ts, Tv, Te, t_s, k))
+                    (i, workers[i].submit(render, i, Ts, Tv, Te, t_s, k))
                     for i in range(len(cams))
                     if not dropped[k, i]
                 ]
@@ -314,7 +321,8 @@ def simulate(
                 finish(*pending)
             flush(2**62)
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        for worker in workers:
+            worker.shutdown(wait=True, cancel_futures=True)
         cv2.setNumThreads(threads_before)
         if bar is not None:
             bar.close()
