@@ -106,6 +106,25 @@ def test_no_repeat_within_20_m() -> None:
     assert float(cv2.matchTemplate(near, sample, cv2.TM_CCOEFF_NORMED).max()) > 0.999
 
 
+def test_a_frame_does_not_depend_on_the_frames_rendered_before_it() -> None:
+    # A renderer reuses the ground window of earlier frames. The frame must come out the same,
+    # bit for bit, as from a window made for it alone (at these two poses it differed by one
+    # float32 step in one pixel while the warp's origin was the reused window's corner).
+    g = GroundTexture("carpet", seed=3)
+    for pose, d in (
+        ((-0.05665856467284369, 1.557951337396001, 2.7271758421328762), -0.004),
+        ((0.8336750276554641, 1.156618494820584, 1.8799062969936164), 0.004),
+    ):
+        T = se2.compose(np.array(pose), RIG.T_robot_vis)
+        fresh = CameraRenderer(CAM, g)
+        alone = fresh.ideal(T)
+        r = CameraRenderer(CAM, g)
+        r.ideal(se2.compose(T, np.array([d, d, 0.0])))  # 4 mm away: a window that holds T's
+        window = r._window
+        np.testing.assert_array_equal(r.ideal(T), alone)
+        assert r._window is window and r._win_origin != fresh._win_origin  # reused, not alike
+
+
 def test_carpet_is_plain_and_low_contrast_like_the_papers() -> None:
     g = GroundTexture("carpet", seed=0)
     r = CameraRenderer(CAM, g)

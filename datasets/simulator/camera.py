@@ -154,6 +154,9 @@ class CameraRenderer:
         Height of the camera above the ground, used only for the tilt's perspective
         (focal length in pixels = height / pixel size, the pixel size being
         ``sqrt(|det pixel_to_ground|)``).
+
+    A renderer keeps the ground window of its last frame (and ``ground`` its tiles): one
+    renderer, with its own ground, serves one thread, which renders its frames in order.
     """
 
     def __init__(
@@ -206,28 +209,33 @@ class CameraRenderer:
         return np.asarray(M, dtype=float)
 
     def _fetch(self, c0: int, r0: int, c1: int, r1: int) -> tuple[FloatImage, int, int]:
-        """A window of the ground that contains texels [c0, c1) x [r0, r1), reused if it can."""
+        """Texels from ``(oc, or)`` on, covering [c0, c1) x [r0, r1), and ``oc, or``.
+
+        The origin is the tile corner at or before ``(c0, r0)``, whichever window holds the
+        texels: the warp of a frame, and so its image, is the same whether the window was
+        made for it or reused from earlier frames (frames do not depend on their order).
+        """
+        T = self.ground.tile
         w = self._window
         wc, wr = self._win_origin
-        if (
+        if not (
             w is not None
             and c0 >= wc
             and r0 >= wr
             and c1 <= wc + w.shape[1]
             and r1 <= wr + w.shape[0]
         ):
-            return w, wc, wr
-        # Tile-aligned, with a quarter tile to spare: the view moves a few percent of a
-        # tile per frame, and no tile is made that the view does not come near.
-        T = self.ground.tile
-        spare = T // 4
-        wc = ((c0 - spare) // T) * T
-        wr = ((r0 - spare) // T) * T
-        we = -((-(c1 + spare)) // T) * T
-        he = -((-(r1 + spare)) // T) * T
-        w = self.ground.region(wc, wr, we - wc, he - wr)
-        self._window, self._win_origin = w, (wc, wr)
-        return w, wc, wr
+            # Tile-aligned, with a quarter tile to spare: the view moves a few percent of a
+            # tile per frame, and no tile is made that the view does not come near.
+            spare = T // 4
+            wc = ((c0 - spare) // T) * T
+            wr = ((r0 - spare) // T) * T
+            we = -((-(c1 + spare)) // T) * T
+            he = -((-(r1 + spare)) // T) * T
+            w = self.ground.region(wc, wr, we - wc, he - wr)
+            self._window, self._win_origin = w, (wc, wr)
+        oc, orow = (c0 // T) * T, (r0 // T) * T
+        return w[orow - wr :, oc - wc :], oc, orow
 
     def ideal(
         self, T_world_vis: npt.ArrayLike, *, motion_px: npt.ArrayLike = (0.0, 0.0)
@@ -272,7 +280,11 @@ class CameraRenderer:
 
 
 class Sensor:
-    """Turns ideal brightness into 8-bit camera frames with noise, lighting and vignetting."""
+    """Turns ideal brightness into 8-bit camera frames with noise, lighting and vignetting.
+
+    The noise of a frame depends only on ``(seed, index, frame)``. A sensor draws it into a
+    buffer of its own: one sensor serves one thread.
+    """
 
     def __init__(
         self, model: SensorModel, width_px: int, height_px: int, *, seed: int, index: int
