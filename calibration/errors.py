@@ -5,9 +5,19 @@ user's input (a file, a topic, a field, a value). The command line catches exact
 prints their one-line message and exits with status 1; anything else is a bug and keeps
 its traceback. The root lives here because ``calibration`` is the bottom layer that every
 other package may import.
+
+A message that tells the user which option to set names it with :func:`option_name`: a
+Python caller reads the parameter's name (``camera_topics``), a command-line user the flag
+they type (``--camera-topics``), which the command line installs with
+:func:`naming_options` while it runs a command. One mechanism for every message, raised at
+once or kept and shown later (a recording's summary says why it could not choose a topic).
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from contextvars import ContextVar
 
 
 class VisiodometryError(Exception):
@@ -37,3 +47,41 @@ class CalibrationWarning(UserWarning):
 def one_line(message: str) -> str:
     """Collapse whitespace so that an error message stays on one line."""
     return " ".join(message.split())
+
+
+_OPTION_NAMES: ContextVar[Mapping[str, str] | None] = ContextVar(
+    "visiodometry_option_names", default=None
+)
+
+
+def option_name(parameter: str, python: str | None = None) -> str:
+    """How a message names the option ``parameter``.
+
+    Parameters
+    ----------
+    parameter
+        The Python parameter name (``camera_topics``, ``overwrite``).
+    python
+        How to write it for Python callers, when more than the bare name helps
+        (``overwrite=True``); default ``parameter``.
+
+    Returns
+    -------
+    str
+        The name installed by :func:`naming_options` (a command-line flag), else ``python``
+        or ``parameter``.
+    """
+    names = _OPTION_NAMES.get()
+    default = python or parameter
+    return default if names is None else names.get(parameter, default)
+
+
+@contextmanager
+def naming_options(names: Mapping[str, str]) -> Iterator[None]:
+    """Within the block, :func:`option_name` names parameters as ``names`` maps them
+    (parameter -> what the user types, for the command line ``{"overwrite": "--overwrite"}``)."""
+    token = _OPTION_NAMES.set(dict(names))
+    try:
+        yield
+    finally:
+        _OPTION_NAMES.reset(token)

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from calibration.errors import option_name
 from calibration.rig import Rig
 from calibration.tape import TapeMarks
 from datasets import folder as fmt_folder
@@ -379,10 +380,14 @@ class Recording:
             self.metadata.rig = self._rig_override
         streams = self._streams
         by_topic = {s.topic: s for s in streams}
-        for requested, what in ((self._req_wheels, "wheel"), (self._req_gt, "ground-truth")):
+        for requested, what, parameter in (
+            (self._req_wheels, "wheel", "wheel_topic"),
+            (self._req_gt, "ground-truth", "ground_truth_topic"),
+        ):
             if requested is not None and requested not in by_topic:
                 raise DataError(
-                    f"{self.path}: no {what} topic {requested!r}; topics: {_listing(streams)}"
+                    f"{self.path}: {option_name(parameter)}: no {what} topic {requested!r}; "
+                    f"topics: {_listing(streams)}"
                 )
         images = [s for s in streams if s.msgtype in _IMAGE_TYPES]
         self._cameras, self._camera_error = self._resolve_cameras(images, by_topic)
@@ -390,23 +395,25 @@ class Recording:
         if self._req_wheels is not None:
             if by_topic[self._req_wheels].msgtype not in _WHEEL_TYPES:
                 raise DataError(
-                    f"{self.path}: wheel topic {by_topic[self._req_wheels].describe()} is not "
-                    f"sensor_msgs/JointState or visiodometry_msgs/WheelTicks"
+                    f"{self.path}: {option_name('wheel_topic')}: "
+                    f"{by_topic[self._req_wheels].describe()} is not sensor_msgs/JointState or "
+                    "visiodometry_msgs/WheelTicks"
                 )
             self._wheel_topic = self._req_wheels
         elif len(wheel_streams) == 1:
             self._wheel_topic = wheel_streams[0].topic
         elif len(wheel_streams) > 1:
             self._wheel_error = (
-                f"{self.path}: several wheel topics, choose one with wheel_topic: "
-                f"{_listing(wheel_streams)}"
+                f"{self.path}: several wheel topics, choose one with "
+                f"{option_name('wheel_topic')}: {_listing(wheel_streams)}"
             )
         pose_streams = [s for s in streams if s.msgtype in _POSE_TYPES]
         if self._req_gt is not None:
             if by_topic[self._req_gt].msgtype not in _POSE_TYPES:
                 raise DataError(
-                    f"{self.path}: ground-truth topic {by_topic[self._req_gt].describe()} is not "
-                    "nav_msgs/Odometry or geometry_msgs/PoseStamped"
+                    f"{self.path}: {option_name('ground_truth_topic')}: "
+                    f"{by_topic[self._req_gt].describe()} is not nav_msgs/Odometry or "
+                    "geometry_msgs/PoseStamped"
                 )
             self._gt_topic = self._req_gt
         else:
@@ -416,7 +423,7 @@ class Recording:
             elif len(truth) > 1:
                 self._gt_error = (
                     f"{self.path}: several ground-truth topics, choose one with "
-                    f"ground_truth_topic: {_listing(truth)}"
+                    f"{option_name('ground_truth_topic')}: {_listing(truth)}"
                 )
 
     def _resolve_cameras(
@@ -437,18 +444,19 @@ class Recording:
             for _, topic in pairs:
                 if topic not in by_topic:
                     raise DataError(
-                        f"{self.path}: no camera topic {topic!r}; topics: {_listing(self._streams)}"
+                        f"{self.path}: {option_name('camera_topics')}: no camera topic "
+                        f"{topic!r}; topics: {_listing(self._streams)}"
                     )
                 if by_topic[topic].msgtype not in _IMAGE_TYPES:
                     raise DataError(
-                        f"{self.path}: camera topic {by_topic[topic].describe()} "
-                        "is not an image topic"
+                        f"{self.path}: {option_name('camera_topics')}: "
+                        f"{by_topic[topic].describe()} is not an image topic"
                     )
             names = [n for n, _ in pairs]
             if len(set(names)) != len(names):
                 raise DataError(
                     f"{self.path}: camera topics {[t for _, t in pairs]} give the same camera name "
-                    "twice; pass a mapping {name: topic}"
+                    f"twice; name each camera in {option_name('camera_topics')}"
                 )
             return dict(pairs), ""
         if not images:
@@ -465,14 +473,14 @@ class Recording:
         missing = [n for n in wanted if n not in by_name]
         if missing:
             return {}, (
-                f"{self.path}: no image topic for camera(s) {missing}; choose with camera_topics; "
-                f"image topics: {_listing(images)}"
+                f"{self.path}: no image topic for camera(s) {missing}; choose with "
+                f"{option_name('camera_topics')}; image topics: {_listing(images)}"
             )
         ambiguous = [n for n in wanted if len(by_name[n]) > 1]
         if ambiguous:
             return {}, (
                 f"{self.path}: several image topics for camera {ambiguous[0]!r}, choose with "
-                f"camera_topics: {_listing(by_name[ambiguous[0]])}"
+                f"{option_name('camera_topics')}: {_listing(by_name[ambiguous[0]])}"
             )
         return {n: by_name[n][0].topic for n in wanted}, ""
 
@@ -1507,8 +1515,8 @@ class _WheelDecoder:
             missing = [j for j in self.joints if j not in names]
             if missing:
                 self.error = (
-                    f"{self.rec.path}: {self.topic}: no wheel joint(s) {missing}; "
-                    f"joints are {names}"
+                    f"{self.rec.path}: {self.topic}: no wheel joint(s) {missing} (from "
+                    f"{option_name('wheel_joints')}); joints are {names}"
                 )
                 return None
             return self.joints
@@ -1524,7 +1532,8 @@ class _WheelDecoder:
             return lefts[0], rights[0]
         self.error = (
             f"{self.rec.path}: {self.topic}: cannot tell the left and right wheel joints "
-            f"apart among {names}; choose them with wheel_joints=(left, right)"
+            f"apart among {names}; choose them with "
+            f"{option_name('wheel_joints', 'wheel_joints=(left, right)')}"
         )
         return None
 

@@ -33,6 +33,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
+from calibration.errors import option_name
 from calibration.rig import Rig
 from datasets import messages as msgs
 from datasets.errors import DataError
@@ -60,7 +61,10 @@ class _Staging:
 
     def __init__(self, target: Path, *, overwrite: bool) -> None:
         if target.exists() and not overwrite:
-            raise DataError(f"{target}: already exists; choose another path or remove it")
+            raise DataError(
+                f"{target}: already exists; choose another path, remove it, or replace it "
+                f"with {option_name('overwrite', 'overwrite=True')}"
+            )
         target.parent.mkdir(parents=True, exist_ok=True)
         self.target = target
         self.tmpdir = Path(

@@ -10,11 +10,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from calibration.rig import save_rig
-from datasets import open_recording, read_trajectory
+from calibration.rig import load_rig, save_rig
+from datasets import DataError, open_recording, read_trajectory
+from datasets import messages as msgs
 from datasets.simulator.presets import SimConfig
 from datasets.simulator.robot import still, straight, turn
 from datasets.simulator.run import simulate
+from tests.test_datasets_recording import cam_items, joint_items, pose_items, stamps, write_bag
 from visiodometry import cli
 
 PLAN = (still(0.2), straight(0.15, 0.08), turn(math.pi / 4, 0.3), straight(0.1, 0.08), still(0.2))
@@ -162,6 +164,96 @@ def test_failed_run_keeps_the_previous_output(
     one_line_error(
         capsys,
         ["track", str(recording), "--rig", str(true_rig_file), "-o", str(out), "--max-speed", "-1"],
-        "max_speed",
+        "--max-speed",
     )
     assert (out / "trajectory_vis.tum").read_text() == before
+
+
+def _bag(
+    path: Path, cameras: tuple[str, ...], wheels: dict[str, list[str]], truth: tuple[str, ...] = ()
+) -> str:
+    """A small mcap recording with image, JointState and PoseStamped topics as given."""
+    items = []
+    for topic in cameras:
+        items += cam_items("mcap", topic, stamps(4))
+    for topic, names in wheels.items():
+        items += joint_items("mcap", topic, stamps(8, 20_000_000), names, [[0.0] * len(names)] * 8)
+    for topic in truth:
+        items += pose_items("mcap", topic, msgs.POSE_STAMPED, stamps(4))
+    write_bag(path, "mcap", sorted(items, key=lambda x: x[2]))
+    return str(path)
+
+
+def test_errors_name_the_flags_a_user_types(
+    recording: Path, true_rig_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # issue 11 section 4: the library names its Python parameters (camera_topics); the
+    # command line names the flags (--camera-topics), in every message that names an option
+    rig = ["--rig", str(true_rig_file)]
+    rec = str(recording)
+    cams = ("/camera/left/image_raw", "/camera/right/image_raw")
+    joints = {"/joint_states": ["left_wheel_joint", "right_wheel_joint"]}
+    four = ["front_left_wheel", "front_right_wheel", "rear_left_wheel", "rear_right_wheel"]
+    plain = _bag(tmp_path / "plain", cams, joints)
+    two_lefts = _bag(tmp_path / "c", (*cams, "/camera/left/image_rect"), joints)
+    two_wheels = _bag(tmp_path / "w", cams, {**joints, "/base/joint_states": four[:2]})
+    four_joints = _bag(tmp_path / "j", cams, {"/joint_states": four})
+    two_truths = _bag(tmp_path / "g", cams, joints, ("/ground_truth/pose", "/vicon/robot"))
+    one_camera = tmp_path / "one.yaml"
+    true_rig = load_rig(true_rig_file)
+    save_rig(true_rig.with_values(cameras=true_rig.cameras[:1]), one_camera)
+    cases = [
+        # camera topics: ambiguous, missing, not images, one name twice, not the rig's names
+        (["track", two_lefts, *rig], "camera 'left', choose with --camera-topics"),
+        (["track", rec, *rig, "--camera-topics", "/nope"], "--camera-topics: no camera topic"),
+        (
+            ["track", rec, *rig, "--camera-topics", f"/ground_truth/pose,{cams[0]}"],
+            "--camera-topics: /ground_truth/pose",
+        ),
+        (
+            ["track", rec, *rig, "--camera-topics", f"{cams[0]},{cams[0]}"],
+            "name each camera in --camera-topics",
+        ),
+        (
+            ["track", rec, *rig, "--camera-topics", f"a={cams[0]},b={cams[1]}"],
+            "give their topics with --camera-topics",
+        ),
+        # wheel topic and joints
+        (["smooth", two_wheels, *rig], "several wheel topics, choose one with --wheel-topic"),
+        (["smooth", rec, *rig, "--wheel-topic", "/nope"], "--wheel-topic: no wheel topic '/nope'"),
+        (
+            ["smooth", rec, *rig, "--wheel-topic", "/ground_truth/pose"],
+            "--wheel-topic: /ground_truth/pose",
+        ),
+        (["smooth", four_joints, *rig], "choose them with --wheel-joints"),
+        (
+            ["smooth", plain, *rig, "--wheel-joints", "a,b"],
+            "no wheel joint(s) ['a', 'b'] (from --wheel-joints)",
+        ),
+        # ground truth: ambiguous (found before the run is tracked), missing
+        (["track", two_truths, *rig], "choose one with --ground-truth-topic"),
+        (
+            ["smooth", rec, *rig, "--ground-truth-topic", "/nope"],
+            "--ground-truth-topic: no ground-truth topic '/nope'",
+        ),
+        # the rig, and options the pipeline checks
+        (["track", plain], "give one with --rig FILE"),
+        (["track", rec, "--rig", str(one_camera)], "--rig: the rig has 1 camera(s)"),
+        (["track", rec, *rig, "--threads", "0"], "--threads: expected at least 1 process"),
+        # simulate onto an existing path
+        (["simulate", rec, "--preset", "paper-run1", "-q"], "or replace it with --overwrite"),
+    ]
+    for argv, match in cases:
+        one_line_error(capsys, argv, match)
+    # a configuration file's keys are named as written in it
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("smooth:\n  wheel_topics: /joint_states\n")
+    one_line_error(
+        capsys, ["smooth", rec, *rig, "--config", str(cfg)], "smooth: wheel_topics: unknown option"
+    )
+    # outside the command line the library names its parameters
+    with (
+        open_recording(two_lefts) as r,
+        pytest.raises(DataError, match="choose with camera_topics"),
+    ):
+        _ = r.camera_names

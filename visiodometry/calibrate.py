@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from calibration.errors import CalibrationError, CalibrationWarning
+from calibration.errors import CalibrationError, CalibrationWarning, option_name
 from calibration.export import calibrated_rig
 from calibration.joint import JointCalibration, calibrate_joint
 from calibration.mounting import MountingCalibration, calibrate_mounting
@@ -126,7 +126,7 @@ def joint_inputs(
     if wheels is None or len(wheels) < 2:
         raise CalibrationError(
             f"{rec.path}: no wheel data; the joint calibration needs wheel encoders "
-            "(give --wheel-topic)"
+            f"(give {option_name('wheel_topic')})"
         )
     steps = run_pipeline(rec, rig, options=PipelineOptions(fuse=False, progress=progress)).steps
     odo = WheelOdometry(rig.wheels)

@@ -6,7 +6,10 @@ One subcommand per verb. A verb's module is imported only when that verb is used
 
 Expected problems (a missing file, a bad topic, an invalid field) are
 :class:`calibration.errors.VisiodometryError`: they print one line and exit with status 1.
-Anything else is a bug and keeps its traceback.
+Anything else is a bug and keeps its traceback. While a verb runs, messages name options
+by the flags the user types (``--camera-topics``, not the library's ``camera_topics``):
+:func:`option_flags` maps each option's parameter name to its flag, installed with
+:func:`calibration.errors.naming_options`.
 """
 
 from __future__ import annotations
@@ -90,6 +93,20 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def option_flags(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """Parameter name -> flag (its long form) of every option of ``parser`` and of its
+    sub-commands: ``{"camera_topics": "--camera-topics", "overwrite": "--overwrite"}``."""
+    flags: dict[str, str] = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                flags.update(option_flags(sub))
+        elif action.option_strings and action.dest not in ("help", "version"):
+            long = [o for o in action.option_strings if o.startswith("--")]
+            flags[action.dest] = (long or action.option_strings)[0]
+    return flags
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     verb = next((a for a in args_list if not a.startswith("-")), None)
@@ -99,12 +116,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
 
-    from calibration.errors import VisiodometryError
+    from calibration.errors import VisiodometryError, naming_options
     from visiodometry.config import resolve
 
     try:
-        args._settings = resolve(args)
-        return int(importlib.import_module(args._module).run(args) or 0)
+        with naming_options(option_flags(parser)):
+            args._settings = resolve(args)
+            return int(importlib.import_module(args._module).run(args) or 0)
     except VisiodometryError as err:
         print(f"visiodometry {args.verb}: error: {err}", file=sys.stderr)
         return 1

@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from calibration import se2
 from calibration.columns import Columns
-from calibration.errors import ConfigError, InputError, VisiodometryError
+from calibration.errors import ConfigError, InputError, VisiodometryError, option_name
 from calibration.rig import Rig, perturbed
 from datasets.errors import DataError
 from datasets.model import Frame, PoseSeries
@@ -118,9 +118,15 @@ class PipelineOptions:
         if self.mode not in ("fixed_lag", "full"):
             raise InputError(f"mode: expected 'fixed_lag' or 'full', got {self.mode!r}")
         if self.windows not in WINDOWS:
-            raise InputError(f"windows: expected 'aligned' or 'fixed', got {self.windows!r}")
-        if self.threads < 1 or self.block_steps < 1:
-            raise InputError("threads and block_steps must be at least 1")
+            raise InputError(
+                f"{option_name('windows')}: expected 'aligned' or 'fixed', got {self.windows!r}"
+            )
+        if self.threads < 1:
+            raise InputError(
+                f"{option_name('threads')}: expected at least 1 process, got {self.threads}"
+            )
+        if self.block_steps < 1:
+            raise InputError(f"block_steps: expected at least 1 step, got {self.block_steps}")
 
 
 @dataclass
@@ -441,15 +447,20 @@ def run_pipeline(
     t_start = time.perf_counter()
     names = [c.name for c in rig.cameras]
     if len(names) < 2:
-        raise InputError("rig: visiodometry needs two or more cameras to measure rotation")
+        raise InputError(
+            f"{option_name('rig')}: the rig has {len(names)} camera(s); visiodometry needs two "
+            "or more to measure rotation"
+        )
     missing = [n for n in names if n not in recording.camera_names]
     if missing:
         raise InputError(
             f"{recording.path}: no camera stream for rig camera(s) {missing}; the recording "
-            f"has {list(recording.camera_names)} (rename the cameras in the rig file or "
-            "choose the camera topics)"
+            f"has {list(recording.camera_names)} (rename the rig's cameras, or give their "
+            f"topics with {option_name('camera_topics')})"
         )
     summary = recording.summary()
+    # a ground-truth topic that cannot be chosen fails now, not after tracking the whole run
+    _ = recording.ground_truth_topic
     period_s = _frame_period_s(summary, recording.camera_topics[names[0]])
     bound = max_shift_px(rig, period_s, opts.max_speed_m_s)
 

@@ -72,8 +72,11 @@ def run_process(args: argparse.Namespace, verb: str) -> int:
     from calibration.errors import ConfigError
     from visiodometry.pipeline import METHODS, PipelineOptions, run_pipeline
 
-    if not (isinstance(args.max_speed, float) and math.isfinite(args.max_speed)):
-        raise ConfigError(f"--max-speed: expected a speed in m/s, got {args.max_speed!r}")
+    # PipelineOptions checks its max_speed_m_s too, but names it so
+    if not (
+        isinstance(args.max_speed, float) and math.isfinite(args.max_speed) and args.max_speed > 0
+    ):
+        raise ConfigError(f"--max-speed: expected a positive speed in m/s, got {args.max_speed!r}")
     rig = load_rig_option(args.rig)
     out = args.output or default_output(args.recording, verb)
     survey = getattr(args, "survey", None)
