@@ -19,7 +19,9 @@ Bad input (skipped and counted in ``problems``, or with ``strict=True`` an
 * a valid step whose motion or covariance has NaN/inf entries, or whose covariance is not
   symmetric positive definite: used as an invalid step (wheels only);
 * a step without wheel data (no encoder readings around its stamps): exteroceptive factor
-  only, no slip test;
+  only, no slip test; not a problem at the start or end of the run when its stamps lie just
+  outside the readings (the sensors started or stopped a moment apart: the first frame
+  before the first encoder reading), counted in ``edge_steps`` instead;
 * a gap between steps (the next starts after the previous ended): bridged by a wheel-only
   step;
 * a step with neither a usable exteroceptive motion nor wheel data breaks the chain: always
@@ -43,7 +45,7 @@ from datasets.trajectory import Trajectory
 from fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
 from fusion.smoother import Smoother
 from fusion.steps import InputProblems, MotionSteps, covariances_ok, motion_problem
-from fusion.wheels import WheelNoise, WheelOdometry, wheel_motion_covariance
+from fusion.wheels import WheelNoise, WheelOdometry, WheelSteps, wheel_motion_covariance
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -61,7 +63,9 @@ class FusionResult:
     ``problems``: skipped or degraded input; ``replaced_factors``: wheel factors replaced in
     the graph to down-weight them after the fact (those of steps of an earlier block than
     the switch-on; within a block they enter down-weighted); ``downweighted_steps``: steps
-    whose wheel factor is down-weighted.
+    whose wheel factor is down-weighted; ``edge_steps``: steps at the start or end of the
+    run just outside the wheel readings (the sensors started or stopped a moment apart),
+    with the exteroceptive factor only: expected, so not in ``problems``.
     """
 
     trajectory: Trajectory
@@ -72,6 +76,7 @@ class FusionResult:
     problems: InputProblems
     replaced_factors: int = 0
     downweighted_steps: int = 0
+    edge_steps: int = 0
     config: dict[str, Any] = field(default_factory=dict)
 
 
@@ -197,6 +202,11 @@ class Fuser:
         # Recent wheel steps (for re-building down-weighted factors), by step index.
         self._recent = _RecentSteps()
         self.downweighted_steps = 0
+        # Steps without wheel data since the last step with it (message, just outside the
+        # readings), and whether any step had wheel data yet: see _note_wheel_coverage.
+        self._uncovered: list[tuple[str, bool]] = []
+        self._wheels_reached = False
+        self.edge_steps = 0
         self._config = {
             "mode": mode,
             "lag_s": lag_s,
@@ -362,21 +372,7 @@ class Fuser:
             return
         wheel = self.odometry.steps(block.stamp_ns_start, block.stamp_ns_end)
         base = self.detector.n_steps
-        for jj in np.flatnonzero(~wheel.has_data):
-            j = int(jj)
-            k = int(self._block_index[j])
-            if not block.valid[j]:
-                raise InputError(
-                    f"step {k if k >= 0 else 'bridging ' + str(base + j)}: neither a valid "
-                    "exteroceptive motion nor wheel data "
-                    f"({int(block.stamp_ns_start[j])}-{int(block.stamp_ns_end[j])} ns); the "
-                    "pose chain cannot continue"
-                )
-            self._bad(
-                "no wheel data",
-                f"step {k}: no wheel readings around {int(block.stamp_ns_start[j])}-"
-                f"{int(block.stamp_ns_end[j])} ns; exteroceptive factor only",
-            )
+        self._note_wheel_coverage(block, wheel, base)
         meas = measure(block, wheel, self.wheels.wheelbase_m, checked=True)
         decisions = self.detector.add(meas)
         if self.smoother.n_poses == 0:
@@ -441,6 +437,49 @@ class Fuser:
             # readings before the newest stamp are no longer needed: memory stays bounded
             self.odometry.forget_before(self._last_end)
 
+    def _note_wheel_coverage(self, block: MotionSteps, wheel: WheelSteps, base: int) -> None:
+        """Record the steps of ``block`` without wheel data.
+
+        A run of such steps is held until its end is known: at the start or the end of the
+        run, with stamps just outside the readings (:meth:`WheelOdometry.just_outside`),
+        it is the sensors starting or stopping a moment apart and is counted in
+        ``edge_steps``; anywhere else (or further outside) each step is a problem, "no wheel
+        data".
+        """
+        has = wheel.has_data
+        if has.all() and not self._uncovered:
+            self._wheels_reached = True
+            return
+        for j in range(len(block)):
+            if has[j]:
+                if self._uncovered:
+                    self._end_uncovered(at_edge=not self._wheels_reached)
+                self._wheels_reached = True
+                continue
+            k = int(self._block_index[j])
+            a, b = int(block.stamp_ns_start[j]), int(block.stamp_ns_end[j])
+            if not block.valid[j]:
+                raise InputError(
+                    f"step {k if k >= 0 else 'bridging ' + str(base + j)}: neither a valid "
+                    f"exteroceptive motion nor wheel data ({a}-{b} ns); the pose chain "
+                    "cannot continue"
+                )
+            self._uncovered.append(
+                (
+                    f"step {k}: no wheel readings around {a}-{b} ns; exteroceptive factor only",
+                    bool(wheel.just_outside[j]),
+                )
+            )
+
+    def _end_uncovered(self, *, at_edge: bool) -> None:
+        """Close the run of steps without wheel data (see :meth:`_note_wheel_coverage`)."""
+        run, self._uncovered = self._uncovered, []
+        if at_edge and all(outside for _, outside in run):
+            self.edge_steps += len(run)
+            return
+        for message, _ in run:
+            self._bad("no wheel data", message)
+
     def _wheel_cov(
         self, ds: Array, var: Array, lat: Array, chans: npt.NDArray[np.bool_]
     ) -> tuple[Array, Array]:
@@ -493,6 +532,9 @@ class Fuser:
     def result(self) -> FusionResult:
         """Close open slip intervals and collect the results."""
         self.flush()
+        if self._uncovered:
+            # the run ends here: a trailing run is at the edge if wheels came before it
+            self._end_uncovered(at_edge=self._wheels_reached)
         self.detector.finish()
         intervals = self.detector.intervals()
         table = self.detector.step_table(intervals)
@@ -507,6 +549,7 @@ class Fuser:
             problems=problems,
             replaced_factors=self.smoother.replaced,
             downweighted_steps=self.downweighted_steps,
+            edge_steps=self.edge_steps,
             config=dict(self._config),
         )
 

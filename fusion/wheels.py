@@ -189,7 +189,10 @@ class WheelSteps:
     ``dist_var_m2`` the distance-proportional variance (all ``(n, 2)``); ``lateral_var_m2``
     ``(n,)`` the skid allowance; ``motion`` ``(n, 3)`` and ``cov`` ``(n, 3, 3)`` the exact-arc
     motion and its covariance in local coordinates; ``has_data`` ``(n,)`` whether encoder
-    readings cover the step (elsewhere the other fields are NaN).
+    readings cover the step (elsewhere the other fields are NaN); ``just_outside`` ``(n,)``
+    whether a step without data lacks it only because its stamps lie just outside the
+    readings (:meth:`WheelOdometry.just_outside`): the two sensors started or stopped at
+    slightly different instants.
     """
 
     ds_m: Array
@@ -200,6 +203,7 @@ class WheelSteps:
     motion: Array
     cov: Array
     has_data: BoolArray
+    just_outside: BoolArray
 
     @property
     def var_m2(self) -> Array:
@@ -353,6 +357,22 @@ class WheelOdometry:
         qv[~covered] = np.nan
         return ang, qv, covered
 
+    def just_outside(self, stamps_ns: npt.ArrayLike) -> BoolArray:
+        """Stamps before the first reading or after the last by at most ``noise.max_gap_s``.
+
+        Such a stamp has no wheel data (angles cannot be extrapolated), but it is what two
+        sensors that start or stop recording a fraction of a sampling period apart give,
+        not a gap in the readings: the first camera frame before the first encoder reading.
+        """
+        s = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        t = self._t
+        if t.size == 0:
+            return np.zeros(s.shape[0], dtype=bool)
+        gap_ns = self.noise.max_gap_s * 1e9
+        before = (s < t[0]) & ((t[0] - s) <= gap_ns)
+        after = (s > t[-1]) & ((s - t[-1]) <= gap_ns)
+        return np.asarray(before | after)
+
     def steps(self, stamp_ns_start: npt.ArrayLike, stamp_ns_end: npt.ArrayLike) -> WheelSteps:
         """Wheel odometry between each pair of stamps (vectorised over steps)."""
         a = np.asarray(stamp_ns_start, dtype=np.int64).reshape(-1)
@@ -362,6 +382,7 @@ class WheelOdometry:
         ang_a, qa, ca = self.angles_at(a)
         ang_b, qb, cb = self.angles_at(b)
         has = ca & cb
+        outside = ~has & (ca | self.just_outside(a)) & (cb | self.just_outside(b))
         r = np.array([self.wheels.radius_left_m, self.wheels.radius_right_m])
         ds = (ang_b - ang_a) * r
         dist_var = self.noise.distance_var_m2_per_m * np.abs(ds)
@@ -376,7 +397,7 @@ class WheelOdometry:
                 ds[has], (qa + qb + dist_var)[has], lat_var[has], self.wheels.wheelbase_m
             )
             motion[has], cov[has] = m, c
-        return WheelSteps(ds, qa, qb, dist_var, lat_var, motion, cov, has)
+        return WheelSteps(ds, qa, qb, dist_var, lat_var, motion, cov, has, outside)
 
 
 def wheel_steps(

@@ -238,3 +238,45 @@ def test_fuser_options_are_checked() -> None:
         Fuser(run.wheels, lag_s=1.0)
     with pytest.raises(InputError, match="3 entries"):
         Fuser(run.wheels).add_step(0, 1, [0, 0], np.eye(3))
+
+
+def _fuse_readings(run: LabelledRun, keep: np.ndarray, **kw: Any) -> FusionResult:
+    s = run.samples
+    f = Fuser(run.wheels, **kw)
+    f.add_wheel_samples(s.stamps_ns[keep], s.left_rad[keep], s.right_rad[keep])
+    for step in run.steps:  # one at a time: runs without wheel data span several blocks
+        f.add_step(step.stamp_ns_start, step.stamp_ns_end, step.motion, step.cov, step.valid)
+    return f.result()
+
+
+def test_sensors_starting_a_moment_apart_is_not_a_problem() -> None:
+    # issue 11 section 4: the first frame before the first encoder reading (and the last
+    # after the last) is what two sensors give; a gap or a late start is still a problem
+    run = generate_run(duration_s=6, seed=3, slip=False, invalid_fraction=0.0, drop_fraction=0.0)
+    t = run.samples.stamps_ns
+    first, last = run.steps.stamp_ns_start[0], run.steps.stamp_ns_end[-1]
+    period = run.steps.stamp_ns_end[0] - first
+    clean = _fuse_readings(run, np.ones(t.size, dtype=bool), block_steps=4)
+    assert clean.problems.total == 0 and clean.edge_steps == 0
+    # readings from 1.5 frame periods after the first frame to 1.5 before the last
+    trimmed = (t > first + 1.5 * period) & (t < last - 1.5 * period)
+    res = _fuse_readings(run, trimmed, block_steps=4)
+    assert res.problems.counts == {}, res.problems.examples
+    assert res.edge_steps == 4  # two steps reach before the first reading, two after the last
+    assert np.isnan(res.wheel_motion[[0, 1, -2, -1]]).all()
+    assert np.isfinite(res.wheel_motion[2:-2]).all()
+    # a strict fuser takes them too
+    assert _fuse_readings(run, trimmed, block_steps=4, strict=True).edge_steps == 4
+    # readings starting 0.5 s late (beyond the 0.25 s the readings may be apart): problems
+    late = t > first + 0.5e9
+    res = _fuse_readings(run, late, block_steps=4)
+    n_late = int(np.count_nonzero(run.steps.stamp_ns_start < t[late][0]))
+    assert res.problems.counts == {"no wheel data": n_late} and res.edge_steps == 0
+    assert res.problems.examples[0].startswith("step 0: no wheel readings")
+    # a 0.5 s hole in the readings mid-run, and readings ending 0.5 s early: problems
+    mid = first + 3e9
+    holed = ~((t > mid) & (t < mid + 0.5e9)) & (t < last - 0.5e9)
+    res = _fuse_readings(run, holed, block_steps=4)
+    assert res.edge_steps == 0 and res.problems.counts["no wheel data"] > 2 * 0.25e9 / period
+    with pytest.raises(InputError, match="no wheel readings"):
+        _fuse_readings(run, holed, block_steps=4, strict=True)

@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 import yaml
 
-from calibration.rig import load_rig, save_rig
+from calibration.rig import default_rig, load_rig, save_rig
 from datasets import open_recording, write_marks
 from datasets.simulator.presets import SimConfig
 from datasets.simulator.robot import still, straight, turn
 from datasets.simulator.run import simulate
+from fusion.wheels import WheelSamples
 from visiodometry import cli
+from visiodometry.calibrate import wheel_increments
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +73,9 @@ def test_tape_marks_csv_gives_the_same_cameras(tape: Path, tmp_path: Path) -> No
     np.testing.assert_allclose(scales(load_rig(out)), scales(truth), rtol=2e-4)
 
 
-def test_joint_calibration_from_a_drive(drive: Path, tmp_path: Path) -> None:
+def test_joint_calibration_from_a_drive(
+    drive: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     with open_recording(drive) as rec:
         truth = rec.truth_rig
     # Give the true cameras (what the tape calibration provides) and the nominal wheels.
@@ -82,6 +86,13 @@ def test_joint_calibration_from_a_drive(drive: Path, tmp_path: Path) -> None:
     assert (
         cli.main(["calibrate", "joint", str(drive), "--rig", str(cam), "-o", str(out), "-q"]) == 0
     )
+    # a clean drive: every step the encoders reach is used, none skipped as NaN (the first
+    # frame comes before the first encoder reading, which is not a problem)
+    said = capsys.readouterr()
+    assert "NaN" not in said.err and "skipped" not in said.err, said.err
+    with open_recording(drive) as rec:
+        steps = len(rec.frame_plan()) - 1
+    assert f"joint: {steps - 1} of {steps} steps used" in said.out, said.out
     rig = load_rig(out)
     # Two half turns and 2.4 m of straights with 1.2 mm encoder ticks: radii and wheelbase
     # to 0.1 %, the mounting to 0.5 mm and 0.05 degree (the nominal values are off by
@@ -133,3 +144,27 @@ def test_calibrate_errors_are_one_line(
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("visiodometry calibrate: error:"), err
     assert not (tmp_path / "o.yaml").exists()
+
+
+def test_wheel_increments_leave_out_only_steps_just_outside_the_readings() -> None:
+    # issue 11 section 4: frames at 25 Hz from 0 s, encoders at 50 Hz from 9 ms turning at
+    # 2 rad/s: the first step starts before the first reading, which is no gap in the data
+    wheels = default_rig().wheels
+    stamps = np.arange(0, 101) * 40_000_000
+    t = 9_000_000 + np.arange(0, 201) * 20_000_000  # to 4.009 s, past the last frame
+    angle = 2.0 * t * 1e-9
+
+    def increments(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, slice]:
+        return wheel_increments(WheelSamples(t[keep], angle[keep], angle[keep]), wheels, stamps)
+
+    dphi, covered, use = increments(np.ones(t.size, dtype=bool))
+    assert use == slice(1, 100) and covered[use].all() and not covered[0]
+    np.testing.assert_allclose(dphi[use], 2.0 * 0.04, rtol=1e-9)  # 2 rad/s over 40 ms
+    # encoders stopping 30 ms before the last frame: the last step is left out too
+    _, covered, use = increments(t < stamps[-1] - 30_000_000)
+    assert use == slice(1, 99) and covered[use].all()
+    # encoders starting 0.5 s late, or a 0.5 s hole: those steps stay, to be reported
+    _, covered, use = increments(t > 500_000_000)
+    assert use == slice(0, 100) and not covered[:12].any() and covered[13:].all()
+    _, covered, use = increments((t < 1_500_000_000) | (t > 2_000_000_000))
+    assert use == slice(1, 100) and not covered[38:50].any() and covered[51:].all()

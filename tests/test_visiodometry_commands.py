@@ -63,6 +63,11 @@ def test_smooth_writes_trajectories_metrics_and_config(
         "config.yaml",
         "steps.csv",
     } <= names
+    # issue 11 section 4: a clean run reports no problems; the first frame comes 9 ms before
+    # the first encoder reading (the simulator's latencies), which is not one
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["fusion"]["problems"] == {"counts": {}, "examples": []}, summary["fusion"]
+    assert summary["counts"]["steps before the first or after the last wheel reading"] == 1
     fused = read_trajectory(out / "trajectory_fused.csv")
     assert fused.cov is not None and len(fused) > 100
     metrics = json.loads((out / "metrics.json").read_text())["methods"]
@@ -116,7 +121,9 @@ def test_track_and_slip_outputs(recording: Path, true_rig_file: Path, tmp_path: 
     )
     slip = json.loads((tmp_path / "s" / "slip.json").read_text())
     assert slip["intervals"] == []  # no slip in this run
-    assert (tmp_path / "s" / "report.html").read_text().startswith("<!DOCTYPE html>")
+    assert slip["problems"] == {"counts": {}, "examples": []}  # nor any input problem
+    page = (tmp_path / "s" / "report.html").read_text()
+    assert page.startswith("<!DOCTYPE html>") and "input problem" not in page
 
 
 def test_inspect_lists_topics(recording: Path, capsys: pytest.CaptureFixture[str]) -> None:

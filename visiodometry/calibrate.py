@@ -29,11 +29,11 @@ from calibration.errors import CalibrationError, CalibrationWarning, option_name
 from calibration.export import calibrated_rig
 from calibration.joint import JointCalibration, calibrate_joint
 from calibration.mounting import MountingCalibration, calibrate_mounting
-from calibration.rig import Rig
+from calibration.rig import Rig, Wheels
 from calibration.tape import TapeCalibration, calibrate_tape
 from calibration.tape_detect import detect_marks
 from datasets.recording import Recording
-from fusion.wheels import WheelOdometry
+from fusion.wheels import WheelOdometry, WheelSamples
 from visiodometry.pipeline import PipelineOptions, Steps, run_pipeline
 
 Array = npt.NDArray[np.float64]
@@ -121,7 +121,14 @@ def calibrate_tape_source(
 def joint_inputs(
     rec: Recording, rig: Rig, *, progress: bool = False
 ) -> tuple[Array, Array, Array, Array, Steps]:
-    """Wheel angle increments and V-frame motions (with covariances) per frame step."""
+    """Wheel angle increments and V-frame motions (with covariances) per frame step.
+
+    The steps are those the wheel readings reach (:func:`wheel_increments`): steps at the
+    start or end of the drive with stamps just outside the readings are left out. Steps
+    inside without wheel readings or without a visiodometry estimate are passed with NaN
+    motions, and the solver reports them as skipped. The returned ``Steps`` are all the
+    front end's steps.
+    """
     wheels = rec.wheels
     if wheels is None or len(wheels) < 2:
         raise CalibrationError(
@@ -129,18 +136,60 @@ def joint_inputs(
             f"(give {option_name('wheel_topic')})"
         )
     steps = run_pipeline(rec, rig, options=PipelineOptions(fuse=False, progress=progress)).steps
-    odo = WheelOdometry(rig.wheels)
     left, right = wheels.angles(rig.wheels)
-    odo.add_samples(wheels.stamps_ns, left, right)
-    ang, _, covered = odo.angles_at(steps.stamps_ns)
-    dphi = np.diff(ang, axis=0)
-    ok = steps.valid & covered[:-1] & covered[1:]
+    dphi, covered, use = wheel_increments(
+        WheelSamples(wheels.stamps_ns, left, right), rig.wheels, steps.stamps_ns
+    )
+    ok = steps.valid & covered
     # Steps without wheel readings or a visiodometry estimate are skipped by the solver
     # (NaN motion); their wheel increments are set to zero, which it never uses.
     dphi = np.where(ok[:, None], dphi, 0.0)
     vis = np.where(ok[:, None], steps.vis_motion, np.nan)
     cov = np.where(ok[:, None, None], steps.vis_cov, np.nan)
-    return dphi[:, 0], dphi[:, 1], vis, cov, steps
+    return dphi[use, 0], dphi[use, 1], vis[use], cov[use], steps
+
+
+def wheel_increments(
+    samples: WheelSamples, wheels: Wheels, stamps_ns: npt.ArrayLike
+) -> tuple[Array, npt.NDArray[np.bool_], slice]:
+    """Wheel angle increments between consecutive stamps, and which steps readings reach.
+
+    Parameters
+    ----------
+    samples
+        Encoder readings as unwrapped wheel angles (rad).
+    wheels
+        The rig's wheels (encoder resolution).
+    stamps_ns
+        ``n + 1`` frame-set stamps: step ``k`` goes from stamp ``k`` to ``k + 1``.
+
+    Returns
+    -------
+    dphi_rad
+        ``(n, 2)`` left and right wheel angle increments (NaN where not covered).
+    covered
+        ``(n,)`` whether readings cover both stamps of each step.
+    use
+        The steps from the first to the last that readings cover, when the stamps before
+        and after those lie just outside the readings
+        (:meth:`fusion.wheels.WheelOdometry.just_outside`: the encoders started a moment
+        after the first frame or stopped a moment before the last, as the fusion counts
+        them too); on a side with a longer stretch outside the readings, every step (the
+        solver then reports those it skips).
+    """
+    odo = WheelOdometry(wheels)
+    odo.add_samples(samples.stamps_ns, samples.left_rad, samples.right_rad)
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    ang, _, at = odo.angles_at(stamps)
+    outside = odo.just_outside(stamps)
+    n = max(stamps.size - 1, 0)
+    reached = np.flatnonzero(at)
+    lo, hi = 0, n
+    if n and reached.size:
+        first, last = int(reached[0]), int(reached[-1])
+        lo = first if outside[:first].all() else 0
+        hi = max(last if outside[last + 1 :].all() else n, lo)
+    return np.diff(ang, axis=0), at[:-1] & at[1:], slice(lo, hi)
 
 
 def scale_sigma(rig: Rig) -> float:

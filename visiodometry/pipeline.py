@@ -538,6 +538,8 @@ def run_pipeline(
         if absolute is not None:
             absolute(fuser)
         fused = fuser.result()
+        if fused.edge_steps:
+            counts["steps before the first or after the last wheel reading"] = fused.edge_steps
         poses["wheels"] = _integrate_wheels(start, fused.wheel_motion)
         poses["fused"] = _rebase(start, fused.trajectory.poses)
         if fused.trajectory.cov is not None:
