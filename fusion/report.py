@@ -207,6 +207,10 @@ class SlipReport:
 
     def trajectory_png(self) -> bytes:
         """The fused path coloured by the larger wheel slip ratio of each step."""
+        return figure_png(self.trajectory_figure())
+
+    def trajectory_figure(self) -> Any:
+        """The figure of :meth:`trajectory_png` (a matplotlib figure)."""
         plt = _pyplot()
         from matplotlib.collections import LineCollection
 
@@ -229,45 +233,59 @@ class SlipReport:
             ax.plot(xy[-1, 0], xy[-1, 1], "ks", label="end")
             for kind, colour in KIND_COLOURS.items():
                 ax.plot([], [], color=colour, lw=5, alpha=0.5, label=kind)
-            ax.legend(loc="best")
+            # below the axes: a path can pass anywhere inside them
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=5, fontsize=8)
         ax.set_aspect("equal", adjustable="datalim")
         ax.autoscale()
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_title("Fused trajectory coloured by slip")
-        return figure_png(fig)
+        return fig
 
     def slip_ratio_png(self) -> bytes:
         """Slip ratio per wheel and lateral skid ratio over time, intervals shaded."""
+        return figure_png(self.slip_ratio_figure())
+
+    def slip_ratio_figure(self) -> Any:
+        """The figure of :meth:`slip_ratio_png` (a matplotlib figure).
+
+        Each panel's scale follows its 0.2 s ratio and the detected intervals' peaks
+        (:func:`ratio_limit`), so that a 5 % skid fills its panel instead of a twentieth of
+        a fixed +-1; per-step values beyond it (single steps are a few encoder ticks long)
+        are clipped.
+        """
         plt = _pyplot()
         t = self.result.steps
         end = t["stamp_ns_end"]
         t0 = int(t["stamp_ns_start"][0]) if end.size else 0
         ts = (end - t0) * 1e-9
-        fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+        fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True, layout="constrained")
         path = np.where(t["path_m"] > 1e-4, t["path_m"], np.nan)
         series = [
-            ("left wheel slip ratio", t["ratio_left"], windowed_ratio(t, "left")),
-            ("right wheel slip ratio", t["ratio_right"], windowed_ratio(t, "right")),
-            ("lateral skid per metre", t["skid_m"] / path, windowed_ratio(t, "lateral")),
+            ("left", "left wheel slip ratio", t["ratio_left"], windowed_ratio(t, "left")),
+            ("right", "right wheel slip ratio", t["ratio_right"], windowed_ratio(t, "right")),
+            ("lateral", "lateral skid per metre", t["skid_m"] / path, windowed_ratio(t, "lateral")),
         ]
-        for ax, (label, raw, win) in zip(axes, series):
+        for ax, (which, label, raw, win) in zip(axes, series):
             ax.plot(ts, raw, ".", ms=1.5, color="0.75", label="per step")
             ax.plot(ts, win, color="k", lw=1, label="over 0.2 s")
             ax.set_ylabel(label, fontsize=8)
-            ax.set_ylim(-1, 1)
+            lim = ratio_limit(win, self.result.intervals, which)
+            ax.set_ylim(-lim, lim)
             ax.axhline(0, color="0.5", lw=0.5)
+            ax.grid(alpha=0.3)
         for iv in self.result.intervals:
             a, b = (iv.start_ns - t0) * 1e-9, (iv.end_ns - t0) * 1e-9
             rows = [2] if iv.kind == "lateral" else [0 if w == "left" else 1 for w in iv.wheels]
             for r_ in rows:
                 axes[r_].axvspan(a, b, color=KIND_COLOURS[iv.kind], alpha=0.3)
-        axes[0].legend(loc="upper right", fontsize=7)
         axes[-1].set_xlabel("time (s)")
         fig.suptitle(
             "Slip over time (shaded: detected intervals; red spin, blue slide, orange lateral)"
         )
-        return figure_png(fig)
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncol=2, fontsize=8)
+        return fig
 
     # ------------------------------------------------------------------ html
 
@@ -387,6 +405,25 @@ def write_slip_report(
     for s in sections or []:
         report.add_section(s)
     return report.write(out_dir)
+
+
+def ratio_limit(windowed: Array, intervals: list[SlipInterval], which: str) -> float:
+    """Half-height of a slip-ratio panel: 1.2 times the largest 0.2 s ratio or detected
+    peak of ``which`` (``left``, ``right`` or ``lateral``), at least 0.1 for a wheel (its
+    quantisation ripple stays small) and 0.02 for the skid, at most 1.05 for a wheel (a
+    slip ratio lies in [-1, 1])."""
+    peaks = [
+        abs(iv.peak_ratio)
+        for iv in intervals
+        if (iv.kind == "lateral") == (which == "lateral")
+        and (which == "lateral" or which in iv.wheels)
+    ]
+    finite = np.abs(np.asarray(windowed, dtype=float))
+    finite = finite[np.isfinite(finite)]
+    largest = max([float(finite.max()) if finite.size else 0.0, *peaks])
+    if which == "lateral":
+        return max(1.2 * largest, 0.02)
+    return min(max(1.2 * largest, 0.1), 1.05)
 
 
 def windowed_ratio(t: dict[str, Any], which: str, n: int = 5, min_m: float = 3e-3) -> Array:

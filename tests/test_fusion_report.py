@@ -8,10 +8,18 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fusion.fuse import FusionResult, fuse_run
-from fusion.report import ReportSection, SlipReport, figure_png, write_slip_report
+from fusion.report import (
+    ReportSection,
+    SlipReport,
+    figure_png,
+    ratio_limit,
+    windowed_ratio,
+    write_slip_report,
+)
 from fusion.synthetic import generate_run
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -104,3 +112,28 @@ def test_report_is_replaced_atomically(tmp_path: Path, monkeypatch: pytest.Monke
         write_slip_report(res, tmp_path / "slip")
     assert (out / "slip.json").read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["slip"]
+
+
+def test_slip_panels_scale_to_the_data() -> None:
+    # issue 11 section 6: a 5 % lateral skid was a twentieth of a panel fixed at +-1
+    run = generate_run(duration_s=30, seed=2, kinds=("lateral",), events_per_minute=4)
+    s = run.samples
+    res = fuse_run(
+        run.wheels, run.steps, stamps_ns=s.stamps_ns, left_rad=s.left_rad, right_rad=s.right_rad
+    )
+    injected = max(abs(e.slip_ratio) for e in run.events)
+    assert any(iv.kind == "lateral" for iv in res.intervals)
+    fig = SlipReport(res).slip_ratio_figure()
+    left, right, lateral = fig.axes[:3]
+    skid = np.nanmax(np.abs(windowed_ratio(res.steps, "lateral")))
+    assert skid == pytest.approx(injected, rel=0.05)  # measured over 0.2 s
+    low, high = lateral.get_ylim()
+    assert low == -high and skid < high <= 1.2 * skid + 1e-12  # it fills its half-panel
+    for ax, wheel in ((left, "left"), (right, "right")):
+        ratio = np.nanmax(np.abs(windowed_ratio(res.steps, wheel)))
+        assert ratio < ax.get_ylim()[1] <= 1.05  # a slip ratio lies in [-1, 1]
+    # the scale of a 5 % skid, of a quiet panel, of a wheel that slides fully
+    assert ratio_limit(np.array([0.0, 0.05, np.nan]), [], "lateral") == pytest.approx(0.06)
+    assert ratio_limit(np.full(3, 1e-3), [], "lateral") == 0.02
+    assert ratio_limit(np.full(3, 1e-3), [], "left") == 0.1
+    assert ratio_limit(np.array([-1.0]), [], "left") == 1.05

@@ -64,6 +64,7 @@ def test_demo_writes_a_report_and_deletes_its_recordings(demo_folder: Path) -> N
     assert "recordings" not in names
     page = (demo_folder / "report.html").read_text()
     assert page.count("data:image/png;base64,") >= 4 and "4.1" in page
+    assert '<a href="slip/report.html">' in page
     assert (demo_folder / "slip" / "report.html").exists()
     assert (demo_folder / "paper-run2" / "trajectory_fused.tum").exists()
 

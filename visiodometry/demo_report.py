@@ -25,55 +25,134 @@ def _fmt(v: float, digits: int = 3) -> str:
     return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
 
 
-def ground_plots(res: Any, names: tuple[str, ...]) -> bytes:
-    """The paper's fig. 7: each run's path from every method and the ground truth."""
+#: How each method's line is drawn: visiodometry wide beneath, fused dashed on top of it, so
+#: that both show where they coincide (on the demo's runs, to within a micrometre).
+STYLES: dict[str, dict[str, Any]] = {
+    "truth": {"color": COLOURS["truth"], "lw": 3.0, "ls": "-", "zorder": 1},
+    "wheels": {"color": COLOURS["wheels"], "lw": 1.2, "ls": "--", "zorder": 2},
+    "vis": {"color": COLOURS["vis"], "lw": 2.2, "ls": "-", "alpha": 0.75, "zorder": 3},
+    "fused": {"color": COLOURS["fused"], "lw": 1.0, "ls": "--", "zorder": 4},
+}
+ESTIMATES = ("wheels", "vis", "fused")
+
+
+def distance_m(poses: Any) -> Any:
+    """Distance travelled along a path ``(n, 3)`` up to each pose (m)."""
+    step = np.linalg.norm(np.diff(np.asarray(poses)[:, :2], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
+def ground_figure(res: Any, names: tuple[str, ...]) -> Any:
+    """The paper's fig. 7 and what the reader needs to tell the paths apart.
+
+    Per run, a column: the paths of every method and the ground truth (top; at this scale,
+    paths a few millimetres apart lie on top of each other), and below, each method's
+    position error against the distance travelled on a logarithmic scale, which shows the
+    paper runs' wheel odometry (about a millimetre) and visiodometry (tenths) alike, and
+    the slip run's wheels (decimetres) beside them. One legend below the panels, over no
+    data.
+    """
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(names), figsize=(5.2 * len(names), 5.0))
-    for ax, name in zip(np.atleast_1d(axes), names):
+    n = len(names)
+    fig, axes = plt.subplots(
+        2,
+        n,
+        figsize=(5.2 * n, 8.4),
+        squeeze=False,
+        layout="constrained",
+        gridspec_kw={"height_ratios": [3, 2]},
+    )
+    for j, name in enumerate(names):
         r = res.runs[name]
+        ax, err = axes[0, j], axes[1, j]
         if r.truth is not None:
-            ax.plot(r.truth[:, 0], r.truth[:, 1], color="black", lw=2.4, label=LABELS["truth"])
-        for m in ("wheels", "vis", "fused"):
+            ax.plot(r.truth[:, 0], r.truth[:, 1], label=LABELS["truth"], **STYLES["truth"])
+        for m in ESTIMATES:
             if m in r.poses:
                 p = r.poses[m]
-                style = "--" if m == "wheels" else "-"
-                ax.plot(p[:, 0], p[:, 1], style, color=COLOURS[m], lw=1.2, label=LABELS[m])
-        ax.plot(r.poses["vis"][0, 0], r.poses["vis"][0, 1], "ko", ms=5)
+                ax.plot(p[:, 0], p[:, 1], label=LABELS[m], **STYLES[m])
+        ax.plot(r.poses["vis"][0, 0], r.poses["vis"][0, 1], "ko", ms=5, zorder=5, label="start")
         ax.set_title(name)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
-    return figure_png(fig)
+        if r.truth is None:
+            err.set_axis_off()
+            continue
+        d = distance_m(r.truth)
+        for m in ESTIMATES:
+            if m in r.poses:
+                e = np.linalg.norm(r.poses[m][:, :2] - r.truth[:, :2], axis=1) * 1e3
+                err.plot(d, np.where(e > 0, e, np.nan), **STYLES[m])
+        err.set_yscale("log")
+        err.set_xlabel("distance travelled (m)")
+        err.set_ylabel("position error (mm)")
+        err.grid(alpha=0.3, which="both")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=9)
+    return fig
 
 
-def pose_errors(res: Any, names: tuple[str, ...]) -> bytes:
-    """Heading and position error against the ground truth over time, per run and method."""
+def ground_plots(res: Any, names: tuple[str, ...]) -> bytes:
+    """PNG of :func:`ground_figure`."""
+    return figure_png(ground_figure(res, names))
+
+
+def ground_caption(res: Any, names: tuple[str, ...], what: str) -> str:
+    """The caption of :func:`ground_figure`: what it shows, and how far apart the lines
+    that coincide are."""
+    apart = [
+        float(np.max(np.linalg.norm(r.poses["vis"][:, :2] - r.poses["fused"][:, :2], axis=1)))
+        for r in (res.runs[n] for n in names)
+        if "fused" in r.poses
+    ]
+    text = (
+        f"{what}: top, the paths (at this scale, paths a few millimetres apart overlap); "
+        "bottom, each method's position error against the distance travelled, on a "
+        "logarithmic scale"
+    )
+    if apart:
+        text += f"; visiodometry and fused are at most {max(apart) * 1e6:.1f} um apart"
+    return text
+
+
+def pose_error_figure(res: Any, names: tuple[str, ...]) -> Any:
+    """Heading and position error against the ground truth over time, per run and method
+    (one legend below the panels, over no data)."""
     plt = pyplot()
-    fig, axes = plt.subplots(2, len(names), figsize=(5.2 * len(names), 6.0), squeeze=False)
+    fig, axes = plt.subplots(
+        2, len(names), figsize=(5.2 * len(names), 6.4), squeeze=False, layout="constrained"
+    )
     for j, name in enumerate(names):
         r = res.runs[name]
         if r.truth is None:
             continue
         t = (r.stamps_ns - r.stamps_ns[0]) * 1e-9
-        for m in ("wheels", "vis", "fused"):
+        for m in ESTIMATES:
             if m not in r.poses:
                 continue
             p = r.poses[m]
-            style = "--" if m == "fused" else "-"
+            style = {**STYLES[m], "lw": 0.8 * STYLES[m]["lw"]}
             head = np.degrees(se2.wrap_angle(p[:, 2] - r.truth[:, 2]))
             pos = np.linalg.norm(p[:, :2] - r.truth[:, :2], axis=1) * 1e3
-            axes[0, j].plot(t, head, style, color=COLOURS[m], lw=1.0, label=LABELS[m])
-            axes[1, j].plot(t, pos, style, color=COLOURS[m], lw=1.0, label=LABELS[m])
+            axes[0, j].plot(t, head, label=LABELS[m], **style)
+            axes[1, j].plot(t, pos, label=LABELS[m], **style)
         axes[0, j].set_title(name)
         axes[0, j].set_ylabel("heading error (deg)")
         axes[1, j].set_ylabel("position error (mm)")
         axes[1, j].set_xlabel("time (s)")
         for ax in axes[:, j]:
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
-    return figure_png(fig)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=9)
+    return fig
+
+
+def pose_errors(res: Any, names: tuple[str, ...]) -> bytes:
+    """PNG of :func:`pose_error_figure`."""
+    return figure_png(pose_error_figure(res, names))
 
 
 def slip_timeline(res: Any, name: str = "slip") -> bytes:
@@ -332,7 +411,10 @@ def report_html(res: Any) -> str:
         ReportSection(
             "Ground plots (the paper's fig. 7)",
             figures=[
-                ("Paths of the paper runs", ground_plots(res, paper_runs)),
+                (
+                    ground_caption(res, paper_runs, "Paths of the paper runs"),
+                    ground_plots(res, paper_runs),
+                ),
                 (
                     "Heading and position error over time (the wheels' saw-tooth is encoder "
                     "quantisation: one tick is 1.2 mm of travel)",
@@ -351,8 +433,10 @@ def report_html(res: Any) -> str:
                     "ground) / larger of the two: positive spin, negative slide. The detector "
                     "compares wheel odometry with visiodometry step by step (Mahalanobis "
                     "distance over sliding windows, hysteresis); the smoother down-weights the "
-                    "slipping wheel's factors. Full slip report: slip/report.html.",
+                    "slipping wheel's factors.",
                 ],
+                raw_html='<p>The full slip report: <a href="slip/report.html">'
+                "slip/report.html</a>.</p>",
                 tables=[
                     (
                         "Injected (truth) and detected slip",
@@ -372,7 +456,10 @@ def report_html(res: Any) -> str:
                 ],
                 figures=[
                     ("Slip timeline", slip_timeline(res)),
-                    ("Paths of the slip run", ground_plots(res, ("slip",))),
+                    (
+                        ground_caption(res, ("slip",), "Paths of the slip run"),
+                        ground_plots(res, ("slip",)),
+                    ),
                 ],
             )
         )
