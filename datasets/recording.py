@@ -63,7 +63,7 @@ from datasets.storage import (
     open_storage,
 )
 from datasets.survey import SurveyLengths
-from datasets.trajectory import format_stamp
+from datasets.trajectory import format_stamp, yaw_from_quaternion
 from datasets.writers import METADATA_TOPIC
 
 # Stream types of the folder format, so that role detection treats all formats alike.
@@ -1298,9 +1298,10 @@ class BagRecording(Recording):
             stamps[idx] = cols[fields[0]].astype(np.int64) * 1_000_000_000 + cols[fields[1]]
             x, y, qx, qy, qz, qw = (cols[f].astype(np.float64) for f in fields[2:])
             poses[idx, 0], poses[idx, 1] = x, y
-            num = (2.0 * (qw * qz + qx * qy)).tolist()
-            den = (1.0 - 2.0 * (qy * qy + qz * qz)).tolist()
-            poses[idx, 2] = [math.atan2(a, b) for a, b in zip(num, den)]  # as decode_pose
+            poses[idx, 2] = [  # decode_pose's one definition of the heading, per pose
+                yaw_from_quaternion(*q)
+                for q in zip(qx.tolist(), qy.tolist(), qz.tolist(), qw.tolist())
+            ]
         for j, msg in dec.single:
             stamps[j] = msgs.stamp_of(msg)
             poses[j] = msgs.decode_pose(msgtype, msg)
