@@ -16,10 +16,10 @@ parameters for mobile robots", IEEE T-RO 29(2), 2013):
    those fixed the robot translation is ``b`` times a known vector, so ``W_k T = T V_k`` is
    linear in ``(b, x, y, cos yaw, sin yaw)``; minimising it on ``cos^2 + sin^2 = 1`` reduces
    to the smallest eigenvector of a 2x2 Schur complement. Both steps trim outliers.
-2. Nonlinear refinement: one GTSAM ``CustomFactor`` per residual, Levenberg-Marquardt, first
-   with a Cauchy kernel (outlier intervals do not pull), then, with the outliers found by
-   their Mahalanobis distance removed, with the plain Gaussian model whose marginals give
-   the covariance of the result.
+2. Nonlinear refinement with GTSAM (one ``CustomFactor`` holding all whitened residuals,
+   Levenberg-Marquardt): first reweighted as a Cauchy M-estimate (outlier intervals do not
+   pull), then, with the outliers found by their Mahalanobis distance removed, with the
+   plain Gaussian model, whose marginals give the covariance of the result.
 
 Noise: either known (``vis_covariance`` of the V motions and ``wheel_sigma_rad``, the
 quantisation sigma of one wheel angle reading), propagated to every residual; or, when
@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -89,6 +88,9 @@ MIN_SHARE = 0.02
 #: the residuals, as a doubled angle (direction-free): less than this is one wheel-speed
 #: ratio throughout (within about 5 %), which cannot separate the radii.
 MIN_RATIO_SPREAD = 5e-3
+
+#: Most reweighting rounds of the robust start.
+ROBUST_ROUNDS = 20
 
 #: 1-sigma bounds beyond which a parameter is reported as poorly determined.
 WEAK_RELATIVE = 0.01  # radii and wheelbase: 1 %
@@ -237,20 +239,25 @@ def _jacobian(groups: _Groups, x: Array) -> Array:
     (right perturbation ``T * Exp(d)``, GTSAM's tangent space for ``Pose2``), by central
     differences (the residual is smooth; steps are scaled to the parameters)."""
     J = np.zeros((len(groups.vis), 3, 6))
+    W = _wheel_motion(groups, x[:3])  # the wheel parameters move W only, T moves A only
+    A = se2.conjugate(x[3:], groups.vis)
     for i in range(6):
         if i < 3:
             h = 1e-6 * max(abs(float(x[i])), 1e-3)
-            xp, xm = x.copy(), x.copy()
-            xp[i] += h
-            xm[i] -= h
+            pp, pm = x[:3].copy(), x[:3].copy()
+            pp[i] += h
+            pm[i] -= h
+            rp = se2.logmap(se2.between(_wheel_motion(groups, pp), A))
+            rm = se2.logmap(se2.between(_wheel_motion(groups, pm), A))
         else:
             h = 1e-7
             d = np.zeros(3)
             d[i - 3] = h
-            xp, xm = x.copy(), x.copy()
-            xp[3:] = se2.compose(x[3:], se2.expmap(d))
-            xm[3:] = se2.compose(x[3:], se2.expmap(-d))
-        J[:, :, i] = (_residuals(groups, xp) - _residuals(groups, xm)) / (2 * h)
+            Tp = se2.compose(x[3:], se2.expmap(d))
+            Tm = se2.compose(x[3:], se2.expmap(-d))
+            rp = se2.logmap(se2.between(W, se2.conjugate(Tp, groups.vis)))
+            rm = se2.logmap(se2.between(W, se2.conjugate(Tm, groups.vis)))
+        J[:, :, i] = (rp - rm) / (2 * h)
     return J
 
 
@@ -566,14 +573,14 @@ def _optimise(
     noise: _Noise,
     active: npt.NDArray[np.bool_],
     *,
-    robust: bool,
+    covariance: bool = True,
+    max_iterations: int = 100,
 ) -> tuple[Array, Array | None, int]:
     """Levenberg-Marquardt with GTSAM over the active groups; ``(x, cov6, iterations)``.
 
-    Robust: one ``CustomFactor`` per residual with a Cauchy kernel on its marginal
-    covariance (outliers do not pull; no covariance is returned). Otherwise one
-    ``CustomFactor`` holding all active residuals whitened with the full (correlated)
-    covariance, whose marginals give the covariance of the result.
+    One ``CustomFactor`` holds all active residuals whitened with the full (correlated)
+    covariance; its marginals give the covariance of the result (``None`` without
+    ``covariance``).
     """
     import gtsam
 
@@ -586,46 +593,23 @@ def _optimise(
         return np.array([p[0], p[1], p[2], T.x(), T.y(), T.theta()])
 
     graph = gtsam.NonlinearFactorGraph()
-    if robust:
+    white = _Whitener.build(noise, active)
 
-        def make(g: int) -> Callable[[Any, Any, Any], Array]:
-            def error(_: Any, values: Any, H: Any) -> Array:
-                r, J = cache.get(values_x(values), H is not None)
-                if H is not None and J is not None:
-                    H[0] = J[g, :, :3]
-                    H[1] = J[g, :, 3:]
-                return np.asarray(r[g])
+    def error_all(_: Any, values: Any, H: Any) -> Array:
+        r, J = cache.get(values_x(values), H is not None)
+        if H is not None and J is not None:
+            Jw = white.apply(J).reshape(-1, 6)
+            H[0] = Jw[:, :3]
+            H[1] = Jw[:, 3:]
+        return np.asarray(white.apply(r[:, :, None]).reshape(-1))
 
-            return error
-
-        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)
-        for g in np.flatnonzero(active):
-            gauss = gtsam.noiseModel.Gaussian.Covariance(
-                noise.blocks[g], False
-            )  # no 'smart' diagonal
-            graph.add(
-                gtsam.CustomFactor(
-                    gtsam.noiseModel.Robust.Create(kernel, gauss), [KW, KT], make(int(g))
-                )
-            )
-    else:
-        white = _Whitener.build(noise, active)
-
-        def error_all(_: Any, values: Any, H: Any) -> Array:
-            r, J = cache.get(values_x(values), H is not None)
-            if H is not None and J is not None:
-                Jw = white.apply(J).reshape(-1, 6)
-                H[0] = Jw[:, :3]
-                H[1] = Jw[:, 3:]
-            return np.asarray(white.apply(r[:, :, None]).reshape(-1))
-
-        dim = 3 * len(white.index)
-        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KW, KT], error_all))
+    dim = 3 * len(white.index)
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), [KW, KT], error_all))
     initial = gtsam.Values()
     initial.insert(KW, np.array(x0[:3], dtype=float))
     initial.insert(KT, gtsam.Pose2(*x0[3:]))
     params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(100)
+    params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(1e-10)
     params.setAbsoluteErrorTol(1e-12)
     params.setDiagonalDamping(True)
@@ -633,7 +617,7 @@ def _optimise(
     result = optimizer.optimize()
     x = values_x(result)
     cov6 = None
-    if not robust:
+    if covariance:
         marginals = gtsam.Marginals(graph, result)
         local = marginals.jointMarginalCovariance([KW, KT]).fullMatrix()
         # Pose2's tangent is (dx, dy) in T's own frame, dtheta: rotate to the robot frame
@@ -641,6 +625,29 @@ def _optimise(
         B[3:5, 3:5] = se2.rot2(float(x[5]))
         cov6 = B @ local @ B.T
     return x, cov6, int(optimizer.iterations())
+
+
+def _robust_fit(
+    groups: _Groups, x0: Array, noise: _Noise, active: npt.NDArray[np.bool_]
+) -> tuple[Array, int]:
+    """Cauchy M-estimate (scale 1 on the Mahalanobis distance) by iterative reweighting.
+
+    Each round weights residual ``g`` by ``1 / (1 + d_g^2)`` (``d_g`` its Mahalanobis
+    distance at the current estimate) and refits: outlier intervals do not pull. Same fixed
+    point as a Cauchy kernel per residual, at the cost of one factor per round.
+    """
+    x, iters = x0, 0
+    weight = np.ones(len(noise.blocks))
+    for _ in range(ROBUST_ROUNDS):
+        scaled = _Noise(noise.blocks / weight[:, None, None], None)
+        x, _, it = _optimise(groups, x, scaled, active, covariance=False, max_iterations=5)
+        iters += it
+        new = 1.0 / (1.0 + noise.mahalanobis2(_residuals(groups, x)))
+        settled = np.max(np.abs(new - weight)[active]) < 0.01
+        weight = new
+        if settled:
+            break
+    return x, iters
 
 
 def auto_window(
@@ -721,8 +728,8 @@ def calibrate_joint(
         Relative 1-sigma of the camera scale (from the tape calibration): radii, wheelbase
         and the position of V scale with it, and the covariance includes it.
     robust
-        Cauchy kernel first, then outliers (Mahalanobis squared over :data:`OUTLIER_CHI2`)
-        removed; otherwise plain least squares over everything.
+        Cauchy M-estimate first, then outliers (Mahalanobis squared over
+        :data:`OUTLIER_CHI2`) removed; otherwise plain least squares over everything.
 
     Returns
     -------
@@ -807,7 +814,10 @@ def calibrate_joint(
         return _residual_covariance(grp, x, sigma_w, fallback)
 
     covs = noise(groups, x0, use)
-    x, _, iters = _optimise(groups, x0, covs, use, robust=robust)
+    if robust:
+        x, iters = _robust_fit(groups, x0, covs, use)
+    else:
+        x, _, iters = _optimise(groups, x0, covs, use)
     screened = np.zeros(n, dtype=bool)
     if robust and window > 1 and known:
         # Screen single intervals: a failed exteroceptive motion that hides in the wheel
@@ -836,7 +846,7 @@ def calibrate_joint(
             )
         changed = not np.array_equal(new_inlier, inlier)
         inlier = new_inlier
-        x, cov6, it = _optimise(groups, x, covs, inlier, robust=False)
+        x, cov6, it = _optimise(groups, x, covs, inlier)
         iters += it
         if not changed:
             break
@@ -847,7 +857,7 @@ def calibrate_joint(
         covs = _residual_covariance(
             groups, x, sigma_w, np.diag(np.sum(r[inlier] ** 2, axis=0) / dof)
         )
-        x, cov6, it = _optimise(groups, x, covs, inlier, robust=False)
+        x, cov6, it = _optimise(groups, x, covs, inlier)
         iters += it
     n_screened = int(np.count_nonzero(screened))
     if n_screened or np.count_nonzero(~inlier):
