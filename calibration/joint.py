@@ -26,6 +26,14 @@ quantisation sigma of one wheel angle reading), propagated to every residual; or
 neither is given, a diagonal residual covariance estimated robustly from the data (what
 Censi et al. do).
 
+Symmetries. Besides the mirror below, wheel data ``(-dphi_R, -dphi_L)`` fit exactly as
+well as ``(dphi_L, dphi_R)``, with the radii exchanged and ``T`` turned by 180 degrees: the
+robot's forward taken as its back. With the radii free in sign, negated wheels, swapped
+wheels and a mirrored V (its y and theta negated) all fit exactly, with both radii negative
+and V put at three different mountings; only a nominal mounting tells them apart. One
+negative radius is one encoder counting backwards. Radii of implausible size are units:
+increments in degrees or ticks, V translations in millimetres (see :func:`_diagnose`).
+
 The model has an exact mirror ambiguity: negative radii and wheelbase with ``T`` turned by
 180 degrees about the robot origin predict the same motions; the physical solution
 (positive wheelbase) is returned. The camera scale (from the tape calibration) and the
@@ -91,6 +99,13 @@ MIN_RATIO_SPREAD = 5e-3
 
 #: Most reweighting rounds of the robust start.
 ROBUST_ROUNDS = 20
+
+#: Plausible wheel radius per wheelbase (differential-drive robots are at about 0.05-0.6:
+#: small wheels under a wide cart, large ones on a narrow robot), and plausible wheelbase
+#: in metres; outside them the units are wrong (wheel increments in degrees give 1/57 of
+#: the ratio, encoder ticks less still, millimetres of V a 1000 times larger wheelbase).
+RADIUS_PER_WHEELBASE = (0.04, 2.0)
+WHEELBASE_M = (0.01, 20.0)
 
 #: 1-sigma bounds beyond which a parameter is reported as poorly determined.
 WEAK_RELATIVE = 0.01  # radii and wheelbase: 1 %
@@ -401,8 +416,8 @@ def _closed_form(
 ) -> tuple[Array, npt.NDArray[np.bool_]]:
     """Censi et al. 2013 closed form with trimming; returns ``(x0, used)``.
 
-    Raises CalibrationError when the radii come out with opposite signs (an encoder that
-    counts backwards).
+    The wheelbase is positive (of the two mirror solutions); the radii come out with the
+    signs the data give them (see :func:`_diagnose`).
     """
     PL = groups.phi_l.sum(axis=1)
     PR = groups.phi_r.sum(axis=1)
@@ -449,15 +464,237 @@ def _closed_form(
         keep2 = new
     b = float(x3[0])
     rl, rr = -float(J21) * b, float(J22) * b
-    if rl <= 0 or rr <= 0:
-        bad = "left" if rl <= 0 else "right"
-        raise CalibrationError(
-            f"joint calibration: the {bad} wheel radius comes out negative while the other is "
-            f"positive: the {bad} encoder counts backwards, or left and right are swapped; "
-            "fix the wheel angle signs"
-        )
     x0 = np.array([rl, rr, b, x3[1], x3[2], math.atan2(cs[1], cs[0])])
     return x0, keep2
+
+
+# --------------------------------------------------------------------------- diagnoses
+
+
+def _mm_deg(T: Array) -> str:
+    return f"({T[0] * 1e3:.1f} mm, {T[1] * 1e3:.1f} mm, {math.degrees(T[2]):.1f} degrees)"
+
+
+def _fit_volume(groups: _Groups, x: Array) -> float:
+    """Log of the product over x, y, theta of the robust residual scale at ``x`` relative
+    to the robust scale of the V motions (so that rescaling one component does not count
+    as a better fit)."""
+    r = _residuals(groups, x)
+    rel = np.sqrt(np.median(r**2, axis=0)) / np.sqrt(np.median(groups.vis**2, axis=0) + 1e-300)
+    return float(np.sum(np.log(rel + 1e-300)))
+
+
+def _sign_hypotheses(x0: Array) -> list[tuple[str, str, Array, Array]]:
+    """For a closed-form solution with both radii negative: the three repairs that fit the
+    data exactly, as ``(cause, fix, radii, T_robot_vis)`` of the physical solution each
+    implies.
+
+    With free signs the model fits all three exactly (module docstring): negated wheels are
+    absorbed by negative radii; swapped wheels are negated wheels of the robot turned by 180
+    degrees (``T`` turned, radii swapped); a mirrored V is negated wheels seen through the
+    reflection ``x -> -x`` of the robot frame.
+    """
+    rl, rr = float(x0[0]), float(x0[1])
+    T = x0[3:]
+    turned = se2.compose([0.0, 0.0, math.pi], T)
+    reflected = np.array([-T[0], T[1], float(se2.wrap_angle(math.pi - T[2]))])
+    return [
+        (
+            "both wheel increments have the wrong sign (or the V motions are inverted, start "
+            "pose in end pose)",
+            "negate dphi_left_rad and dphi_right_rad",
+            np.array([-rl, -rr]),
+            np.array(T, dtype=float),
+        ),
+        (
+            "the left and right wheels are swapped",
+            "swap dphi_left_rad and dphi_right_rad",
+            np.array([-rr, -rl]),
+            turned,
+        ),
+        (
+            "V's motion is mirrored (its y and theta negated: a left-handed sensor frame, or a "
+            "camera's mirrored flag set the wrong way)",
+            "negate y and theta of vis_motion",
+            np.array([-rl, -rr]),
+            reflected,
+        ),
+    ]
+
+
+def _nominal_distance(T: Array, nominal: Array, wheelbase_m: float) -> float:
+    """Distance of a mounting from the nominal one: yaw in 10 degrees plus position in
+    tenths of the wheelbase."""
+    dyaw = abs(float(se2.wrap_angle(T[2] - nominal[2])))
+    return dyaw / math.radians(10.0) + float(np.hypot(*(T[:2] - nominal[:2]))) / (0.1 * wheelbase_m)
+
+
+def _check_nominal(x0: Array, nominal: Array) -> None:
+    """Raise when a physical solution puts V far from the nominal mounting and one of the
+    double errors that fit the data as well (with positive radii) puts it there."""
+    T, b = x0[3:], float(x0[2])
+    here = _nominal_distance(T, nominal, b)
+    if here <= 2.0:
+        return
+    images = [
+        (
+            "the wheels look swapped and negated (the robot's forward is its back)",
+            "swap dphi_left_rad and dphi_right_rad and negate both",
+            se2.compose([0.0, 0.0, math.pi], T),
+        ),
+        (
+            "the wheels look swapped and V's motion mirrored (its y and theta negated)",
+            "swap dphi_left_rad and dphi_right_rad and negate y and theta of vis_motion",
+            np.array([T[0], -T[1], -T[2]]),
+        ),
+        (
+            "the wheels look negated and V's motion mirrored (its y and theta negated)",
+            "negate dphi_left_rad, dphi_right_rad and y and theta of vis_motion",
+            np.array([-T[0], T[1], float(se2.wrap_angle(math.pi - T[2]))]),
+        ),
+    ]
+    d = np.array([_nominal_distance(img[2], nominal, b) for img in images])
+    near = [images[k] for k in np.argsort(d) if 3.0 * d[k] < here and d[k] <= 3.0 * d.min()]
+    if not near:
+        return
+    said = f"joint calibration: the data fit with V at {_mm_deg(T)}, far from the nominal "
+    said += f"mounting {_mm_deg(nominal)}"
+    if len(near) == 1:
+        cause, fix, img = near[0]
+        raise CalibrationError(
+            f"{said}: {cause}, which fits as well and puts V at {_mm_deg(img)}; {fix} (or "
+            "correct nominal_T_robot_vis)"
+        )
+    listed = "; or ".join(f"{cause}: V at {_mm_deg(img)}" for cause, _, img in near)
+    raise CalibrationError(
+        f"{said}; these fit as well and put V near it: {listed}; the one that matches the "
+        "sensor's mounting is the cause (or correct nominal_T_robot_vis)"
+    )
+
+
+def _units_problem(radii: Array, wheelbase_m: float, ticks_per_rev: int | None) -> str | None:
+    """What is implausible about physical radii and wheelbase, and the likely unit; None
+    when they are plausible (see :data:`RADIUS_PER_WHEELBASE`, :data:`WHEELBASE_M`)."""
+    lo, hi = RADIUS_PER_WHEELBASE
+    r = float(np.mean(radii))
+    ratio = r / wheelbase_m
+    said = (
+        f"the wheel radii come out {radii[0] * 1e3:.3g} mm and {radii[1] * 1e3:.3g} mm on a "
+        f"wheelbase of {wheelbase_m * 1e3:.4g} mm"
+    )
+    if ratio < lo:
+        ticks = ""
+        if ticks_per_rev is not None:
+            as_ticks = r * ticks_per_rev / (2.0 * math.pi)
+            ticks = f", as ticks of the nominal {ticks_per_rev} per turn {as_ticks * 1e3:.3g} mm"
+        if lo <= ratio * 180.0 / math.pi <= hi:
+            return (
+                f"{said} ({ratio:.2g} of it): the wheel increments are not in radians; as "
+                f"degrees the radii would be {r * 180 / math.pi * 1e3:.3g} mm{ticks}: convert "
+                "dphi_left_rad and dphi_right_rad to radians (degrees: pi / 180; encoder "
+                "ticks: 2 pi / ticks per revolution)"
+            )
+        return (
+            f"{said} ({ratio:.2g} of it): the wheel increments are neither radians nor "
+            f"degrees (encoder ticks?){ticks}: convert dphi_left_rad and dphi_right_rad with "
+            "2 pi / ticks per revolution"
+        )
+    if ratio > hi:
+        if lo <= ratio / (2.0 * math.pi) <= hi:
+            return (
+                f"{said} ({ratio:.2g} times it): the wheel increments look like revolutions, "
+                f"not radians (the radii would be {r / (2 * math.pi) * 1e3:.3g} mm); "
+                "convert dphi_left_rad and dphi_right_rad with 2 pi"
+            )
+        return f"{said} ({ratio:.2g} times it): check the unit of the wheel increments (radians)"
+    b_lo, b_hi = WHEELBASE_M
+    if wheelbase_m > b_hi:
+        if b_lo <= wheelbase_m / 1000.0 <= b_hi:
+            return (
+                f"{said}: the V translations look like millimetres, not metres (they would give "
+                f"a wheelbase of {wheelbase_m:.4g} mm); convert x and y of vis_motion to metres"
+            )
+        return f"{said}: the V translations are not in metres; check the camera scale"
+    if wheelbase_m < b_lo:
+        return (
+            f"{said}: the V translations are far too small for metres; check the camera "
+            "scale (metres per pixel) and the unit of x and y of vis_motion"
+        )
+    return None
+
+
+def _diagnose(
+    data: tuple[Array, Array, Array, Array | None],
+    good: npt.NDArray[np.bool_],
+    window: int,
+    groups: _Groups,
+    x0: Array,
+    nominal_T: Array | None,
+    ticks_per_rev: int | None,
+) -> None:
+    """Raise a one-line CalibrationError naming the cause when the closed-form solution
+    has radii of the wrong sign or implausible size.
+
+    Tells apart: V's rotation in degrees (the repaired data fit far better), one encoder
+    counting backwards (one radius negative), and, both negative, negated wheels, swapped
+    wheels and a mirrored V, which fit equally well and differ in where they put V (the
+    nominal mounting, when given, chooses); and, with the signs right, implausible units.
+    """
+    rl, rr, b = float(x0[0]), float(x0[1]), float(x0[2])
+    if rl > 0 and rr > 0 and _units_problem(np.array([rl, rr]), b, ticks_per_rev) is None:
+        if nominal_T is not None:
+            _check_nominal(x0, nominal_T)
+        return
+    head = f"joint calibration: the wheel radii come out {rl * 1e3:.3g} mm and {rr * 1e3:.3g} mm"
+    pl, pr, vis, _ = data
+    theta = vis[good, 2]
+    deg = vis.copy()
+    deg[:, 2] = np.radians(vis[:, 2])
+    g_deg = _group(pl, pr, deg, None, good, window)
+    try:
+        x_deg, _ = _closed_form(g_deg, np.ones(len(g_deg.vis), dtype=bool))
+        better = _fit_volume(groups, x0) - _fit_volume(g_deg, x_deg)
+    except CalibrationError:
+        better = -math.inf
+    if better > math.log(10.0):
+        beyond = np.abs(theta) > math.pi
+        seen = f" (|theta| reaches {np.max(np.abs(theta)):.3g}, beyond pi)" if beyond.any() else ""
+        raise CalibrationError(
+            f"{head}: the rotation of the V motions looks like degrees, not radians{seen}: "
+            f"read as degrees the data fit {math.exp(better / 3):.3g} times better per "
+            "component; convert theta of vis_motion with pi / 180"
+        )
+    if (rl > 0) != (rr > 0):
+        side = "left" if rl <= 0 else "right"
+        msg = (
+            f"{head}: the {side} wheel increments have the wrong sign (the {side} encoder "
+            f"counts backwards); negate dphi_{side}_rad"
+        )
+        units = _units_problem(np.abs([rl, rr]), b, ticks_per_rev)
+        raise CalibrationError(msg + (f"; also {units}" if units else ""))
+    if rl <= 0 and rr <= 0:
+        hyps = _sign_hypotheses(x0)
+        units = _units_problem(np.abs([rl, rr]), b, ticks_per_rev)
+        tail = f"; also {units}" if units else ""
+        if nominal_T is not None:
+            d = np.array([_nominal_distance(h[3], nominal_T, b) for h in hyps])
+            order = np.argsort(d)
+            if d[order[1]] > 3.0 * d[order[0]]:
+                cause, fix, _, T = hyps[int(order[0])]
+                raise CalibrationError(
+                    f"{head}, both negative: {cause}: repaired, the data put V at {_mm_deg(T)}, "
+                    f"nearest the nominal mounting {_mm_deg(nominal_T)}; {fix}{tail}"
+                )
+            hyps = [hyps[int(k)] for k in order if d[k] <= 3.0 * d[order[0]]]
+        listed = "; ".join(f"{cause}: V at {_mm_deg(T)}" for cause, _, _, T in hyps)
+        raise CalibrationError(
+            f"{head}, both negative: the signs or the handedness of the wheel and V data "
+            f"disagree; these repairs fit equally well and differ in where they put V: "
+            f"{listed}; the one that matches the sensor's mounting is the cause (or pass "
+            f"nominal_T_robot_vis to choose){tail}"
+        )
+    units = _units_problem(np.array([rl, rr]), b, ticks_per_rev)
+    raise CalibrationError(f"joint calibration: {units}")
 
 
 # --------------------------------------------------------------------------- checks
@@ -498,11 +735,17 @@ def _excitation(groups: _Groups, use: npt.NDArray[np.bool_]) -> None:
     resultant = abs(np.sum(weight * np.exp(1j * doubled))) / np.sum(weight)
     if 1.0 - resultant < MIN_RATIO_SPREAD:
         moving = weight > 0
-        ratio = float(np.median(PR[moving] / np.where(PL[moving] == 0, np.nan, PL[moving])))
+        left, right = np.abs(PL[moving]), np.abs(PR[moving])
+        if np.all(left <= 1e-3 * right):
+            ratio = "only the right wheel turns"
+        elif np.all(right <= 1e-3 * left):
+            ratio = "only the left wheel turns"
+        else:
+            ratio = f"right/left {float(np.median(PR[moving] / PL[moving])):.3g}"
         raise CalibrationError(
-            f"joint calibration: the wheels keep one speed ratio throughout (right/left "
-            f"{ratio:.3g}), so the left and right radii cannot be told apart; "
-            "drive both straight runs and spot rotations"
+            f"joint calibration: the wheels keep one speed ratio throughout ({ratio}), so "
+            "the left and right radii cannot be told apart; drive both straight runs and "
+            "spot rotations"
         )
     if n < 10:
         raise CalibrationError(
@@ -693,6 +936,7 @@ def calibrate_joint(
     nominal: Wheels | None = None,
     scale_rel_sigma: float = 0.0,
     robust: bool = True,
+    nominal_T_robot_vis: npt.ArrayLike | None = None,
 ) -> JointCalibration:
     """Estimate wheel radii, wheelbase and ``T_robot_vis`` from a drive (Censi et al. 2013).
 
@@ -723,13 +967,18 @@ def calibrate_joint(
     nominal
         Encoder description (ticks per revolution, counter width) copied to the result's
         wheels; without it they say 1 tick per revolution and no counter wrap-around
-        (``export.calibrated_rig`` keeps the rig's own encoder values either way).
+        (``export.calibrated_rig`` keeps the rig's own encoder values either way). Its ticks
+        per revolution also size the radii when wheel increments look like encoder ticks.
     scale_rel_sigma
         Relative 1-sigma of the camera scale (from the tape calibration): radii, wheelbase
         and the position of V scale with it, and the covariance includes it.
     robust
         Cauchy M-estimate first, then outliers (Mahalanobis squared over
         :data:`OUTLIER_CHI2`) removed; otherwise plain least squares over everything.
+    nominal_T_robot_vis
+        ``(3,)`` mounting of V as designed or roughly measured, ``(x_m, y_m, yaw_rad)``.
+        Only used to name the cause among sign and handedness errors that fit the data
+        equally well (they put V at different mountings).
 
     Returns
     -------
@@ -738,9 +987,13 @@ def calibrate_joint(
     Raises
     ------
     CalibrationError
-        No rotation, no translation, one wheel-speed ratio throughout, too few intervals, or
-        radii of opposite signs (an encoder counting backwards): the message names the
-        manoeuvre that would provide what is missing.
+        No rotation, no translation, one wheel-speed ratio throughout, too few intervals
+        (the message names the manoeuvre that would provide what is missing); or inputs
+        with the wrong sign, handedness or unit, named as such: one encoder counting
+        backwards, both wheel increments negated, left and right swapped, V's motion
+        mirrored (with the mounting each of these implies, the nominal one choosing when
+        given), V's rotation in degrees, wheel increments in degrees or ticks, V
+        translations in millimetres.
     InputError
         Arrays of the wrong shape, or no finite interval at all.
     """
@@ -769,6 +1022,11 @@ def calibrate_joint(
         if c.shape != (n, 3, 3):
             raise InputError(f"vis_covariance: expected shape (3, 3) or ({n}, 3, 3), got {c.shape}")
         cov_in = c
+    nominal_T = (
+        None
+        if nominal_T_robot_vis is None
+        else finite_array("nominal_T_robot_vis", nominal_T_robot_vis, (3,))
+    )
     if wheel_sigma_rad is not None:
         finite_array("wheel_sigma_rad", [wheel_sigma_rad], (1,))
         if wheel_sigma_rad < 0:
@@ -804,6 +1062,7 @@ def calibrate_joint(
     use = np.ones(len(groups.vis), dtype=bool)
     _excitation(groups, use)
     x0, _ = _closed_form(groups, use)
+    _diagnose(data, good, window, groups, x0, nominal_T, nominal.ticks_per_rev if nominal else None)
 
     def noise(grp: _Groups, x: Array, sel: npt.NDArray[np.bool_]) -> _Noise:
         # propagated, or (unknown noise) a robust diagonal estimate from the residuals

@@ -11,6 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+#: Encoder counts per wheel turn of the Khepera III: the l90 wheel increments are whole
+#: multiples of ``2 pi / 2764.8`` rad (to 2e-5 of a count).
+KHEPERA_TICKS_PER_TURN = 2764.8
+
 
 def read_tuples(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Wheel angle increments and sensor motions from a Censi tuple file.

@@ -17,9 +17,10 @@ def shared_data_dir() -> Path | None:
     return path if path.is_dir() else None
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """Path of ``../shared/data``; skips the test, saying why, where it is absent."""
+    """Path of ``../shared/data``; skips the test, saying why, where it is absent (session
+    scope, so that module fixtures may read real data once)."""
     path = shared_data_dir()
     if path is None:
         pytest.skip(

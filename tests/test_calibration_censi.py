@@ -3,44 +3,211 @@
 ``l90.tuple`` (see ``../shared/data/README.md``) holds per interval the duration ``T``, the
 mean wheel angular velocities ``phi_l``/``phi_r`` (rad/s; increment = phi * T) and the laser
 scan-matching motion ``sm`` in the sensor frame: exactly ``calibrate_joint``'s input with V
-the laser frame. The authors' own result is in ``l90_results.json``; the test asks for it
-within their stated 1-sigma (about 3 % on radii and wheelbase, 1.5 mm on the position,
-3 degrees on the yaw), and, far tighter, within 0.5 of their sigmas: both methods minimise
-nearly the same cost on the same data.
+the laser frame. The drive is twelve runs of about 270 intervals: spot rotations each way
+(twice), then turns about the standing right wheel (left wheel forward, back; twice), then
+about the standing left wheel.
+
+The authors' own result is in ``l90_results.json``; the test asks for it within their stated
+1-sigma (about 3 % on radii and wheelbase, 1.5 mm on the position, 3 degrees on the yaw),
+and, far tighter, within 0.5 of their sigmas: both methods minimise nearly the same cost on
+the same data. The other tests damage the real data the ways users do (signs, handedness,
+units) and ask for the cause by name.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from calibration.errors import CalibrationWarning
-from calibration.joint import calibrate_joint
-from tests._censi import read_tuples
+from calibration import se2
+from calibration.errors import CalibrationError, CalibrationWarning
+from calibration.joint import JointCalibration, calibrate_joint
+from calibration.rig import Wheels
+from tests._censi import KHEPERA_TICKS_PER_TURN, read_tuples
+
+Array = np.ndarray
+
+#: The laser's mounting as a designer would give it: about -90 degrees, a few mm off centre.
+NOMINAL_T = np.array([-0.003, 0.006, math.radians(-90.0)])
 
 
-def test_reproduces_censi_l90(shared_data: Path) -> None:
+@dataclass(frozen=True)
+class L90:
+    dphi_l: Array
+    dphi_r: Array
+    sm: Array
+    want: Array  # the authors' (r_L, r_R, b, x, y, yaw)
+    sd: Array  # their 1-sigma
+
+    def solve(
+        self, idx: Array | None = None, **kwargs: object
+    ) -> tuple[JointCalibration, list[str]]:
+        sel = np.arange(len(self.sm)) if idx is None else idx
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", CalibrationWarning)
+            res = calibrate_joint(
+                self.dphi_l[sel],
+                self.dphi_r[sel],
+                self.sm[sel],
+                **kwargs,  # type: ignore[arg-type]
+            )
+        return res, [str(w.message) for w in caught]
+
+
+@pytest.fixture(scope="module")
+def l90(shared_data: Path) -> L90:
     folder = shared_data / "censi2013"
     dphi_l, dphi_r, sm = read_tuples(folder / "l90.tuple")
-    assert len(sm) == 3295
     ref = json.loads((folder / "l90_results.json").read_text(encoding="utf-8"))
     want = np.array(
         [ref["l_diam"] / 2, ref["r_diam"] / 2, ref["axle"], ref["l_x"], ref["l_y"], ref["l_theta"]]
     )
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", CalibrationWarning)  # their outliers are reported
-        res = calibrate_joint(dphi_l, dphi_r, sm)
-    got = res.values
-    rel = np.abs(got[:3] / want[:3] - 1)
+    return L90(dphi_l, dphi_r, sm, want, np.sqrt(np.diag(ref["covariance"])))
+
+
+@pytest.fixture(scope="module")
+def full(l90: L90) -> JointCalibration:
+    return l90.solve(nominal_T_robot_vis=NOMINAL_T)[0]
+
+
+def test_reproduces_censi_l90(l90: L90, full: JointCalibration) -> None:
+    assert len(l90.sm) == 3295
+    got = full.values
+    rel = np.abs(got[:3] / l90.want[:3] - 1)
     assert np.all(rel < 0.03), rel
-    assert np.hypot(*(got[3:5] - want[3:5])) < 1.5e-3
-    assert abs(got[5] - want[5]) < math.radians(3.0)
-    sd = np.sqrt(np.diag(ref["covariance"]))
-    assert np.all(np.abs(got - want) < 0.5 * sd), (got - want) / sd
+    assert np.hypot(*(got[3:5] - l90.want[3:5])) < 1.5e-3
+    assert abs(got[5] - l90.want[5]) < math.radians(3.0)
+    assert np.all(np.abs(got - l90.want) < 0.5 * l90.sd), (got - l90.want) / l90.sd
     # the scan-matching failures are found, not fitted: a few per cent of the tuples
-    assert 0.01 < np.mean(~res.inlier) < 0.1
-    assert res.noise_estimated
+    assert 0.01 < np.mean(~full.inlier) < 0.1
+    assert full.noise_estimated
+
+
+# --------------------------------------------------------------------------- damaged inputs
+
+
+def _inverted(sm: Array) -> Array:
+    return se2.inverse(sm)
+
+
+#: name -> (how the data are damaged, phrase the message must hold, nominal mounting given)
+DAMAGE = {
+    "both wheels negated": (
+        lambda dl, dr, v: (-dl, -dr, v),
+        r"both negative: both wheel increments have the wrong sign.*negate dphi_left_rad and "
+        r"dphi_right_rad",
+    ),
+    "V motions inverted": (
+        lambda dl, dr, v: (dl, dr, _inverted(v)),
+        r"both negative: both wheel increments have the wrong sign \(or the V motions are "
+        r"inverted",
+    ),
+    "left and right swapped": (
+        lambda dl, dr, v: (dr, dl, v),
+        r"both negative: the left and right wheels are swapped.*swap dphi_left_rad and "
+        r"dphi_right_rad$",
+    ),
+    "sensor mirrored": (
+        lambda dl, dr, v: (dl, dr, v * [1.0, -1.0, -1.0]),
+        r"both negative: V's motion is mirrored.*negate y and theta of vis_motion$",
+    ),
+    "left encoder backwards": (
+        lambda dl, dr, v: (-dl, dr, v),
+        r"the left wheel increments have the wrong sign .*; negate dphi_left_rad$",
+    ),
+    "sensor yaw in degrees": (
+        lambda dl, dr, v: (dl, dr, v * [1.0, 1.0, 180.0 / math.pi]),
+        r"rotation of the V motions looks like degrees, not radians \(\|theta\| reaches .*; "
+        r"convert theta of vis_motion with pi / 180$",
+    ),
+    "increments in degrees": (
+        lambda dl, dr, v: (np.degrees(dl), np.degrees(dr), v),
+        r"radii come out 0\.3\d+ mm .* not in radians; as degrees the radii would be 20\.\d mm",
+    ),
+    "increments in ticks": (
+        lambda dl, dr, v: (
+            dl * KHEPERA_TICKS_PER_TURN / (2 * math.pi),
+            dr * KHEPERA_TICKS_PER_TURN / (2 * math.pi),
+            v,
+        ),
+        r"radii come out 0\.04\d+ mm .* neither radians nor degrees \(encoder ticks\?\), as "
+        r"ticks of the nominal 2765 per turn 20\.\d mm",
+    ),
+    "V translations in mm": (
+        lambda dl, dr, v: (dl, dr, v * [1000.0, 1000.0, 1.0]),
+        r"wheelbase of 8\.\d+e\+04 mm: the V translations look like millimetres, not metres "
+        r"\(they would give a wheelbase of 8\d\.\d+ mm\)",
+    ),
+    "swapped and negated": (
+        lambda dl, dr, v: (-dr, -dl, v),
+        r"far from the nominal mounting .*: the wheels look swapped and negated \(the "
+        r"robot's forward is its back\)",
+    ),
+}
+
+#: The cause phrases: each damaged variant's message holds its own and no other.
+CAUSES = (
+    "both wheel increments have the wrong sign",
+    "left and right wheels are swapped",
+    "V's motion is mirrored",
+    "left wheel increments have the wrong sign",
+    "looks like degrees, not radians",
+    "as degrees the radii would be",
+    "neither radians nor degrees",
+    "look like millimetres",
+    "swapped and negated",
+)
+
+
+@pytest.mark.parametrize("name", list(DAMAGE))
+def test_damaged_real_data_name_their_cause(l90: L90, name: str) -> None:
+    damage, phrase = DAMAGE[name]
+    dl, dr, sm = damage(l90.dphi_l, l90.dphi_r, l90.sm)
+    nominal = Wheels(0.02, 0.02, 0.09, ticks_per_rev=round(KHEPERA_TICKS_PER_TURN))
+    with pytest.raises(CalibrationError) as caught:
+        calibrate_joint(dl, dr, sm, nominal=nominal, nominal_T_robot_vis=NOMINAL_T)
+    msg = str(caught.value)
+    assert "\n" not in msg
+    assert re.search(phrase, msg), msg
+    assert sum(cause in msg for cause in CAUSES) == 1, msg
+
+
+def test_sign_errors_without_a_nominal_mounting_list_the_equal_fits(l90: L90) -> None:
+    """Negated wheels, swapped wheels and a mirrored V fit the data equally well; without a
+    nominal mounting the message lists all three with where each puts V, and the true
+    mounting (the published one, to a millimetre and a degree) is among them."""
+    for damage, key in (
+        (DAMAGE["both wheels negated"][0], "both wheel increments have the wrong sign"),
+        (DAMAGE["left and right swapped"][0], "the left and right wheels are swapped"),
+        (DAMAGE["sensor mirrored"][0], "V's motion is mirrored"),
+    ):
+        with pytest.raises(CalibrationError) as caught:
+            calibrate_joint(*damage(l90.dphi_l, l90.dphi_r, l90.sm))
+        msg = str(caught.value)
+        assert "pass nominal_T_robot_vis to choose" in msg
+        mountings = {}
+        for cause in (
+            "both wheel increments have the wrong sign",
+            "the left and right wheels are swapped",
+            "V's motion is mirrored",
+        ):
+            found = re.search(
+                re.escape(cause) + r"[^;]*?: V at \((\S+) mm, (\S+) mm, (\S+) degrees\)", msg
+            )
+            assert found, (cause, msg)
+            x_mm, y_mm, yaw_deg = (float(v) for v in found.groups())
+            mountings[cause] = np.array([x_mm * 1e-3, y_mm * 1e-3, math.radians(yaw_deg)])
+        T = mountings[key]
+        assert np.hypot(*(T[:2] - l90.want[3:5])) < 1e-3, (key, T)
+        assert abs(se2.wrap_angle(T[2] - l90.want[5])) < math.radians(1.0), (key, T)
+
+
+def test_correct_data_with_the_nominal_mounting_still_calibrate(full: JointCalibration) -> None:
+    assert full.wheels.radius_left_m > 0 and full.wheels.wheelbase_m > 0

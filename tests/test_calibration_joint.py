@@ -262,6 +262,14 @@ def test_one_wheel_ratio_throughout_cannot_separate_the_radii() -> None:
         _solve(drive)
 
 
+def test_turning_one_wheel_only_is_named() -> None:
+    b = NOMINAL.wheels.wheelbase_m
+    drive = _plan_drive((("arc", (b / 2, math.pi)), ("pause", 0.5), ("arc", (b / 2, -math.pi))))
+    assert np.all(drive.dphi_left_rad == 0)
+    with pytest.raises(CalibrationError, match=r"one speed ratio throughout \(only the right"):
+        _solve(drive)
+
+
 def test_encoder_counting_backwards_is_named() -> None:
     drive = synthetic.calibration_drive(_truth(10), nominal=NOMINAL, seed=10)
     with pytest.raises(CalibrationError, match="left encoder counts backwards"):

@@ -167,6 +167,7 @@ def calibrate_joint_recording(rec: Recording, rig: Rig, *, progress: bool = Fals
             wheel_sigma_rad=tick / math.sqrt(12.0),
             nominal=rig.wheels,
             scale_rel_sigma=scale_sigma(rig),
+            nominal_T_robot_vis=rig.T_robot_vis,
         )
         mounting: MountingCalibration | None
         try:
