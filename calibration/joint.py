@@ -19,12 +19,27 @@ parameters for mobile robots", IEEE T-RO 29(2), 2013):
 2. Nonlinear refinement with GTSAM (one ``CustomFactor`` holding all whitened residuals,
    Levenberg-Marquardt): first reweighted as a Cauchy M-estimate (outlier intervals do not
    pull), then, with the outliers found by their Mahalanobis distance removed, with the
-   plain Gaussian model, whose marginals give the covariance of the result.
+   Gaussian model below, whose marginals give the covariance of the result.
 
 Noise: either known (``vis_covariance`` of the V motions and ``wheel_sigma_rad``, the
 quantisation sigma of one wheel angle reading), propagated to every residual; or, when
-neither is given, a diagonal residual covariance estimated robustly from the data (what
-Censi et al. do).
+neither is given, estimated from the data (what Censi et al. do): a diagonal covariance per
+kind of manoeuvre (spot rotations, straight runs, turns about one wheel, each way: the
+noise of a spot rotation is not that of a straight run).
+
+Model error. On real data the residuals of one kind of manoeuvre share an offset that does
+not average out: on Censi's l90 drive the mean heading residual of the two runs of
+clockwise spot rotations is -0.061 and -0.052 degrees, of counter-clockwise ones -0.016 and
+-0.011 degrees, each with a standard error of 0.009. Fitted from the spot rotations and one
+kind of turn about one wheel, the wheelbase comes out between 85.8 and 90.4 mm, where
+independent noise gives each fit a 1-sigma of 0.7 %. So the covariance holds, besides the
+noise, one random offset per kind (sectors of the direction of ``(dphi_L, dphi_R)``,
+:data:`KIND_SECTORS`), of size proportional to the group's wheel motion, with a diagonal
+variance estimated from how far the kinds disagree beyond their noise (``model_sigma``;
+only when they disagree beyond it at the 1 % level, :data:`HETEROGENEITY_Z`: on simulated
+drives without model error there is none). More of one manoeuvre then stops helping once
+its offset dominates: a parameter is as good as the variety of manoeuvres that determine
+it.
 
 Symmetries. Besides the mirror below, wheel data ``(-dphi_R, -dphi_L)`` fit exactly as
 well as ``(dphi_L, dphi_R)``, with the radii exchanged and ``T`` turned by 180 degrees: the
@@ -97,6 +112,25 @@ MIN_SHARE = 0.02
 #: ratio throughout (within about 5 %), which cannot separate the radii.
 MIN_RATIO_SPREAD = 5e-3
 
+#: Manoeuvre kinds for the model error: sectors of the direction of ``(dphi_L, dphi_R)``,
+#: centred on straight runs, spot rotations and turns about one standing wheel, each way.
+KIND_SECTORS = 8
+
+#: Fewer residuals than this in a kind: its noise is the pooled estimate, not its own.
+MIN_KIND_RESIDUALS = 30
+
+#: Fewer residuals than this in a kind: outlier tests do not remove its offset.
+MIN_KIND_OFFSET = 5
+
+#: Most alternations of fit and model-error estimate (they settle in three or four).
+MODEL_ITERATIONS = 8
+
+#: The kinds of manoeuvre must disagree beyond their noise at this level (standard normal
+#: quantile: 1 % of drives without model error) before a model error is estimated; a
+#: variance from a few kinds is too noisy to be added where there is none (on clean
+#: simulated drives it inflated the radii's sigma up to twelvefold in half of them).
+HETEROGENEITY_Z = 2.326
+
 #: Most reweighting rounds of the robust start.
 ROBUST_ROUNDS = 20
 
@@ -123,7 +157,10 @@ class JointCalibration:
     (group of intervals ``groups[g] = (start, stop)``): ``residuals`` (robot-frame twist
     ``x_m, y_m, theta_rad``), ``mahalanobis2`` and ``inlier``. ``noise_estimated`` tells
     whether the residual covariance was estimated from the data; ``residual_sigma`` is its
-    per-component 1-sigma (median over residuals where it was propagated).
+    per-component 1-sigma (median over residuals where it was propagated or estimated per
+    kind of manoeuvre); ``model_sigma`` the 1-sigma of the model error shared by the
+    residuals of one kind (``x_m, y_m, theta_rad`` at the median wheel motion per residual;
+    see the module docstring), which ``covariance`` includes.
     """
 
     wheels: Wheels
@@ -138,6 +175,7 @@ class JointCalibration:
     window: int
     noise_estimated: bool
     residual_sigma: Array
+    model_sigma: Array
     scale_rel_sigma: float
     iterations: int
     warnings: tuple[str, ...] = field(default=())
@@ -321,21 +359,38 @@ def _shifted(groups: _Groups, side: str, rows: IntArray, col: IntArray, h: float
 
 @dataclass(frozen=True)
 class _Noise:
-    """Residual covariance: marginal blocks per group, cross blocks between neighbours."""
+    """Residual covariance: per-group blocks, cross blocks between neighbours and the model
+    error shared by the groups of one manoeuvre kind.
+
+    ``Cov(r_g, r_h) = blocks[g]`` (``g == h``), ``cross[h]`` (``g == h + 1``), plus
+    ``scale[g] * scale[h] * diag(model_var)`` when ``kinds[g] == kinds[h]``.
+    """
 
     blocks: Array  # (G, 3, 3)
     cross: Array | None  # (G, 3, 3): cross[g] = Cov(r_{g+1}, r_g); None: independent
+    kinds: IntArray | None = None  # (G,) manoeuvre kind of each group (see _kinds)
+    scale: Array | None = None  # (G,) size of each group's wheel motion, median 1
+    model_var: Array | None = None  # (3,) variance of the model error per kind at scale 1
+
+    def with_model(self, kinds: IntArray, scale: Array, model_var: Array) -> _Noise:
+        return _Noise(self.blocks, self.cross, kinds, scale, np.asarray(model_var, dtype=float))
+
+    def marginal(self) -> Array:
+        """Per-group ``(G, 3, 3)`` covariance including the model error."""
+        if self.model_var is None or self.scale is None:
+            return self.blocks
+        return self.blocks + (self.scale**2)[:, None, None] * np.diag(self.model_var)
 
     def mahalanobis2(self, r: Array) -> Array:
         """Per-group ``r^T C^-1 r`` with the marginal blocks."""
-        return np.asarray(np.einsum("gi,gij,gj->g", r, np.linalg.inv(self.blocks), r))
+        return np.asarray(np.einsum("gi,gij,gj->g", r, np.linalg.inv(self.marginal()), r))
 
 
 def _residual_covariance(
     groups: _Groups, x: Array, wheel_sigma_rad: float, fallback: Array | None
 ) -> _Noise:
     """Propagated residual covariance (V noise through ``Ad_T``, wheel quantisation), or
-    ``fallback`` for every group when the noise is estimated."""
+    ``fallback`` (one ``(3, 3)`` or per group ``(G, 3, 3)``) when the noise is estimated."""
     if groups.vis_cov is None and fallback is not None:
         return _Noise(np.broadcast_to(fallback, (len(groups.vis), 3, 3)).copy(), None)
     cov, cross = _wheel_noise(groups, x, wheel_sigma_rad)
@@ -349,15 +404,21 @@ def _residual_covariance(
 
 @dataclass(frozen=True)
 class _Whitener:
-    """Block Cholesky of the (block-tridiagonal) covariance of the active residuals.
+    """Whitening of the active residuals: ``e = C^-1/2 v`` for ``C`` of :class:`_Noise`.
 
-    ``C = L L^T`` with diagonal blocks ``L_a`` and sub-diagonal blocks ``M_a``; whitening is
-    the forward substitution ``e_a = L_a^-1 (v_a - M_a e_{a-1})``.
+    First the block Cholesky of the block-tridiagonal part, ``C0 = L L^T`` with diagonal
+    blocks ``L_a`` and sub-diagonal blocks ``M_a``: the forward substitution ``e_a = L_a^-1
+    (v_a - M_a e_{a-1})``. The model error adds ``F F^T`` (``F`` one column per kind and
+    component, whitened by ``L``). With ``F^T F = V diag(lam) V^T``, ``(I + F F^T)^-1/2 = I
+    + F K F^T`` with ``K = V diag(f(lam)) V^T``, ``f(lam) = ((1 + lam)^-1/2 - 1) / lam =
+    -1 / (sqrt(1 + lam) (1 + sqrt(1 + lam)))`` (finite at ``lam = 0``).
     """
 
     index: IntArray
     Linv: Array  # (A, 3, 3)
     M: Array | None  # (A, 3, 3), M[0] = 0
+    F: Array | None = None  # (3A, c) model-error columns, whitened by L
+    K: Array | None = None  # (c, c)
 
     @staticmethod
     def build(noise: _Noise, active: npt.NDArray[np.bool_]) -> _Whitener:
@@ -365,25 +426,34 @@ class _Whitener:
         blocks = noise.blocks[idx]
         if noise.cross is None:
             L = np.linalg.cholesky(blocks)
-            return _Whitener(idx, np.linalg.inv(L), None)
-        A = len(idx)
-        Linv = np.zeros((A, 3, 3))
-        M = np.zeros((A, 3, 3))
-        prev_Linv: Array | None = None
-        for a, g in enumerate(idx):
-            D = blocks[a]
-            if a > 0 and idx[a - 1] == g - 1 and prev_Linv is not None:
-                # M L_prev^T = Cov(r_g, r_{g-1})
-                M[a] = noise.cross[g - 1] @ prev_Linv.T
-                D = D - M[a] @ M[a].T
-            L = np.linalg.cholesky(D)
-            Linv[a] = np.linalg.inv(L)
-            prev_Linv = Linv[a]
-        return _Whitener(idx, Linv, M)
+            white = _Whitener(idx, np.linalg.inv(L), None)
+        else:
+            A = len(idx)
+            Linv = np.zeros((A, 3, 3))
+            M = np.zeros((A, 3, 3))
+            prev_Linv: Array | None = None
+            for a, g in enumerate(idx):
+                D = blocks[a]
+                if a > 0 and idx[a - 1] == g - 1 and prev_Linv is not None:
+                    # M L_prev^T = Cov(r_g, r_{g-1})
+                    M[a] = noise.cross[g - 1] @ prev_Linv.T
+                    D = D - M[a] @ M[a].T
+                L = np.linalg.cholesky(D)
+                Linv[a] = np.linalg.inv(L)
+                prev_Linv = Linv[a]
+            white = _Whitener(idx, Linv, M)
+        if noise.model_var is None or noise.kinds is None or noise.scale is None:
+            return white
+        F = _model_columns(noise.kinds, noise.scale, noise.model_var)
+        if F.shape[2] == 0:
+            return white
+        Fw = white._block_apply(F[idx]).reshape(3 * len(idx), -1)
+        lam, V = np.linalg.eigh(Fw.T @ Fw)
+        root = np.sqrt(1.0 + np.maximum(lam, 0.0))
+        K = (V * (-1.0 / (root * (1.0 + root)))) @ V.T
+        return _Whitener(idx, white.Linv, white.M, Fw, K)
 
-    def apply(self, v: Array) -> Array:
-        """Whiten ``(G, 3, k)`` per-group vectors (all groups; the active ones are used)."""
-        va = v[self.index]
+    def _block_apply(self, va: Array) -> Array:
         if self.M is None:
             return np.asarray(self.Linv @ va)
         out = np.zeros_like(va)
@@ -391,6 +461,154 @@ class _Whitener:
             rhs = va[a] - self.M[a] @ out[a - 1] if a > 0 else va[a]
             out[a] = self.Linv[a] @ rhs
         return out
+
+    def apply(self, v: Array) -> Array:
+        """Whiten ``(G, 3, k)`` per-group vectors (all groups; the active ones are used)."""
+        out = self._block_apply(v[self.index])
+        if self.F is None or self.K is None:
+            return out
+        flat = out.reshape(3 * len(self.index), -1)
+        flat = flat + self.F @ (self.K @ (self.F.T @ flat))
+        return np.asarray(flat.reshape(out.shape))
+
+
+def _model_columns(kinds: IntArray, scale: Array, model_var: Array) -> Array:
+    """``(G, 3, c)``: one column per kind and component with a positive model variance."""
+    G = len(kinds)
+    cols = []
+    for kind in np.unique(kinds):
+        member = (kinds == kind) * scale
+        if not np.any(member):
+            continue
+        for i in range(3):
+            if model_var[i] > 0:
+                col = np.zeros((G, 3))
+                col[:, i] = member * math.sqrt(float(model_var[i]))
+                cols.append(col)
+    return np.stack(cols, axis=-1) if cols else np.zeros((G, 3, 0))
+
+
+# --------------------------------------------------------------------------- model error
+
+
+def _kinds(groups: _Groups) -> tuple[IntArray, Array]:
+    """Manoeuvre kind and motion size of every group.
+
+    The kind is the direction of the wheel increments ``(dphi_L, dphi_R)`` in one of
+    :data:`KIND_SECTORS` equal sectors centred on straight runs, spot rotations and turns
+    about one standing wheel, each way (0: left wheel forward alone, counter-clockwise in
+    steps of 45 degrees); groups that do not move are a kind of their own,
+    ``KIND_SECTORS``. The size is ``|dphi_L| + |dphi_R|`` over its median over the moving
+    groups (standing still: 0, no motion and no model error).
+    """
+    PL = groups.phi_l.sum(axis=1)
+    PR = groups.phi_r.sum(axis=1)
+    width = 2.0 * math.pi / KIND_SECTORS
+    kinds = np.round(np.arctan2(PR, PL) / width).astype(np.int64) % KIND_SECTORS
+    size = np.abs(PL) + np.abs(PR)
+    moving = size > 0
+    kinds[~moving] = KIND_SECTORS
+    scale = size / np.median(size[moving]) if moving.any() else size
+    return kinds, scale
+
+
+def _about_kinds(r: Array, kinds: IntArray, scale: Array, sel: npt.NDArray[np.bool_]) -> Array:
+    """Residuals less their kind's robust offset (``scale`` times the median over the kind's
+    selected residuals of ``r / scale``): what outlier tests judge, so that a kind whose
+    model error stands out of the noise is not taken for outliers as a whole."""
+    out = r.copy()
+    for kind in np.unique(kinds[sel]):
+        members = (kinds == kind) & (scale > 0)
+        chosen = members & sel
+        if np.count_nonzero(chosen) < MIN_KIND_OFFSET:
+            continue
+        offset = np.median(r[chosen] / scale[chosen, None], axis=0)
+        out[members] -= scale[members, None] * offset
+    return np.asarray(out)
+
+
+def _kind_noise(r: Array, kinds: IntArray, scale: Array, sel: npt.NDArray[np.bool_]) -> Array:
+    """``(G, 3, 3)`` diagonal noise per kind, from the scatter about each kind's model error.
+
+    Within a kind the residuals scatter about ``scale * u`` (the kind's own offset); their
+    variance about that offset is the noise. Kinds with fewer than
+    :data:`MIN_KIND_RESIDUALS` selected residuals take the pooled value.
+    """
+    var = np.zeros((len(r), 3))
+    pooled_ss = np.zeros(3)
+    pooled_dof = 0
+    own = np.zeros(len(r), dtype=bool)
+    for kind in np.unique(kinds[sel]):
+        m = sel & (kinds == kind)
+        a = scale[m]
+        na = float(np.linalg.norm(a))
+        dev = r[m] - (np.outer(a / na, (a / na) @ r[m]) if na > 0 else 0.0)
+        ss = np.sum(dev**2, axis=0)
+        pooled_ss += ss
+        pooled_dof += int(np.count_nonzero(m)) - 1
+        if np.count_nonzero(m) >= MIN_KIND_RESIDUALS:
+            var[kinds == kind] = ss / (np.count_nonzero(m) - 1)
+            own[kinds == kind] = True
+    var[~own] = pooled_ss / max(pooled_dof, 1)
+    var = np.maximum(var, 1e-24)
+    return np.asarray(np.einsum("gi,ij->gij", var, np.eye(3)))
+
+
+def _chi2_quantile(dof: int, z: float) -> float:
+    """Quantile of chi-square(``dof``) at the standard normal quantile ``z`` (Wilson and
+    Hilferty 1931: within 1 % of the exact value from 3 degrees of freedom on)."""
+    k = max(dof, 1)
+    return float(k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3)
+
+
+def _model_variance(
+    noise: _Noise,
+    kinds: IntArray,
+    scale: Array,
+    r: Array,
+    J: Array,
+    active: npt.NDArray[np.bool_],
+    cov_local: Array,
+) -> tuple[Array, float, int]:
+    """Moment estimate of the per-kind model error variance (one value per component),
+    with the kinds' heterogeneity statistic ``(Q, dof)``.
+
+    Per kind ``c`` the residuals projected on its unit scale vector ``a_c / |a_c|`` give
+    ``rho_c``; at the weighted least-squares solution ``E[rho_c rho_c^T] = P_c C_e P_c^T +
+    |a_c|^2 Sigma_u - (P_c J) Cov (P_c J)^T``. Summed over the kinds this is solved for
+    the diagonal ``Sigma_u`` (negative values mean none: 0; DerSimonian and Laird's
+    estimator of a between-study variance, 1986). ``Q`` sums ``rho_ci^2`` over its
+    expectation without model error, over the ``dof`` kind-components the fit does not
+    absorb (at least a tenth of their variance left): about chi-square(dof) when the kinds
+    agree within their noise (Cochran's Q).
+    """
+    num = np.zeros(3)
+    den = 0.0
+    q, dof = 0.0, 0
+    idx = np.flatnonzero(active)
+    for kind in np.unique(kinds[idx]):
+        m = idx[kinds[idx] == kind]
+        a = scale[m]
+        na2 = float(a @ a)
+        if na2 == 0:
+            continue
+        ah = a / math.sqrt(na2)
+        rho = ah @ r[m]
+        PJ = np.einsum("g,gia->ia", ah, J[m])
+        Ce = np.einsum("g,gij->ij", ah**2, noise.blocks[m])
+        if noise.cross is not None:
+            nxt = np.flatnonzero(np.diff(m) == 1)  # m[k + 1] == m[k] + 1: neighbours
+            X = np.einsum("k,kij->ij", ah[nxt] * ah[nxt + 1], noise.cross[m[nxt]])
+            Ce = Ce + X + X.T
+        h = np.einsum("ia,ab,ib->i", PJ, cov_local, PJ)
+        num += rho**2 - np.diag(Ce) + h
+        den += na2
+        left = np.diag(Ce) - h
+        free = left > 0.1 * np.diag(Ce)
+        q += float(np.sum(rho[free] ** 2 / left[free]))
+        dof += int(np.count_nonzero(free))
+    var = np.maximum(num / den, 0.0) if den > 0 else np.zeros(3)
+    return var, q, dof
 
 
 # --------------------------------------------------------------------------- closed form
@@ -876,21 +1094,40 @@ def _robust_fit(
     """Cauchy M-estimate (scale 1 on the Mahalanobis distance) by iterative reweighting.
 
     Each round weights residual ``g`` by ``1 / (1 + d_g^2)`` (``d_g`` its Mahalanobis
-    distance at the current estimate) and refits: outlier intervals do not pull. Same fixed
-    point as a Cauchy kernel per residual, at the cost of one factor per round.
+    distance at the current estimate, about its kind's offset) and refits: outlier
+    intervals do not pull. Same fixed point as a Cauchy kernel per residual, at the cost of
+    one factor per round.
     """
     x, iters = x0, 0
+    kinds, scale = _kinds(groups)
     weight = np.ones(len(noise.blocks))
     for _ in range(ROBUST_ROUNDS):
         scaled = _Noise(noise.blocks / weight[:, None, None], None)
         x, _, it = _optimise(groups, x, scaled, active, covariance=False, max_iterations=5)
         iters += it
-        new = 1.0 / (1.0 + noise.mahalanobis2(_residuals(groups, x)))
+        r = _about_kinds(_residuals(groups, x), kinds, scale, active)
+        new = 1.0 / (1.0 + noise.mahalanobis2(r))
         settled = np.max(np.abs(new - weight)[active]) < 0.01
         weight = new
         if settled:
             break
     return x, iters
+
+
+def _gauss_newton_step(
+    groups: _Groups, x: Array, noise: _Noise, active: npt.NDArray[np.bool_]
+) -> tuple[Array, Array]:
+    """One Gauss-Newton step over the active groups; ``(x, inverse normal matrix)``, the
+    latter in the Jacobian's tangent space (``r_L, r_R, b``, then ``T * Exp(d)``)."""
+    white = _Whitener.build(noise, active)
+    Jw = white.apply(_jacobian(groups, x)).reshape(-1, 6)
+    rw = white.apply(_residuals(groups, x)[:, :, None]).reshape(-1)
+    cov = np.linalg.inv(Jw.T @ Jw)
+    d = -cov @ (Jw.T @ rw)
+    out = x.copy()
+    out[:3] += d[:3]
+    out[3:] = se2.compose(x[3:], se2.expmap(d[3:]))
+    return out, np.asarray(cov)
 
 
 def auto_window(
@@ -936,6 +1173,7 @@ def calibrate_joint(
     nominal: Wheels | None = None,
     scale_rel_sigma: float = 0.0,
     robust: bool = True,
+    model_sigma: npt.ArrayLike | None = None,
     nominal_T_robot_vis: npt.ArrayLike | None = None,
 ) -> JointCalibration:
     """Estimate wheel radii, wheelbase and ``T_robot_vis`` from a drive (Censi et al. 2013).
@@ -975,6 +1213,12 @@ def calibrate_joint(
     robust
         Cauchy M-estimate first, then outliers (Mahalanobis squared over
         :data:`OUTLIER_CHI2`) removed; otherwise plain least squares over everything.
+    model_sigma
+        ``(3,)`` 1-sigma of the model error shared by the residuals of one kind of
+        manoeuvre (``x_m, y_m, theta_rad`` at the drive's median wheel motion per residual;
+        see the module docstring). By default estimated from the data (the result's
+        ``model_sigma``); zeros: noise alone. Give the value of a long drive to compare a
+        part of it with the whole under one noise model.
     nominal_T_robot_vis
         ``(3,)`` mounting of V as designed or roughly measured, ``(x_m, y_m, yaw_rad)``.
         Only used to name the cause among sign and handedness errors that fit the data
@@ -1027,6 +1271,12 @@ def calibrate_joint(
         if nominal_T_robot_vis is None
         else finite_array("nominal_T_robot_vis", nominal_T_robot_vis, (3,))
     )
+    fixed_model_var: Array | None = None
+    if model_sigma is not None:
+        ms = finite_array("model_sigma", model_sigma, (3,))
+        if np.any(ms < 0):
+            raise InputError(f"model_sigma: expected three numbers >= 0, got {ms.tolist()}")
+        fixed_model_var = ms**2
     if wheel_sigma_rad is not None:
         finite_array("wheel_sigma_rad", [wheel_sigma_rad], (1,))
         if wheel_sigma_rad < 0:
@@ -1086,16 +1336,20 @@ def calibrate_joint(
         # of spot rotations and straight runs alike.
         singles = _group(*data, good, 1)
         all1 = np.ones(len(singles.vis), dtype=bool)
-        d1 = noise(singles, x, all1).mahalanobis2(_residuals(singles, x))
+        k1, s1 = _kinds(singles)
+        r1 = _about_kinds(_residuals(singles, x), k1, s1, all1)
+        d1 = noise(singles, x, all1).mahalanobis2(r1)
         screened[singles.spans[d1 > SCREEN_CHI2, 0]] = True
         if screened.any():
             groups = _group(*data, good & ~screened, window)
             use = np.ones(len(groups.vis), dtype=bool)
     inlier = use.copy()
     cov6: Array | None = None
+    kinds, scale = _kinds(groups)
+
     for _ in range(6):
         covs = noise(groups, x, inlier)
-        d2 = covs.mahalanobis2(_residuals(groups, x))
+        d2 = covs.mahalanobis2(_about_kinds(_residuals(groups, x), kinds, scale, inlier))
         new_inlier = d2 <= OUTLIER_CHI2 if robust else use.copy()
         if np.count_nonzero(new_inlier) < 10:
             raise CalibrationError(
@@ -1109,15 +1363,33 @@ def calibrate_joint(
         iters += it
         if not changed:
             break
-    if not known:
-        # final residual covariance: the unbiased estimate over the inliers
-        r = _residuals(groups, x)
-        dof = max(int(np.count_nonzero(inlier)) - 2, 1)
-        covs = _residual_covariance(
-            groups, x, sigma_w, np.diag(np.sum(r[inlier] ** 2, axis=0) / dof)
+    # Final noise model. Estimated noise: per manoeuvre kind, about the kind's own offset.
+    # Both: the model error shared by the residuals of one kind, estimated from how far the
+    # kinds disagree beyond their noise (or as given), alternating with the fit.
+    model_var = np.zeros(3) if fixed_model_var is None else fixed_model_var
+    # the propagated noise hardly moves in the last fit after outlier removal
+    propagated = covs if known else None
+
+    def _base_noise(x: Array) -> _Noise:
+        if propagated is not None:
+            return propagated
+        return _Noise(_kind_noise(_residuals(groups, x), kinds, scale, inlier), None)
+
+    for step in range(0 if fixed_model_var is not None else MODEL_ITERATIONS):
+        covs = _base_noise(x).with_model(kinds, scale, model_var)
+        x, cov_local = _gauss_newton_step(groups, x, covs, inlier)
+        new_var, q, dof = _model_variance(
+            covs, kinds, scale, _residuals(groups, x), _jacobian(groups, x), inlier, cov_local
         )
-        x, cov6, it = _optimise(groups, x, covs, inlier)
-        iters += it
+        if step == 0 and q <= _chi2_quantile(dof, HETEROGENEITY_Z):
+            break  # the kinds agree within their noise: no model error
+        settled = np.all(np.abs(new_var - model_var) <= 0.02 * np.maximum(new_var, model_var))
+        model_var = new_var
+        if settled:
+            break
+    covs = _base_noise(x).with_model(kinds, scale, model_var)
+    x, cov6, it = _optimise(groups, x, covs, inlier)
+    iters += it
     n_screened = int(np.count_nonzero(screened))
     if n_screened or np.count_nonzero(~inlier):
         spans = groups.spans[~inlier]
@@ -1167,6 +1439,7 @@ def calibrate_joint(
         window=window,
         noise_estimated=not known,
         residual_sigma=sig,
+        model_sigma=np.sqrt(model_var),
         scale_rel_sigma=float(scale_rel_sigma),
         iterations=iters,
         warnings=tuple(messages),

@@ -11,7 +11,8 @@ The authors' own result is in ``l90_results.json``; the test asks for it within 
 1-sigma (about 3 % on radii and wheelbase, 1.5 mm on the position, 3 degrees on the yaw),
 and, far tighter, within 0.5 of their sigmas: both methods minimise nearly the same cost on
 the same data. The other tests damage the real data the ways users do (signs, handedness,
-units) and ask for the cause by name.
+units) and ask for the cause by name, and check the uncertainties on parts of the drive
+against the whole.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import pytest
 
 from calibration import se2
 from calibration.errors import CalibrationError, CalibrationWarning
-from calibration.joint import JointCalibration, calibrate_joint
+from calibration.joint import JointCalibration, _group, _kinds, calibrate_joint
 from calibration.rig import Wheels
 from tests._censi import KHEPERA_TICKS_PER_TURN, read_tuples
 
@@ -88,6 +89,42 @@ def test_reproduces_censi_l90(l90: L90, full: JointCalibration) -> None:
     # the scan-matching failures are found, not fitted: a few per cent of the tuples
     assert 0.01 < np.mean(~full.inlier) < 0.1
     assert full.noise_estimated
+
+
+def test_kinds_of_manoeuvre_disagree_beyond_their_noise(l90: L90, full: JointCalibration) -> None:
+    """The cause of the model error in the covariance, seen in the residuals themselves.
+
+    Per run of one kind the mean heading residual has a standard error of 0.005-0.010
+    degrees; the two runs of each kind agree within that, the kinds do not (clockwise spot
+    rotations about -0.056 degrees, counter-clockwise -0.014, turns about one wheel -0.012
+    to -0.003): an offset per kind of manoeuvre, not noise that averages out.
+    """
+    good = np.ones(len(l90.sm), dtype=bool)
+    kinds = _kinds(_group(l90.dphi_l, l90.dphi_r, l90.sm, None, good, 1))[0]
+    theta = full.residuals[:, 2]
+    starts = np.flatnonzero(np.diff(kinds, prepend=-1) != 0)
+    stops = np.append(starts[1:], len(kinds))
+    runs = []
+    for a, b in zip(starts, stops):
+        if b - a < 100:
+            continue
+        r = theta[a:b][full.inlier[a:b]]
+        runs.append((int(kinds[a]), r.mean(), r.std(ddof=1) / math.sqrt(len(r))))
+    assert len(runs) == 12
+    within, between = [], []
+    for k in sorted({k for k, _, _ in runs}):
+        (m1, s1), (m2, s2) = [(m, s) for kk, m, s in runs if kk == k]
+        within.append((m1 - m2) / math.hypot(s1, s2))
+        between.append(((m1 + m2) / 2, math.hypot(s1, s2) / 2))
+    # repeated runs of a kind agree: chi-square with 6 dof, 99.9 % quantile 22.5
+    assert float(np.sum(np.square(within))) < 22.5, within
+    # the kinds do not: about their weighted mean, far beyond chi-square(5) at 1e-6 (35)
+    m = np.array([b[0] for b in between])
+    s = np.array([b[1] for b in between])
+    w = 1 / s**2
+    chi2 = float(np.sum(w * (m - np.sum(w * m) / np.sum(w)) ** 2))
+    assert chi2 > 35, chi2
+    assert full.model_sigma[2] > 0
 
 
 # --------------------------------------------------------------------------- damaged inputs
@@ -211,3 +248,59 @@ def test_sign_errors_without_a_nominal_mounting_list_the_equal_fits(l90: L90) ->
 
 def test_correct_data_with_the_nominal_mounting_still_calibrate(full: JointCalibration) -> None:
     assert full.wheels.radius_left_m > 0 and full.wheels.wheelbase_m > 0
+
+
+# --------------------------------------------------------------------------- parts of the drive
+
+
+def _z(sub: JointCalibration, whole: JointCalibration) -> Array:
+    """Deviation from the whole drive in the sigma of the difference of nested estimates,
+    ``sqrt(sigma_sub^2 - sigma_full^2)``."""
+    var = np.diag(sub.covariance) - np.diag(whole.covariance)
+    assert np.all(var > 0), var / np.diag(whole.covariance)
+    return np.asarray((sub.values - whole.values) / np.sqrt(var))
+
+
+@dataclass(frozen=True)
+class Parts:
+    """Calibrations of parts of the drive: prefixes and seeded random subsets."""
+
+    prefixes: dict[float, tuple[JointCalibration, list[str]]]
+    random_fixed: list[JointCalibration]  # every subset, the whole drive's model error
+    subsets: list[Array]
+
+
+@pytest.fixture(scope="module")
+def parts(l90: L90, full: JointCalibration) -> Parts:
+    n = len(l90.sm)
+    rng = np.random.default_rng(2013)
+    subsets = [np.sort(rng.choice(n, int(s * n), replace=False)) for s in (0.35, 0.5, 0.65)]
+    return Parts(
+        {share: l90.solve(np.arange(int(share * n))) for share in (0.4, 0.6)},
+        [l90.solve(idx, model_sigma=full.model_sigma)[0] for idx in subsets],
+        subsets,
+    )
+
+
+def test_prefixes_deviate_within_their_sigma(full: JointCalibration, parts: Parts) -> None:
+    """The first 40 and 60 % of the drive lack the turns about the left wheel: the
+    manoeuvre kinds that fix the scale differ from the whole drive's, and each kind brings
+    its own offset. Before the model error was in the covariance, these prefixes came out
+    3-6 of their sigmas from the whole (radii and wheelbase -3 to -5, V's y +4 to +6)."""
+    z = []
+    for sub, _ in parts.prefixes.values():
+        # lacking kinds of manoeuvre, a prefix knows radii and wheelbase less well
+        assert np.all(np.diag(sub.covariance)[:3] > 1.5 * np.diag(full.covariance)[:3])
+        z.append(_z(sub, full))
+    assert np.all(np.abs(z) < 3.0), np.round(z, 2)
+
+
+def test_random_subsets_deviate_within_their_sigma(full: JointCalibration, parts: Parts) -> None:
+    """Random subsets hold every kind of manoeuvre and share its offset with the whole: they
+    differ from it by noise alone, a few tenths of the sigmas. Compared under the whole
+    drive's model error (a subset's own estimate of it scatters by more than that
+    difference), the deviations are N(0, 1): 18 values, none beyond 3.5, mean square below
+    the chi-square(18) 99.9 % bound of 2.4."""
+    z = [_z(sub, full) for sub in parts.random_fixed]
+    assert np.all(np.abs(z) < 3.5), np.round(z, 2)
+    assert float(np.mean(np.square(z))) < 2.4, np.round(z, 2)

@@ -23,8 +23,11 @@ from calibration.errors import CalibrationError, CalibrationWarning, InputError
 from calibration.joint import (
     PARAMETER_NAMES,
     _group,
+    _kinds,
+    _Noise,
     _residual_covariance,
     _residuals,
+    _Whitener,
     auto_window,
     calibrate_joint,
     mirror_solution,
@@ -214,6 +217,87 @@ def test_estimated_noise_when_none_is_given() -> None:
     assert np.all(np.abs(err) < 5 * sd), err / sd
     assert np.all(np.abs(err[:3] / _values(truth)[:3]) < 5e-3)
     assert np.hypot(err[3], err[4]) < 1e-3
+
+
+def test_whitening_with_model_error_matches_the_dense_covariance() -> None:
+    """The whitener's ``|e|^2`` is ``v^T C^-1 v`` for ``C`` built densely: noise blocks,
+    cross blocks between neighbours and one offset per kind of manoeuvre (a group left out
+    breaks the chain, as an outlier does)."""
+    rng = np.random.default_rng(0)
+    G = 12
+    A = rng.normal(size=(G, 3, 3))
+    blocks = A @ A.transpose(0, 2, 1) + 0.5 * np.eye(3)
+    cross = 0.1 * rng.normal(size=(G, 3, 3))
+    cross[-1] = 0.0
+    kinds = rng.integers(0, 3, G)
+    scale = rng.uniform(0.5, 2.0, G)
+    model_var = np.array([0.3, 0.0, 0.7])  # one component without model error
+    noise = _Noise(blocks, cross, kinds, scale, model_var)
+    C = np.zeros((3 * G, 3 * G))
+    for g in range(G):
+        C[3 * g : 3 * g + 3, 3 * g : 3 * g + 3] = blocks[g]
+        if g + 1 < G:
+            C[3 * g + 3 : 3 * g + 6, 3 * g : 3 * g + 3] = cross[g]
+            C[3 * g : 3 * g + 3, 3 * g + 3 : 3 * g + 6] = cross[g].T
+        for h in range(G):
+            if kinds[g] == kinds[h]:
+                C[3 * g : 3 * g + 3, 3 * h : 3 * h + 3] += scale[g] * scale[h] * np.diag(model_var)
+    active = np.ones(G, dtype=bool)
+    active[4] = False
+    keep = np.repeat(active, 3)
+    Ca = C[np.ix_(keep, keep)]
+    v = rng.normal(size=(G, 3, 2))
+    e = _Whitener.build(noise, active).apply(v).reshape(-1, 2)
+    va = v[active].reshape(-1, 2)
+    np.testing.assert_allclose(e.T @ e, va.T @ np.linalg.solve(Ca, va), rtol=1e-10)
+
+
+def _with_kind_offsets(
+    drive: synthetic.SyntheticDrive, truth: Rig, sigma: np.ndarray, seed: int
+) -> np.ndarray:
+    """V motions with one offset per kind of manoeuvre (robot-frame twist, proportional to
+    each interval's wheel motion, ``sigma`` at the median motion): the model error of a
+    real robot, whose manoeuvres each deviate from the ideal kinematics their own way."""
+    good = np.ones(len(drive.vis_motion), dtype=bool)
+    singles = _group(drive.dphi_left_rad, drive.dphi_right_rad, drive.vis_motion, None, good, 1)
+    kinds, scale = _kinds(singles)
+    u = np.random.default_rng(seed).normal(size=(9, 3)) * sigma  # the ninth: standing still
+    twist = scale[:, None] * u[kinds]  # A' = A Exp(twist): V' = V Exp(Ad(T^-1) twist)
+    Ad = se2.adjoint(se2.inverse(truth.T_robot_vis))
+    return se2.compose(drive.vis_motion, se2.expmap(twist @ Ad.T))
+
+
+def test_model_error_between_manoeuvres_is_in_the_covariance() -> None:
+    """Offsets per kind of manoeuvre of 0.5 % of the motion (wheel contact or sensor
+    effects that no noise model holds), on a drive of all eight kinds: the noise-only
+    covariance is off by tens of its sigmas; with the model error estimated from how the
+    kinds disagree the error is within 4 sigma, and the estimate has the injected size
+    (within a factor of 2: a variance from eight kinds, less what the fit absorbs)."""
+    b = NOMINAL.wheels.wheelbase_m
+    plan: list[tuple[str, object]] = [("pause", 0.5)]
+    for step in (
+        ("spot", 2 * math.pi),
+        ("straight", 1.0),
+        ("spot", -2 * math.pi),
+        ("straight", -1.0),
+        *(("arc", (r, a)) for r in (b / 2, -b / 2) for a in (math.pi, -math.pi)),
+    ):
+        plan += [step, ("pause", 0.5)]
+    truth = _truth(20)
+    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=20, plan=tuple(plan))  # type: ignore[arg-type]
+    per_interval = np.array([30e-6, 30e-6, 8e-5])  # 0.5 % of 6 mm and of 0.016 rad
+    bent = replace(drive, vis_motion=_with_kind_offsets(drive, truth, per_interval, seed=20))
+    window = 10  # about 20 residuals per kind (the errors-in-variables bias stays 0.1 %)
+    res = _solve(bent, window=window)
+    plain = _solve(bent, window=window, model_sigma=[0.0, 0.0, 0.0])
+    tv = _values(truth)
+    z = (res.values - tv) / np.sqrt(np.diag(res.covariance))
+    z0 = (plain.values - tv) / np.sqrt(np.diag(plain.covariance))
+    assert np.abs(z0).max() > 20, z0
+    assert np.all(np.abs(z) < 4), z
+    # the model error is given per residual: a group of `window` intervals at the median
+    ratio = res.model_sigma / (per_interval * window)
+    assert np.all((ratio > 0.5) & (ratio < 2)), ratio
 
 
 def test_auto_window_follows_the_encoder_resolution() -> None:
