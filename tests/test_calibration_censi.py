@@ -29,7 +29,17 @@ import pytest
 
 from calibration import se2
 from calibration.errors import CalibrationError, CalibrationWarning
-from calibration.joint import JointCalibration, _group, _kinds, calibrate_joint
+from calibration.joint import (
+    FAMILIES,
+    PARAMETER_NAMES,
+    WEAK_POSITION_M,
+    WEAK_RELATIVE,
+    WEAK_YAW_RAD,
+    JointCalibration,
+    _group,
+    _kinds,
+    calibrate_joint,
+)
 from calibration.rig import Wheels
 from tests._censi import KHEPERA_TICKS_PER_TURN, read_tuples
 
@@ -266,6 +276,7 @@ class Parts:
     """Calibrations of parts of the drive: prefixes and seeded random subsets."""
 
     prefixes: dict[float, tuple[JointCalibration, list[str]]]
+    random_own: tuple[JointCalibration, list[str]]  # the first subset, its own model error
     random_fixed: list[JointCalibration]  # every subset, the whole drive's model error
     subsets: list[Array]
 
@@ -277,6 +288,7 @@ def parts(l90: L90, full: JointCalibration) -> Parts:
     subsets = [np.sort(rng.choice(n, int(s * n), replace=False)) for s in (0.35, 0.5, 0.65)]
     return Parts(
         {share: l90.solve(np.arange(int(share * n))) for share in (0.4, 0.6)},
+        l90.solve(subsets[0]),
         [l90.solve(idx, model_sigma=full.model_sigma)[0] for idx in subsets],
         subsets,
     )
@@ -304,3 +316,43 @@ def test_random_subsets_deviate_within_their_sigma(full: JointCalibration, parts
     z = [_z(sub, full) for sub in parts.random_fixed]
     assert np.all(np.abs(z) < 3.5), np.round(z, 2)
     assert float(np.mean(np.square(z))) < 2.4, np.round(z, 2)
+
+
+def _weak(res: JointCalibration) -> set[str]:
+    sd = np.sqrt(np.diag(res.covariance))
+    x = res.values
+    bound = np.array(
+        [WEAK_RELATIVE * abs(x[0]), WEAK_RELATIVE * abs(x[1]), WEAK_RELATIVE * abs(x[2])]
+        + [WEAK_POSITION_M] * 2
+        + [WEAK_YAW_RAD]
+    )
+    return {name for name, s, b in zip(PARAMETER_NAMES, sd, bound) if s > b}
+
+
+def test_warnings_follow_the_sigmas_and_the_missing_manoeuvres(l90: L90, parts: Parts) -> None:
+    """On every part of the drive a parameter is warned about exactly when its 1-sigma is
+    beyond the bound, and the advice is a manoeuvre the part lacks (never spot rotations
+    for a part made mostly of them), judged from the covariance; a part of spot rotations
+    alone cannot calibrate and says to add straight runs."""
+    n = len(l90.sm)
+    with pytest.raises(CalibrationError, match=r"almost no translation.*add straight runs"):
+        l90.solve(np.arange(int(0.3 * n)))
+    cases = [(np.arange(int(s * n)), r) for s, r in parts.prefixes.items()]
+    cases.append((parts.subsets[0], parts.random_own))
+    warned = 0
+    for idx, (res, said) in cases:
+        weak = [m for m in said if "poorly determined" in m]
+        named = {m.split(": ")[1].split(" is poorly")[0] for m in weak}
+        assert named == _weak(res), (named, _weak(res))
+        warned += bool(weak)
+        good = np.ones(len(idx), dtype=bool)
+        kinds, scale = _kinds(_group(l90.dphi_l[idx], l90.dphi_r[idx], l90.sm[idx], None, good, 1))
+        kinds, scale = kinds[res.inlier], scale[res.inlier]
+        for m in weak:
+            advised = [f for f in FAMILIES if re.search(f"add (more )?{re.escape(f.name)}", m)]
+            assert len(advised) == 1, m
+            share = scale[np.isin(kinds, advised[0].kinds)].sum() / scale.sum()
+            assert share < 0.05 or "add more" in m, (m, share)
+    # both prefixes lack the turns about the left wheel: their radii and wheelbase are warned
+    # about (at 1.7-2.3 %); before, the 60 % prefix said 0.54 % and nothing
+    assert warned >= 2
