@@ -35,13 +35,14 @@ import numpy as np
 import numpy.typing as npt
 
 from calibration.errors import VisiodometryError
+from calibration.fileio import load_yaml
 from calibration.rig import dump_rig, load_rig
 from datasets.errors import DataError
 from datasets.marks import marks_to_csv, read_marks
 from datasets.metadata import METADATA_FORMAT, RecordingMetadata
 from datasets.model import PoseSeries, SlipLabel, TapeNote, WheelSamples
 from datasets.survey import read_survey, survey_to_csv
-from datasets.textio import csv_float, csv_int
+from datasets.textio import csv_float, csv_int, read_text
 
 FOLDER_FORMAT = "visiodometry-folder/1"
 RECORDING_FILE = "recording.yaml"
@@ -153,22 +154,22 @@ def _csv_rows(
         if required:
             raise DataError(f"{path}: missing; expected a CSV file with header {','.join(header)}")
         return []
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{path}: cannot read ({err})") from err
+    text = read_text(path, "CSV")
     reader = csv.reader(io.StringIO(text))
     first = next(reader, None)
     if first is None or tuple(c.strip() for c in first) != header:
         raise DataError(f"{path}: line 1: expected the header {','.join(header)}")
+    # a last line without its newline may be one cut short (a copy or disk gone wrong)
+    unterminated = None if text.endswith(("\n", "\r")) else text.count("\n") + 1
     rows = []
     for lineno, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):
+            cut = "; the file ends in this line: cut short?" if lineno == unterminated else ""
             raise DataError(
                 f"{path}: line {lineno}: expected {len(header)} entries "
-                f"({','.join(header)}), got {len(row)}"
+                f"({','.join(header)}), got {len(row)}{cut}"
             )
         rows.append((lineno, [c.strip() for c in row]))
     return rows
@@ -176,15 +177,10 @@ def _csv_rows(
 
 def read_folder_metadata(path: Path) -> RecordingMetadata:
     """The metadata of a folder recording (``recording.yaml`` plus the table files)."""
-    import yaml
-
     doc_path = path / RECORDING_FILE
-    try:
-        doc = yaml.safe_load(doc_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DataError(f"{path}: not a recording folder (no {RECORDING_FILE})") from None
-    except yaml.YAMLError as err:
-        raise DataError(f"{doc_path}: not valid YAML") from err
+    if not doc_path.exists():
+        raise DataError(f"{path}: not a recording folder (no {RECORDING_FILE})")
+    doc = load_yaml(doc_path, "recording", error=DataError)
     if not isinstance(doc, dict) or doc.get("format") != FOLDER_FORMAT:
         raise DataError(f"{doc_path}: format: expected {FOLDER_FORMAT!r}")
     doc = dict(doc)

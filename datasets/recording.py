@@ -1722,8 +1722,10 @@ class FolderRecording(Recording):
 
 
 def _count_rows(path: Path) -> int:
+    """Data rows of a CSV file with a header, counted without decoding it (a damaged file is
+    reported, with its line, where its rows are read)."""
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(path, "rb") as f:
             return max(sum(1 for line in f if line.strip()) - 1, 0)
     except OSError:
         return 0

@@ -4,22 +4,15 @@ from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
 
+from calibration import fileio
 from datasets.errors import DataError
 
 
 def read_text(path: str | os.PathLike[str], what: str) -> str:
-    """The UTF-8 text of the ``what`` file at ``path`` (errors say which file and why)."""
-    p = Path(path)
-    try:
-        return p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{p}: {what} file not found") from None
-    except IsADirectoryError:
-        raise DataError(f"{p}: is a folder; expected a {what} file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{p}: cannot read {what} file ({err})") from err
+    """The UTF-8 text of the ``what`` file at ``path``: not found, a folder, unreadable or
+    not UTF-8 (with the line and column) is a one-line :class:`DataError` naming the file."""
+    return fileio.read_text(path, what, error=DataError)
 
 
 def csv_int(source: str | os.PathLike[str], lineno: int, name: str, text: str) -> int:
