@@ -13,15 +13,22 @@ from pathlib import Path
 from typing import Any
 
 from calibration.errors import ConfigError
+from calibration.fileio import load_yaml, number_text_hint
 from calibration.plain import plain
 
 _DEFAULTS = "_config_defaults"
 _CHOICES = "_config_choices"
+_KINDS = "_config_kinds"
 _SKIP = {"help", "config", "version"}
+_FLAG_ACTIONS = (
+    argparse._StoreTrueAction,
+    argparse._StoreFalseAction,
+    argparse.BooleanOptionalAction,
+)
 
 
 def add_config_option(parser: argparse.ArgumentParser) -> None:
-    """Add ``--config FILE`` and remember every option's default for layering.
+    """Add ``--config FILE`` and remember every option's default and type for layering.
 
     Call after all of a verb's options are added: each option's default is recorded and
     replaced by ``SUPPRESS``, so that after parsing only the flags actually given are set.
@@ -40,6 +47,7 @@ def add_config_option(parser: argparse.ArgumentParser) -> None:
     )
     defaults: dict[str, Any] = {}
     choices: dict[str, list[Any]] = {}
+    kinds: dict[str, type] = {}
     for action in parser._actions:
         if action.dest in _SKIP or action.dest == argparse.SUPPRESS:
             continue
@@ -48,24 +56,51 @@ def add_config_option(parser: argparse.ArgumentParser) -> None:
         defaults[action.dest] = action.default
         if action.choices is not None:
             choices[action.dest] = list(action.choices)
+        kind = _kind(action)
+        if kind is not None:
+            kinds[action.dest] = kind
         if action.option_strings:  # positional arguments are always given on the line
             action.default = argparse.SUPPRESS
-    parser.set_defaults(**{_DEFAULTS: defaults, _CHOICES: choices})
+    parser.set_defaults(**{_DEFAULTS: defaults, _CHOICES: choices, _KINDS: kinds})
 
 
-def _check_type(key: str, value: Any, default: Any, source: str) -> Any:
-    if default is None or value is None:
+def _kind(action: argparse.Action) -> type | None:
+    """The type a configuration value of ``action`` must have (what its flag parses to)."""
+    if isinstance(action, _FLAG_ACTIONS):
+        return bool
+    if action.nargs not in (None, "?"):
+        return None
+    if action.type is None:
+        return str
+    return action.type if action.type in (int, float, str) else None  # type: ignore[return-value]
+
+
+def _check_type(key: str, value: Any, kind: type | None, source: str) -> Any:
+    """``value`` of option ``key`` as its flag would give it; one place for every option.
+
+    Numbers are read as YAML numbers (:func:`calibration.fileio.load_yaml`: ``6e-1`` is a
+    number); a quoted number is text, refused with a hint, as an integer written ``2.0``.
+    """
+    if value is None or kind is None:
         return value
-    if isinstance(default, bool):
+    where = f"{source}: {key}"
+    if kind is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{source}: {key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
         return value
-    if isinstance(default, (int, float)) and not isinstance(default, bool):
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            hint = number_text_hint(value)
+            if isinstance(value, float) and value.is_integer():
+                hint = f"; write it as an integer ({int(value)})"
+            raise ConfigError(f"{where}: expected an integer, got {value!r}{hint}")
+        return value
+    if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{source}: {key}: expected a number, got {value!r}")
-        return type(default)(value) if isinstance(default, float) else value
-    if isinstance(default, str) and not isinstance(value, str):
-        raise ConfigError(f"{source}: {key}: expected a string, got {value!r}")
+            raise ConfigError(f"{where}: expected a number, got {value!r}{number_text_hint(value)}")
+        return float(value)
+    if not isinstance(value, str):
+        raise ConfigError(f"{where}: expected a string, got {value!r}")
     return value
 
 
@@ -74,18 +109,13 @@ def load_config_file(
     verb: str,
     known: Mapping[str, Any],
     choices: Mapping[str, list[Any]] | None = None,
+    kinds: Mapping[str, type] | None = None,
 ) -> dict[str, Any]:
-    """Option values for ``verb`` from a YAML file; unknown keys (typos) and values outside an
-    option's ``choices`` are errors."""
-    import yaml
-
+    """Option values for ``verb`` from a YAML file; unknown keys (typos), values of another
+    type than the option's flag takes (``kinds``, as :func:`add_config_option` records
+    them) and values outside an option's ``choices`` are errors."""
     p = Path(path)
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: configuration file not found") from None
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{p}: not valid YAML") from err
+    data = load_yaml(p, "configuration")
     if data is None:
         return {}
     if not isinstance(data, Mapping):
@@ -103,7 +133,7 @@ def load_config_file(
                     f"{where}: {key}: unknown option for '{verb}'; expected one of "
                     f"{sorted(k.replace('_', '-') for k in known)}"
                 )
-            values[dest] = _check_type(str(key), value, known[dest], where)
+            values[dest] = _check_type(str(key), value, (kinds or {}).get(dest), where)
             allowed = (choices or {}).get(dest)
             if allowed is not None and value not in allowed:
                 raise ConfigError(f"{where}: {key}: expected one of {allowed}, got {value!r}")
@@ -118,7 +148,8 @@ def resolve(args: argparse.Namespace) -> dict[str, Any]:
     config_path = given.pop("config", None)
     if config_path:
         choices = getattr(args, _CHOICES, {})
-        settings.update(load_config_file(config_path, str(args.verb), defaults, choices))
+        kinds = getattr(args, _KINDS, {})
+        settings.update(load_config_file(config_path, str(args.verb), defaults, choices, kinds))
     settings.update(given)
     settings.pop("verb", None)
     for key, value in settings.items():
