@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -35,6 +36,7 @@ import numpy.typing as npt
 from calibration import kinematics, se2
 from calibration.atomic import write_text_atomic
 from calibration.errors import ConfigError
+from calibration.fileio import load_yaml, number_text_hint
 from calibration.plain import plain
 
 Array = npt.NDArray[np.float64]
@@ -311,8 +313,6 @@ def perturbed(rig: Rig, key: str, delta: float) -> Rig:
     ConfigError
         If the key names no such parameter.
     """
-    import re
-
     m = re.fullmatch(r"cameras\[(\d+)\]\.(\w+)(?:\[(\d)\])?", key)
     if m:
         i, name, j = int(m.group(1)), m.group(2), m.group(3)
@@ -396,7 +396,8 @@ def _number(
     value = node[key]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(
-            f"{_where(source, path + key)}: expected a number, got {type(value).__name__} {value!r}"
+            f"{_where(source, path + key)}: expected a number, got {type(value).__name__} "
+            f"{value!r}{number_text_hint(value)}"
         )
     value = float(value)
     if not math.isfinite(value):
@@ -423,9 +424,12 @@ def _integer(
         raise ConfigError(f"{_where(source, path + key)}: missing; expected an integer")
     value = node[key]
     if isinstance(value, bool) or not isinstance(value, int):
+        hint = number_text_hint(value)
+        if isinstance(value, float) and value.is_integer():
+            hint = f"; write it as an integer ({int(value)})"
         raise ConfigError(
             f"{_where(source, path + key)}: expected an integer, "
-            f"got {type(value).__name__} {value!r}"
+            f"got {type(value).__name__} {value!r}{hint}"
         )
     if value < minimum:
         raise ConfigError(
@@ -457,6 +461,82 @@ def _reject_unknown(node: Mapping[str, Any], allowed: set[str], path: str, sourc
         raise ConfigError(
             f"{_where(source, path + unknown[0])}: unknown key; expected one of {sorted(allowed)}"
         )
+
+
+#: The largest plausible magnitude of an angle in a rig file: a full turn. More is absurd
+#: (degrees written where radians belong, most likely).
+MAX_ANGLE_RAD = 2.0 * math.pi
+
+
+def _angle(
+    node: Mapping[str, Any], key: str, path: str, source: str, *, default: float | None = None
+) -> float:
+    value = _number(node, key, path, source, default=default)
+    if abs(value) > MAX_ANGLE_RAD:
+        hint = (
+            f"; if {value:g} is in degrees, write {math.radians(value):.6g}"
+            if abs(value) <= 360.0
+            else ""
+        )
+        raise ConfigError(
+            f"{_where(source, path + key)}: {value:g} rad is more than a full turn; expected "
+            f"radians within +-2 pi (6.283){hint}"
+        )
+    return value
+
+
+_UNCERTAINTY_KEY = re.compile(
+    r"cameras\[(?P<camera>\d+)\]\.(?P<cam>scale_m_per_px|aspect|shear|yaw_rad|origin_m\[[01]\])"
+    r"|T_robot_vis\.(?P<T>x_m|y_m|yaw_rad)"
+    r"|wheels\.(?P<wheel>radius_left_m|radius_right_m|wheelbase_m)"
+)
+_UNCERTAINTY_KEYS = (
+    "cameras[i].scale_m_per_px, .aspect, .shear, .yaw_rad, .origin_m[0] or .origin_m[1]; "
+    "T_robot_vis.x_m, .y_m or .yaw_rad; wheels.radius_left_m, .radius_right_m or .wheelbase_m"
+)
+
+
+def _sigma_limit(
+    key: re.Match[str], cameras: Sequence[Camera], wheels: Wheels
+) -> tuple[float, str, str]:
+    """The largest plausible 1-sigma of an ``uncertainty`` key, its unit, and what it is."""
+    name = key.group("cam") or key.group("T") or key.group("wheel")
+    if name == "yaw_rad":
+        return math.pi, " rad", "pi rad, half a turn (degrees written for radians?)"
+    if name.startswith("origin_m") or name in ("x_m", "y_m"):
+        return 1.0, " m", "a metre"
+    if key.group("wheel"):
+        value = float(getattr(wheels, name))
+        return value, " m", f"the value itself ({value:g} m)"
+    if name == "shear":
+        return 1.0, "", "1 (a shear of 45 degrees)"
+    value = float(cameras[int(key.group("camera"))].parameters()[name])
+    unit = " m/px" if name == "scale_m_per_px" else ""
+    return value, unit, f"the value itself ({value:g}{unit})"
+
+
+def _uncertainty(
+    node: Mapping[str, Any], cameras: Sequence[Camera], wheels: Wheels, source: str
+) -> dict[str, float]:
+    """The ``uncertainty:`` mapping: known dotted keys, finite 1-sigma values >= 0 of
+    plausible size."""
+    out: dict[str, float] = {}
+    for raw, value in node.items():
+        key = str(raw)
+        where = _where(source, f"uncertainty.{key}")
+        m = _UNCERTAINTY_KEY.fullmatch(key)
+        if m is None:
+            raise ConfigError(f"{where}: unknown key; expected {_UNCERTAINTY_KEYS}")
+        if m.group("camera") is not None and int(m.group("camera")) >= len(cameras):
+            raise ConfigError(f"{where}: the rig has {len(cameras)} camera(s), numbered from 0")
+        sigma = _number({key: value}, key, "uncertainty.", source)
+        if sigma < 0:
+            raise ConfigError(f"{where}: expected a 1-sigma value >= 0, got {sigma:g}")
+        limit, unit, what = _sigma_limit(m, cameras, wheels)
+        if sigma > limit:
+            raise ConfigError(f"{where}: 1-sigma {sigma:g}{unit} is absurd: more than {what}")
+        out[key] = sigma
+    return out
 
 
 _CAMERA_PARAMS = {"scale_m_per_px", "aspect", "shear", "yaw_rad", "mirrored"}
@@ -510,7 +590,7 @@ def _camera_from_dict(node: Any, index: int, source: str) -> Camera:
         scale_m_per_px=_number(node, "scale_m_per_px", path, source, positive=True),
         aspect=_number(node, "aspect", path, source, positive=True, default=1.0),
         shear=_number(node, "shear", path, source, default=0.0),
-        yaw_rad=_number(node, "yaw_rad", path, source, default=0.0),
+        yaw_rad=_angle(node, "yaw_rad", path, source, default=0.0),
         mirrored=mirrored,
         origin_m=origin,
     )
@@ -537,7 +617,13 @@ def rig_from_dict(data: Any, *, source: str = "") -> Rig:
         )
     tnode = _mapping(data["T_robot_vis"], "T_robot_vis", source)
     _reject_unknown(tnode, {"x_m", "y_m", "yaw_rad"}, "T_robot_vis.", source)
-    T = np.array([_number(tnode, k, "T_robot_vis.", source) for k in ("x_m", "y_m", "yaw_rad")])
+    T = np.array(
+        [
+            _number(tnode, "x_m", "T_robot_vis.", source),
+            _number(tnode, "y_m", "T_robot_vis.", source),
+            _angle(tnode, "yaw_rad", "T_robot_vis.", source),
+        ]
+    )
     if "wheels" not in data:
         raise ConfigError(f"{_where(source, 'wheels')}: missing; expected the wheel parameters")
     w = _mapping(data["wheels"], "wheels", source)
@@ -556,7 +642,7 @@ def rig_from_dict(data: Any, *, source: str = "") -> Rig:
     )
     unc = data.get("uncertainty", {}) or {}
     unc = _mapping(unc, "uncertainty", source)
-    uncertainty = {str(k): _number(unc, k, "uncertainty.", source) for k in unc}
+    uncertainty = _uncertainty(unc, cameras, wheels, source)
     residuals = _mapping(data.get("residuals", {}) or {}, "residuals", source)
     return Rig(cameras, T, wheels, uncertainty, dict(residuals))
 
@@ -617,22 +703,10 @@ def dump_rig(rig: Rig) -> str:
 
 
 def load_rig(path: str | os.PathLike[str]) -> Rig:
-    """Read and validate a rig YAML file."""
-    import yaml
-
+    """Read and validate a rig YAML file (numbers as :func:`calibration.fileio.load_yaml`
+    reads them: ``3e-1`` is a number)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: rig file not found") from None
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read rig file ({err.strerror})") from err
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{where}") from err
+    data = load_yaml(p, "rig")
     if data is None:
         raise ConfigError(f"{p}: empty rig file; expected cameras, T_robot_vis and wheels")
     return rig_from_dict(data, source=str(p))

@@ -13,6 +13,7 @@ from calibration.errors import ConfigError
 from calibration.rig import (
     PAL_ASPECT,
     Camera,
+    Rig,
     default_rig,
     dump_rig,
     load_rig,
@@ -152,6 +153,130 @@ def test_validation_messages_name_the_key() -> None:
         lambda d: d["cameras"][0].update(origin_m=[0.0]),
         r"cameras\[0\]\.origin_m: expected a list of 2",
     )
+
+
+HAND_WRITTEN = """
+cameras:
+- {name: left, width_px: 256, height_px: 256, origin_m: [0, 0], scale_m_per_px: 1e-4}
+- {name: right, width_px: 256, height_px: 256, origin_m: [0, -48e-2], scale_m_per_px: 1.0e-4}
+T_robot_vis: {x_m: 5e-2, y_m: 2.4E-1, yaw_rad: 0}
+wheels: {radius_left_m: 9.75e-2, radius_right_m: 0.0975, wheelbase_m: 3.3e-1, ticks_per_rev: 500}
+uncertainty: {wheels.wheelbase_m: 1e-3}
+"""
+
+
+def test_plain_exponent_numbers_are_numbers(tmp_path: Path) -> None:
+    # YAML 1.1 (PyYAML) reads 1e-4 and 3.3e-1 as text; YAML 1.2, JSON and ROS 2 as numbers
+    path = tmp_path / "rig.yaml"
+    path.write_text(HAND_WRITTEN)
+    rig = load_rig(path)
+    assert rig.cameras[0].parameters()["scale_m_per_px"] == pytest.approx(1e-4, rel=1e-12)
+    np.testing.assert_allclose(rig.cameras[1].origin_m, [0.0, -0.48])
+    np.testing.assert_allclose(rig.T_robot_vis, [0.05, 0.24, 0.0])
+    assert (rig.wheels.radius_left_m, rig.wheels.wheelbase_m) == (0.0975, 0.33)
+    assert rig.uncertainty == {"wheels.wheelbase_m": 1e-3}
+    # quoted, a number is text in every YAML version: refused, saying how to write it
+    path.write_text(HAND_WRITTEN.replace("wheelbase_m: 3.3e-1", "wheelbase_m: '3.3e-1'"))
+    with pytest.raises(
+        ConfigError,
+        match=r"wheels\.wheelbase_m: expected a number, got str "
+        r"'3\.3e-1'; write the number without quotes \(3\.3e-1\)$",
+    ):
+        load_rig(path)
+    path.write_text(HAND_WRITTEN.replace("ticks_per_rev: 500", "ticks_per_rev: 5e2"))
+    with pytest.raises(
+        ConfigError,
+        match=r"ticks_per_rev: expected an integer, got float "
+        r"500\.0; write it as an integer \(500\)$",
+    ):
+        load_rig(path)
+
+
+def _all_uncertainty_keys(n_cameras: int) -> list[str]:
+    cams = ["scale_m_per_px", "aspect", "shear", "yaw_rad", "origin_m[0]", "origin_m[1]"]
+    return (
+        [f"cameras[{i}].{k}" for i in range(n_cameras) for k in cams]
+        + [f"T_robot_vis.{k}" for k in ("x_m", "y_m", "yaw_rad")]
+        + [f"wheels.{k}" for k in ("radius_left_m", "radius_right_m", "wheelbase_m")]
+    )
+
+
+def test_uncertainty_keys_are_the_calibrations_and_perturbed_s(tmp_path: Path) -> None:
+    from calibration.joint import PARAMETER_NAMES
+    from calibration.rig import perturbed
+
+    keys = _all_uncertainty_keys(2)
+    assert set(PARAMETER_NAMES) <= set(keys)  # the joint calibration's keys
+    sigmas = {k: 1e-3 * (i + 1) for i, k in enumerate(keys)}  # 1 mm, 1 mrad, 0.1 %...
+    sigmas.update({k: 1e-7 for k in keys if k.endswith("scale_m_per_px")})  # 0.1 % of it
+    rig = default_rig().with_values(uncertainty=sigmas)
+    save_rig(rig, tmp_path / "rig.yaml")
+    assert load_rig(tmp_path / "rig.yaml").uncertainty == sigmas
+
+    def values(r: Rig) -> np.ndarray:
+        w = r.wheels
+        cams = [np.r_[c.pixel_to_ground.ravel(), c.origin_m] for c in r.cameras]
+        return np.concatenate(
+            [*cams, r.T_robot_vis, [w.radius_left_m, w.radius_right_m, w.wheelbase_m]]
+        )
+
+    for key in keys:  # every key the file may hold names a parameter the pipeline can move
+        assert not np.array_equal(values(perturbed(rig, key, sigmas[key])), values(rig)), key
+
+
+@pytest.mark.parametrize(
+    ("entry", "match"),
+    [
+        (
+            {"wheels.wheelbase_m": -1e-3},
+            r"uncertainty\.wheels\.wheelbase_m: expected a 1-sigma value >= 0",
+        ),
+        (
+            {"wheel.wheelbase_m": 1e-3},
+            r"uncertainty\.wheel\.wheelbase_m: unknown key; expected cameras",
+        ),
+        ({"cameras[2].aspect": 1e-3}, r"the rig has 2 camera\(s\), numbered from 0"),
+        ({"T_robot_vis.yaw_rad": float("nan")}, r"yaw_rad: expected a finite number, got nan"),
+        (
+            {"cameras[0].scale_m_per_px": 2e-4},
+            r"1-sigma 0\.0002 m/px is absurd: more than the value itself \(0\.0001 m/px\)",
+        ),
+        (
+            {"cameras[1].aspect": 1.5},
+            r"1-sigma 1\.5 is absurd: more than the value itself \(0\.9185",
+        ),
+        ({"cameras[1].shear": 1.5}, r"cameras\[1\]\.shear: 1-sigma 1\.5 is absurd: more than 1"),
+        ({"cameras[0].origin_m[1]": 1.5}, r"1-sigma 1\.5 m is absurd: more than a metre"),
+        ({"cameras[0].yaw_rad": 4.0}, r"1-sigma 4 rad is absurd: more than pi rad"),
+        (
+            {"wheels.radius_left_m": 0.1},
+            r"1-sigma 0\.1 m is absurd: more than the value itself \(0\.0975 m\)",
+        ),
+    ],
+)
+def test_uncertainty_values_are_checked(entry: dict[str, float], match: str) -> None:
+    _bad(lambda d: d.update(uncertainty=entry), match)
+
+
+def test_angles_beyond_a_turn_are_refused() -> None:
+    _bad(
+        lambda d: d["T_robot_vis"].update(yaw_rad=1e10),
+        r"T_robot_vis\.yaw_rad: 1e\+10 rad is more than a full turn",
+    )
+    _bad(
+        lambda d: d["T_robot_vis"].update(yaw_rad=-180.0), r"if -180 is in degrees, write -3\.14159"
+    )
+    data = rig_to_dict(default_rig())
+    data["T_robot_vis"]["yaw_rad"] = -2 * math.pi  # a full turn is still an angle
+    assert rig_from_dict(data).T_robot_vis[2] == -2 * math.pi
+    camera = {
+        "name": "c",
+        "width_px": 8,
+        "height_px": 8,
+        "origin_m": [0, 0],
+        "scale_m_per_px": 1e-4,
+    }
+    _bad(lambda d: d.update(cameras=[{**camera, "yaw_rad": 90}]), r"cameras\[0\]\.yaw_rad: 90 rad")
 
 
 def test_load_rig_file_errors(tmp_path: Path) -> None:
