@@ -61,6 +61,7 @@ from datasets.storage import (
     StorageError,
     UnsupportedStorageError,
     open_storage,
+    read_rosbag2_metadata,
 )
 from datasets.survey import SurveyLengths
 from datasets.trajectory import format_stamp
@@ -1775,15 +1776,7 @@ def detect_format(path: str | os.PathLike[str]) -> tuple[str, Path]:
 
 
 def _rosbag2_storage(p: Path) -> str:
-    import yaml
-
-    try:
-        loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-        doc = yaml.load((p / "metadata.yaml").read_text(encoding="utf-8"), Loader=loader)
-        storage = str(doc["rosbag2_bagfile_information"]["storage_identifier"])
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
-        raise DataError(f"{p}: unreadable rosbag2 metadata.yaml ({_why(err)})") from err
-    return f"rosbag2-{storage}"
+    return f"rosbag2-{read_rosbag2_metadata(p).storage}"
 
 
 def open_recording(

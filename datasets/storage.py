@@ -30,6 +30,8 @@ from typing import Any, cast
 import numpy as np
 import numpy.typing as npt
 
+from calibration.fileio import load_yaml
+
 HEAD = 12  # payload bytes kept per message: a ROS 1 or CDR header stamp ends at byte 12
 INLINE = 512  # payloads of ``whole`` topics up to this size are read with the table
 
@@ -163,20 +165,81 @@ def open_storage(format: str, path: Path, connections: Sequence[tuple[int, str, 
     raise UnsupportedStorageError(f"storage {format!r}")
 
 
-def _rosbag2_files(path: Path) -> list[Path]:
-    import yaml
+ROSBAG2_STORAGES = ("mcap", "sqlite3")
+# the keys every rosbag2 metadata version has (and the rosbags reader needs)
+ROSBAG2_KEYS = (
+    "version",
+    "duration",
+    "starting_time",
+    "message_count",
+    "topics_with_message_count",
+)
 
-    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-    try:
-        doc = yaml.load((path / "metadata.yaml").read_text(encoding="utf-8"), Loader=loader)
-        info = doc["rosbag2_bagfile_information"]
-        names = [PurePath(str(x)).name for x in info["relative_file_paths"]]
-        mode = str(info.get("compression_mode", "") or "").lower()
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
-        raise UnsupportedStorageError(f"metadata.yaml: {err}") from err
-    if mode not in ("", "none"):
-        raise UnsupportedStorageError(f"compression mode {mode!r}")
-    return [path / n for n in names]
+
+@dataclass(frozen=True)
+class Rosbag2Metadata:
+    """What the toolkit needs of a rosbag2 folder's ``metadata.yaml``."""
+
+    storage: str  # one of ROSBAG2_STORAGES
+    files: tuple[Path, ...]  # the storage files, in the folder
+    compression_mode: str  # "" or "none" when uncompressed
+
+
+def read_rosbag2_metadata(path: Path) -> Rosbag2Metadata:
+    """The ``metadata.yaml`` of the rosbag2 folder ``path``, checked: one place for every
+    reader of it.
+
+    Raises
+    ------
+    datasets.errors.DataError
+        One line naming the file and the key (as written in it) that is missing or
+        malformed: an empty file, no ``rosbag2_bagfile_information``, a storage other than
+        mcap or sqlite3, storage files that are not listed or not in the folder.
+    """
+    from datasets.errors import DataError
+
+    meta = path / "metadata.yaml"
+    doc = load_yaml(meta, "rosbag2 metadata", error=DataError)
+    repair = "rebuild it with `ros2 bag reindex`"
+    if doc is None:
+        raise DataError(f"{meta}: empty; expected a rosbag2 bag's metadata ({repair})")
+    info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
+    if not isinstance(info, dict):
+        raise DataError(
+            f"{meta}: rosbag2_bagfile_information: missing or not a mapping; expected a "
+            f"rosbag2 bag's metadata ({repair})"
+        )
+    for key in ROSBAG2_KEYS:
+        if key not in info:
+            raise DataError(f"{meta}: rosbag2_bagfile_information.{key}: missing ({repair})")
+    key = "rosbag2_bagfile_information.storage_identifier"
+    storage = info.get("storage_identifier")
+    if storage not in ROSBAG2_STORAGES:
+        got = "missing" if storage is None else f"got {storage!r}"
+        raise DataError(f"{meta}: {key}: {got}; expected one of {list(ROSBAG2_STORAGES)}")
+    key = "rosbag2_bagfile_information.relative_file_paths"
+    names = info.get("relative_file_paths")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise DataError(
+            f"{meta}: {key}: expected the list of the bag's storage files, got {names!r}"
+        )
+    files = tuple(path / PurePath(n).name for n in names)
+    for name, file in zip(names, files):
+        if not file.is_file():
+            raise DataError(f"{meta}: {key}: {name!r} is not in {path}")
+    mode = info.get("compression_mode") or ""
+    if not isinstance(mode, str):
+        raise DataError(
+            f"{meta}: rosbag2_bagfile_information.compression_mode: expected text, got {mode!r}"
+        )
+    return Rosbag2Metadata(str(storage), files, mode.lower())
+
+
+def _rosbag2_files(path: Path) -> list[Path]:
+    info = read_rosbag2_metadata(path)
+    if info.compression_mode not in ("", "none"):
+        raise UnsupportedStorageError(f"compression mode {info.compression_mode!r}")
+    return list(info.files)
 
 
 def _wanted(
