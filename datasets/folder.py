@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from pathlib import Path
 from typing import IO, Any
 
@@ -38,6 +39,7 @@ from calibration.errors import VisiodometryError
 from calibration.fileio import load_yaml
 from calibration.rig import dump_rig, load_rig
 from datasets.errors import DataError
+from datasets.imagefile import decode_image_file
 from datasets.marks import marks_to_csv, read_marks
 from datasets.metadata import METADATA_FORMAT, RecordingMetadata
 from datasets.model import PoseSeries, SlipLabel, TapeNote, WheelSamples
@@ -238,7 +240,8 @@ def read_frame_index(path: Path, camera: str) -> tuple[npt.NDArray[np.int64], li
     """Stamps and files of one camera of a folder recording."""
     csv_path = path / "cameras" / camera / "frames.csv"
     stamps, files = [], []
-    for lineno, (t, name) in _csv_rows(csv_path, ("stamp_ns", "file")):
+    rows = _csv_rows(csv_path, ("stamp_ns", "file"))
+    for lineno, (t, name) in rows:
         stamps.append(csv_int(csv_path, lineno, "stamp_ns", t))
         if not name or "/" in name or "\\" in name:
             raise DataError(
@@ -246,7 +249,21 @@ def read_frame_index(path: Path, camera: str) -> tuple[npt.NDArray[np.int64], li
                 f"got {name!r}"
             )
         files.append(csv_path.parent / name)
+    if rows and not files[-1].exists() and not _ends_with_newline(csv_path):
+        raise DataError(
+            f"{csv_path}: line {rows[-1][0]}: the file is cut short in its last line "
+            f"(file {rows[-1][1][1]!r} does not exist); expected complete stamp_ns,file rows"
+        )
     return np.array(stamps, dtype=np.int64), files
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() == 0:
+            return True
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) in (b"\n", b"\r")
 
 
 def read_folder_wheels(
@@ -298,11 +315,21 @@ def read_folder_poses(path: Path) -> PoseSeries | None:
 
 
 def read_png(path: Path, where: str) -> npt.NDArray[np.generic]:
-    """A PNG frame as a 2-D grey array (colour converted)."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    """A PNG frame as a 2-D grey array (colour converted).
+
+    The file is read here and checked before it is decoded
+    (:func:`datasets.imagefile.decode_image_file`), so that a missing or damaged frame is
+    one line naming it, with no decoder's own message before it.
+    """
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(
+            f"{where}: {path.name} is missing (frames.csv lists it, {path.parent} has no such file)"
+        ) from None
+    except OSError as err:
+        raise DataError(f"{where}: cannot read {path.name} ({err.strerror or err})") from err
+    img, problem = decode_image_file(data)
     if img is None:
-        what = "missing" if not path.exists() else "not a readable image"
-        raise DataError(f"{where}: {path.name} is {what}")
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    return np.asarray(img)
+        raise DataError(f"{where}: {path.name} is not a readable image: {problem}")
+    return img

@@ -29,6 +29,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from datasets.errors import DataError
+from datasets.imagefile import decode_image_file
 from datasets.trajectory import quaternion_from_yaw, yaw_from_quaternion
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -204,12 +205,13 @@ def decode_compressed(msg: Any, where: str) -> npt.NDArray[np.generic]:
             f"{where}: unknown compressed image format {msg.format!r}; expected png or jpeg"
         )
     data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if not data.size:
+        raise DataError(f"{where}: empty {msg.format!r} image data")
+    # checked before decoding: the decoders print their own lines on damaged data
+    img, problem = decode_image_file(data)
     if img is None:
-        raise DataError(f"{where}: cannot decode the {msg.format!r} image data (corrupt?)")
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    return np.asarray(img)
+        raise DataError(f"{where}: cannot decode the {msg.format!r} image data: {problem}")
+    return img
 
 
 def decode_frame(msgtype: str, msg: Any, where: str) -> npt.NDArray[np.generic]:
