@@ -1,7 +1,8 @@
 """Atomic outputs: write under a temporary name, move into place only when complete.
 
 A failed or interrupted run therefore never leaves a half-written file where a good one
-was, and never destroys an earlier result.
+was, and never destroys an earlier result. A full disk (or quota, or file-size limit) is a
+one-line :class:`~calibration.errors.OutputError` naming the output.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from calibration.fileio import full_disk_error
 
 
 @contextmanager
@@ -28,11 +31,13 @@ def atomic_file(path: str | os.PathLike[str], *, suffix: str = "") -> Iterator[P
     try:
         yield tmp
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as err:
         if tmp.is_dir():
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             tmp.unlink(missing_ok=True)
+        if (full := full_disk_error(target, err)) is not None:
+            raise full from err
         raise
 
 
@@ -44,16 +49,23 @@ def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     place, so at every moment either the old or the new result is complete.
     """
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    except OSError as err:
+        if (full := full_disk_error(target, err)) is not None:
+            raise full from err
+        raise
     # mkdtemp makes the folder private (0700); give it the usual permissions.
     umask = os.umask(0)
     os.umask(umask)
     tmp.chmod(0o777 & ~umask)
     try:
         yield tmp
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        if (full := full_disk_error(target, err)) is not None:
+            raise full from err
         raise
     old = None
     if target.exists():

@@ -32,6 +32,10 @@ class CalibrationError(VisiodometryError):
     """Calibration data cannot determine the requested parameters."""
 
 
+class OutputError(VisiodometryError):
+    """An output cannot be written: the disk, the quota or the file-size limit is full."""
+
+
 class InputError(VisiodometryError, ValueError):
     """An array handed to an algorithm has the wrong shape, type or non-finite values."""
 

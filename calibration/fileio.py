@@ -1,7 +1,9 @@
-"""Reading the toolkit's text and YAML files.
+"""Reading the toolkit's text and YAML files, and naming an output a full disk refused.
 
 One place for what every reader needs: a file that is missing, a folder, not UTF-8 or not
-valid YAML gives a one-line error naming the file (and the line and column).
+valid YAML gives a one-line error naming the file (and the line and column); a write that
+fails because the disk, the quota or the file-size limit is full gives a one-line
+:class:`~calibration.errors.OutputError` naming the output.
 
 Numbers in YAML: PyYAML reads YAML 1.1, whose floats need a dot and a signed exponent, so
 ``3e-1``, ``1e6`` and ``2.5e3`` are read as text there, while YAML 1.2, JSON and the ROS 2
@@ -14,13 +16,14 @@ readers of numeric keys refuse it and say to write the number without quotes
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import re
 from pathlib import Path
 from typing import Any
 
-from calibration.errors import ConfigError, VisiodometryError
+from calibration.errors import ConfigError, OutputError, VisiodometryError
 
 # YAML 1.2 core-schema floats with an exponent, which the YAML 1.1 resolver leaves as text
 # (every other float form is read alike by both).
@@ -102,3 +105,29 @@ def number_text_hint(value: Any) -> str:
     if isinstance(value, str) and _PLAIN_NUMBER.match(value):
         return f"; write the number without quotes ({value.strip()})"
     return ""
+
+
+_FULL = {
+    errno.ENOSPC: "no space left on device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EFBIG: "file too large for the file-size limit (ulimit -f)",
+}
+
+
+def full_disk_error(target: str | os.PathLike[str], err: BaseException) -> OutputError | None:
+    """The one-line error of output ``target`` whose writing failed with ``err`` because the
+    disk, the quota or the file-size limit is full; ``None`` for any other failure.
+
+    For atomic writers (their partial output is already removed): the message says so, and
+    that an existing ``target`` is kept.
+    """
+    why = _FULL.get(err.errno) if isinstance(err, OSError) and err.errno is not None else None
+    return None if why is None else output_error(target, why)
+
+
+def output_error(target: str | os.PathLike[str], why: str) -> OutputError:
+    """``<target>: cannot write it: <why>; the existing <name> is kept`` (or ``nothing was
+    written``): the one line of an atomic writer that failed and removed its partial output."""
+    p = Path(target)
+    kept = f"the existing {p.name} is kept" if p.exists() else "nothing was written"
+    return OutputError(f"{p}: cannot write it: {why}; {kept}")

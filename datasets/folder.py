@@ -79,10 +79,11 @@ class FolderWriter:
         img = np.ascontiguousarray(image)
         if img.ndim == 3:  # RGB(A) in, OpenCV writes BGR(A)
             img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR if img.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
-        if not cv2.imwrite(
-            str(self.path / "cameras" / camera / name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]
-        ):
-            raise DataError(f"{self.path}: cannot write frame {name} of camera {camera!r}")
+        ok, png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise DataError(f"{self.path}: cannot encode frame {name} of camera {camera!r}")
+        # written here, not by cv2.imwrite: a full disk is then an OSError with its errno
+        (self.path / "cameras" / camera / name).write_bytes(png.data)
         self.frames[camera].write(f"{stamp_ns},{name}\n")
         self.index[camera] += 1
 

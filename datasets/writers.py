@@ -19,13 +19,16 @@ bag (log) time of each message may be later, as on a real robot, and defaults to
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import shutil
+import sqlite3
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol
+from typing import Any, NoReturn, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -33,7 +36,8 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
-from calibration.errors import option_name
+from calibration.errors import OutputError, option_name
+from calibration.fileio import full_disk_error, output_error
 from calibration.rig import Rig
 from datasets import messages as msgs
 from datasets.errors import DataError
@@ -153,7 +157,12 @@ class RecordingWriter:
             rig=rig,
             truth_rig=truth_rig,
         )
-        self._stage = _Staging(self.path, overwrite=overwrite)
+        try:
+            self._stage = _Staging(self.path, overwrite=overwrite)
+        except OSError as err:
+            if (full := _write_error(self.path, err)) is not None:
+                raise full from err
+            raise
         self._closed = False
         self._max_log_ns = 0
         self.counts: dict[str, int] = {}
@@ -164,8 +173,10 @@ class RecordingWriter:
                 self._backend: _Backend = FolderWriter(self._stage.path, self.metadata)
             else:
                 self._backend = _BagWriter(self._stage.path, format, self.metadata, image_format)
-        except BaseException:
+        except BaseException as err:
             self._stage.discard()
+            if (full := _write_error(self.path, err)) is not None:
+                raise full from err
             raise
 
     # ------------------------------------------------------------------ writing
@@ -193,7 +204,10 @@ class RecordingWriter:
                 f"{self.path}: unknown camera {camera!r}; cameras are {list(self.cameras)}"
             )
         log = self._check(stamp_ns, log_time_ns)
-        self._backend.write_frame(camera, int(stamp_ns), image, log)
+        try:
+            self._backend.write_frame(camera, int(stamp_ns), image, log)
+        except (OSError, sqlite3.OperationalError) as err:
+            self._failed(err)
         self.counts[camera] = self.counts.get(camera, 0) + 1
 
     def write_wheels(
@@ -203,7 +217,10 @@ class RecordingWriter:
         if self.metadata.wheel_units is None:
             raise DataError(f"{self.path}: this writer has no wheel stream (wheel_units=None)")
         log = self._check(stamp_ns, log_time_ns)
-        self._backend.write_wheels(int(stamp_ns), left, right, log)
+        try:
+            self._backend.write_wheels(int(stamp_ns), left, right, log)
+        except (OSError, sqlite3.OperationalError) as err:
+            self._failed(err)
         self.counts["wheels"] = self.counts.get("wheels", 0) + 1
 
     def write_ground_truth(
@@ -214,7 +231,10 @@ class RecordingWriter:
         p = np.asarray(pose, dtype=float).reshape(3)
         if not np.all(np.isfinite(p)):
             raise DataError(f"{self.path}: ground-truth pose at {stamp_ns} ns is not finite")
-        self._backend.write_pose(int(stamp_ns), p, log)
+        try:
+            self._backend.write_pose(int(stamp_ns), p, log)
+        except (OSError, sqlite3.OperationalError) as err:
+            self._failed(err)
         self.counts["ground_truth"] = self.counts.get("ground_truth", 0) + 1
 
     # ------------------------------------------------------------------ closing
@@ -226,11 +246,23 @@ class RecordingWriter:
         self._closed = True
         try:
             self._backend.close(self.metadata, self._max_log_ns)
-        except BaseException:
+        except BaseException as err:
+            full = _write_error(self.path, err, self._stage.path)
             self._stage.discard()
+            if full is not None:
+                raise full from err
             raise
         self._stage.commit()
         return self.path
+
+    def _failed(self, err: OSError | sqlite3.OperationalError) -> NoReturn:
+        """A write failed: on a full disk, discard the partial recording and say so in one
+        line; anything else is raised as it is."""
+        full = _write_error(self.path, err, self._stage.path)
+        if full is None:
+            raise err
+        self.abort()
+        raise full from err
 
     def abort(self) -> None:
         """Discard everything written."""
@@ -238,7 +270,9 @@ class RecordingWriter:
             return
         self._closed = True
         try:
-            self._backend.abort()
+            # closing files being discarded can fail again (a full disk): nothing to keep
+            with contextlib.suppress(OSError, sqlite3.Error):
+                self._backend.abort()
         finally:
             self._stage.discard()
 
@@ -255,6 +289,39 @@ class RecordingWriter:
             self.close()
         else:
             self.abort()
+
+
+def _write_error(
+    target: Path, err: BaseException, staged: Path | None = None
+) -> OutputError | None:
+    """The one-line error of a write to ``target`` that failed with ``err``, or ``None``
+    where ``err`` is to be raised as it is.
+
+    A full disk, quota or file-size limit as :func:`calibration.fileio.full_disk_error`
+    says; sqlite3 reports the first as "database or disk is full" and the last as "disk I/O
+    error", without errno (a file of ``staged``, the partial recording, at the size limit
+    tells which); any other sqlite3 failure to write is one line naming the output too."""
+    if not isinstance(err, sqlite3.OperationalError):
+        return full_disk_error(target, err)
+    code = errno.ENOSPC if "is full" in str(err) else None
+    if code is None and staged is not None and _at_size_limit(staged):
+        code = errno.EFBIG
+    if code is not None:
+        return full_disk_error(target, OSError(code, os.strerror(code)))
+    return output_error(target, f"{err} (sqlite3)")
+
+
+def _at_size_limit(path: Path) -> bool:
+    """Whether a file under ``path`` has reached the process's file-size limit."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover (not on Windows)
+        return False
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if soft == resource.RLIM_INFINITY:
+        return False
+    files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
+    return any(p.stat().st_size >= soft for p in files)
 
 
 class _Backend(Protocol):
