@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from pathlib import Path
 from typing import IO, Any
 
@@ -35,13 +36,15 @@ import numpy as np
 import numpy.typing as npt
 
 from calibration.errors import VisiodometryError
+from calibration.fileio import load_yaml
 from calibration.rig import dump_rig, load_rig
 from datasets.errors import DataError
+from datasets.imagefile import decode_image_file
 from datasets.marks import marks_to_csv, read_marks
 from datasets.metadata import METADATA_FORMAT, RecordingMetadata
 from datasets.model import PoseSeries, SlipLabel, TapeNote, WheelSamples
 from datasets.survey import read_survey, survey_to_csv
-from datasets.textio import csv_float, csv_int
+from datasets.textio import csv_float, csv_int, read_text
 
 FOLDER_FORMAT = "visiodometry-folder/1"
 RECORDING_FILE = "recording.yaml"
@@ -76,10 +79,11 @@ class FolderWriter:
         img = np.ascontiguousarray(image)
         if img.ndim == 3:  # RGB(A) in, OpenCV writes BGR(A)
             img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR if img.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
-        if not cv2.imwrite(
-            str(self.path / "cameras" / camera / name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]
-        ):
-            raise DataError(f"{self.path}: cannot write frame {name} of camera {camera!r}")
+        ok, png = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise DataError(f"{self.path}: cannot encode frame {name} of camera {camera!r}")
+        # written here, not by cv2.imwrite: a full disk is then an OSError with its errno
+        (self.path / "cameras" / camera / name).write_bytes(png.data)
         self.frames[camera].write(f"{stamp_ns},{name}\n")
         self.index[camera] += 1
 
@@ -153,22 +157,22 @@ def _csv_rows(
         if required:
             raise DataError(f"{path}: missing; expected a CSV file with header {','.join(header)}")
         return []
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise DataError(f"{path}: cannot read ({err})") from err
+    text = read_text(path, "CSV")
     reader = csv.reader(io.StringIO(text))
     first = next(reader, None)
     if first is None or tuple(c.strip() for c in first) != header:
         raise DataError(f"{path}: line 1: expected the header {','.join(header)}")
+    # a last line without its newline may be one cut short (a copy or disk gone wrong)
+    unterminated = None if text.endswith(("\n", "\r")) else text.count("\n") + 1
     rows = []
     for lineno, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):
+            cut = "; the file ends in this line: cut short?" if lineno == unterminated else ""
             raise DataError(
                 f"{path}: line {lineno}: expected {len(header)} entries "
-                f"({','.join(header)}), got {len(row)}"
+                f"({','.join(header)}), got {len(row)}{cut}"
             )
         rows.append((lineno, [c.strip() for c in row]))
     return rows
@@ -176,15 +180,10 @@ def _csv_rows(
 
 def read_folder_metadata(path: Path) -> RecordingMetadata:
     """The metadata of a folder recording (``recording.yaml`` plus the table files)."""
-    import yaml
-
     doc_path = path / RECORDING_FILE
-    try:
-        doc = yaml.safe_load(doc_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DataError(f"{path}: not a recording folder (no {RECORDING_FILE})") from None
-    except yaml.YAMLError as err:
-        raise DataError(f"{doc_path}: not valid YAML") from err
+    if not doc_path.exists():
+        raise DataError(f"{path}: not a recording folder (no {RECORDING_FILE})")
+    doc = load_yaml(doc_path, "recording", error=DataError)
     if not isinstance(doc, dict) or doc.get("format") != FOLDER_FORMAT:
         raise DataError(f"{doc_path}: format: expected {FOLDER_FORMAT!r}")
     doc = dict(doc)
@@ -242,7 +241,8 @@ def read_frame_index(path: Path, camera: str) -> tuple[npt.NDArray[np.int64], li
     """Stamps and files of one camera of a folder recording."""
     csv_path = path / "cameras" / camera / "frames.csv"
     stamps, files = [], []
-    for lineno, (t, name) in _csv_rows(csv_path, ("stamp_ns", "file")):
+    rows = _csv_rows(csv_path, ("stamp_ns", "file"))
+    for lineno, (t, name) in rows:
         stamps.append(csv_int(csv_path, lineno, "stamp_ns", t))
         if not name or "/" in name or "\\" in name:
             raise DataError(
@@ -250,7 +250,21 @@ def read_frame_index(path: Path, camera: str) -> tuple[npt.NDArray[np.int64], li
                 f"got {name!r}"
             )
         files.append(csv_path.parent / name)
+    if rows and not files[-1].exists() and not _ends_with_newline(csv_path):
+        raise DataError(
+            f"{csv_path}: line {rows[-1][0]}: the file is cut short in its last line "
+            f"(file {rows[-1][1][1]!r} does not exist); expected complete stamp_ns,file rows"
+        )
     return np.array(stamps, dtype=np.int64), files
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() == 0:
+            return True
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) in (b"\n", b"\r")
 
 
 def read_folder_wheels(
@@ -302,11 +316,21 @@ def read_folder_poses(path: Path) -> PoseSeries | None:
 
 
 def read_png(path: Path, where: str) -> npt.NDArray[np.generic]:
-    """A PNG frame as a 2-D grey array (colour converted)."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    """A PNG frame as a 2-D grey array (colour converted).
+
+    The file is read here and checked before it is decoded
+    (:func:`datasets.imagefile.decode_image_file`), so that a missing or damaged frame is
+    one line naming it, with no decoder's own message before it.
+    """
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(
+            f"{where}: {path.name} is missing (frames.csv lists it, {path.parent} has no such file)"
+        ) from None
+    except OSError as err:
+        raise DataError(f"{where}: cannot read {path.name} ({err.strerror or err})") from err
+    img, problem = decode_image_file(data)
     if img is None:
-        what = "missing" if not path.exists() else "not a readable image"
-        raise DataError(f"{where}: {path.name} is {what}")
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    return np.asarray(img)
+        raise DataError(f"{where}: {path.name} is not a readable image: {problem}")
+    return img

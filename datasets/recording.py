@@ -61,6 +61,7 @@ from datasets.storage import (
     StorageError,
     UnsupportedStorageError,
     open_storage,
+    read_rosbag2_metadata,
 )
 from datasets.survey import SurveyLengths
 from datasets.trajectory import format_stamp, yaw_from_quaternion
@@ -1723,8 +1724,10 @@ class FolderRecording(Recording):
 
 
 def _count_rows(path: Path) -> int:
+    """Data rows of a CSV file with a header, counted without decoding it (a damaged file is
+    reported, with its line, where its rows are read)."""
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(path, "rb") as f:
             return max(sum(1 for line in f if line.strip()) - 1, 0)
     except OSError:
         return 0
@@ -1774,15 +1777,7 @@ def detect_format(path: str | os.PathLike[str]) -> tuple[str, Path]:
 
 
 def _rosbag2_storage(p: Path) -> str:
-    import yaml
-
-    try:
-        loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
-        doc = yaml.load((p / "metadata.yaml").read_text(encoding="utf-8"), Loader=loader)
-        storage = str(doc["rosbag2_bagfile_information"]["storage_identifier"])
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as err:
-        raise DataError(f"{p}: unreadable rosbag2 metadata.yaml ({_why(err)})") from err
-    return f"rosbag2-{storage}"
+    return f"rosbag2-{read_rosbag2_metadata(p).storage}"
 
 
 def open_recording(
