@@ -344,86 +344,170 @@ def _line_profile(x: Array, x0: Array, width: Array | float, sigma: Array | floa
 
 
 @dataclass(frozen=True)
-class _Profile:
-    """The raw pixels across one graduation: rows ``Yc`` (centred on ``y_mid``) along the
-    row axis ``ay``, samples ``X`` along the sampled axis ``ax``, values ``vals``."""
+class _Profiles:
+    """The raw pixels across each of ``m`` graduations, padded to a common number of rows.
+
+    Line ``i`` crosses the rows of the image along its row axis ``ay[i]`` (``0``: u, ``1``:
+    v), centred on ``y_mid[i]``; per row, 9 pixels along the sampled axis ``ax[i]``. All
+    arrays are ``(m, N)``, ``N`` = 9 per row of the line with the most rows: ``X`` the
+    sampled coordinate, ``Yc`` the centred row coordinate, ``vals`` the pixel values and
+    ``weight`` 1 on real pixels, 0 on the padding (where ``vals`` is 0). ``span`` is the
+    distance (px) from the first row to the last.
+    """
 
     X: Array
     Yc: Array
     vals: Array
-    y_mid: float
-    span: float
-    ax: int
-    ay: int
+    weight: Array
+    y_mid: Array
+    span: Array
+    ax: npt.NDArray[np.intp]
+    ay: npt.NDArray[np.intp]
 
 
-def _profile(g: Array, edge: _Edge, s_mark: float, slope: float, t: Array) -> _Profile | None:
+def _profiles(
+    g: Array, edge: _Edge, s_mark: Array, slope: Array, t: Array
+) -> tuple[_Profiles, npt.NDArray[np.bool_]]:
     """Pixels of the image rows (or columns, whichever cross it more squarely) that cross
-    the graduation ``p0 + (s_mark + slope t) e + t n`` over the depths ``t``."""
-    D = slope * edge.e + edge.n
-    rows_cross = abs(D[1]) >= abs(D[0])  # the line runs along v: image rows cross it
-    ax, ay = (0, 1) if rows_cross else (1, 0)
-    P0 = edge.p0 + s_mark * edge.e
-    y_lo, y_hi = sorted(((P0 + t[0] * D)[ay], (P0 + t[-1] * D)[ay]))
-    rows = np.arange(math.ceil(y_lo), math.floor(y_hi) + 1)
-    if len(rows) < 3:
-        return None
-    xc = P0[ax] + (rows - P0[ay]) / D[ay] * D[ax]
-    X = np.rint(xc)[:, None] + np.arange(-4, 5)[None, :]
-    Y = np.broadcast_to(rows[:, None], X.shape)
-    img = g if rows_cross else g.T
-    if X.min() < 0 or X.max() > img.shape[1] - 1 or rows.min() < 0 or rows.max() > img.shape[0] - 1:
-        return None
-    y_mid = float(rows.mean())  # the line as x = alpha + beta (y - y_mid): well conditioned
-    return _Profile(
-        X.astype(float),
-        Y - y_mid,
-        img[Y.astype(int), X.astype(int)],
-        y_mid,
-        float(rows[-1] - rows[0]),
-        ax,
-        ay,
+    each graduation ``p0 + (s_mark + slope t) e + t n`` over the depths ``t``, and which
+    graduations have them (at least 3 rows, all inside the image)."""
+    D = slope[:, None] * edge.e[None] + edge.n[None]  # (m, 2) along each line
+    rows_cross = np.abs(D[:, 1]) >= np.abs(D[:, 0])  # the line runs along v: rows cross it
+    ax = np.where(rows_cross, 0, 1)
+    ay = 1 - ax
+    lines = np.arange(len(s_mark))
+    P0 = edge.p0[None] + s_mark[:, None] * edge.e[None]
+    ends = np.stack([(P0 + t[0] * D)[lines, ay], (P0 + t[-1] * D)[lines, ay]])
+    first = np.ceil(ends.min(axis=0))
+    count = np.floor(ends.max(axis=0)) - first + 1
+    p0_y, d_x, d_y = P0[lines, ay], D[lines, ax], D[lines, ay]
+    n_rows = int(max(count.max(initial=1), 1))
+    # padding repeats the last row: it stays inside the image wherever the real rows are
+    rows = first[:, None] + np.minimum(np.arange(n_rows)[None], np.maximum(count, 1)[:, None] - 1)
+    xc = P0[lines, ax][:, None] + (rows - p0_y[:, None]) / d_y[:, None] * d_x[:, None]
+    X = np.rint(xc)[:, :, None] + np.arange(-4, 5)[None, None, :]  # (m, rows, 9)
+    extent = np.array([g.shape[1], g.shape[0]])  # image size along u and along v
+    size_x, size_y = extent[ax], extent[ay]
+    ok = (
+        (count >= 3)
+        & (X.min(axis=(1, 2)) >= 0)
+        & (X.max(axis=(1, 2)) <= size_x - 1)
+        & (rows.min(axis=1) >= 0)
+        & (rows.max(axis=1) <= size_y - 1)
+    )
+    # the lines that have their rows: drop the rest before indexing the image
+    X, rows, count, first = X[ok], rows[ok], count[ok], first[ok]
+    ax, ay, rc = ax[ok], ay[ok], rows_cross[ok]
+    real = np.arange(rows.shape[1])[None] < count[:, None]  # (m, rows)
+    # the line as x = alpha + beta (y - y_mid): well conditioned; the mean of the rows
+    # (whole numbers, summed exactly) as numpy takes it
+    y_mid = (count * first + 0.5 * count * (count - 1)) / count
+    Y = np.broadcast_to(rows[:, :, None], X.shape)
+    Xi, Yi = X.astype(int), Y.astype(int)
+    rc3 = rc[:, None, None]
+    vals = g[np.where(rc3, Yi, Xi), np.where(rc3, Xi, Yi)]
+    weight = np.broadcast_to(real[:, :, None], X.shape).astype(float)
+    m = len(count)
+    return (
+        _Profiles(
+            X.reshape(m, -1),
+            (Y - y_mid[:, None, None]).reshape(m, -1),
+            (vals * weight).reshape(m, -1),
+            weight.reshape(m, -1),
+            y_mid,
+            count - 1,
+            ax,
+            ay,
+        ),
+        ok,
     )
 
 
-def _levenberg_marquardt_small(
-    residual: Callable[[Array], Array], theta: Array, steps: Array, *, tol: Callable[[Array], bool]
-) -> Array:
-    """A few parameters, least squares; forward-difference Jacobian, all steps evaluated at
-    once (``residual`` takes rows of parameter vectors and returns rows of residuals)."""
-    r = residual(theta[None])[0]
-    cost = float(r @ r)
-    lam = 1e-3
-    D = np.diag(steps)
-    for _ in range(25):
-        J = ((residual(theta[None] + D) - r[None]) / steps[:, None]).T
-        H = J.T @ J
-        grad = -J.T @ r
-        delta = np.zeros_like(theta)
-        improved = False
-        for _ in range(10):
+def _solve_small(M: Array, b: Array) -> tuple[Array, npt.NDArray[np.bool_]]:
+    """Solutions of the small systems ``M[i] x = b[i]``, and which systems are singular
+    (their solution is left at zero)."""
+    try:
+        x = np.asarray(np.linalg.solve(M, b[..., None])[..., 0], dtype=float)
+        return x, np.zeros(len(M), dtype=bool)
+    except np.linalg.LinAlgError:
+        x, singular = np.zeros_like(b), np.zeros(len(M), dtype=bool)
+        for i in range(len(M)):  # only when one of them is singular: find which
             try:
-                delta = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), grad)
+                x[i] = np.linalg.solve(M[i], b[i])
             except np.linalg.LinAlgError:
-                return theta
-            r_new = residual((theta + delta)[None])[0]
-            c_new = float(r_new @ r_new)
-            if c_new < cost:
-                theta, r, cost, lam = theta + delta, r_new, c_new, lam * 0.3
-                improved = True
-                break
-            lam *= 10.0
-        if not improved or tol(delta):
+                singular[i] = True
+        return x, singular
+
+
+def _levenberg_marquardt_batch(
+    residual: Callable[[npt.NDArray[np.intp], Array], Array],
+    theta: Array,
+    steps: Array,
+    *,
+    tol: Callable[[npt.NDArray[np.intp], Array], npt.NDArray[np.bool_]],
+) -> Array:
+    """Independent small least-squares problems, one per row of ``theta`` ``(m, p)``, solved
+    side by side (Levenberg-Marquardt with a forward-difference Jacobian).
+
+    Each problem has its own damping, accepts or rejects its own steps and stops on its
+    own: when a step of its found no lower cost, or when ``tol(idx, delta)`` says its last
+    step ``delta`` was small. ``residual(idx, params)`` takes the problems ``idx`` ``(b,)``
+    and parameter vectors ``params`` ``(b, k, p)`` (``k`` per problem, the Jacobian's steps
+    evaluated at once) and returns the residuals ``(b, k, N)``.
+    """
+    theta = np.array(theta, dtype=float)
+    m, p = theta.shape
+    r = residual(np.arange(m), theta[:, None])[:, 0]
+    cost = np.einsum("in,in->i", r, r)
+    lam = np.full(m, 1e-3)
+    D = np.diag(steps)
+    diag = np.arange(p)
+    live = np.arange(m)
+    for _ in range(25):
+        if not len(live):
             break
+        J = (residual(live, theta[live, None] + D[None]) - r[live, None]) / steps[None, :, None]
+        H = J @ J.transpose(0, 2, 1)  # (b, p, p): J^T J of each problem
+        grad = -(J @ r[live, :, None])[..., 0]
+        delta = np.zeros((len(live), p))
+        improved = np.zeros(len(live), dtype=bool)
+        stuck = np.zeros(len(live), dtype=bool)
+        trying = np.arange(len(live))  # positions in live that still look for a step
+        for _ in range(10):
+            if not len(trying):
+                break
+            M = H[trying].copy()
+            M[:, diag, diag] += lam[live[trying], None] * (H[trying][:, diag, diag] + 1e-12)
+            step, singular = _solve_small(M, grad[trying])
+            stuck[trying[singular]] = True  # no step: keep where it is
+            step, trying = step[~singular], trying[~singular]
+            idx = live[trying]
+            r_new = residual(idx, (theta[idx] + step)[:, None])[:, 0]
+            c_new = np.einsum("in,in->i", r_new, r_new)
+            better = c_new < cost[idx]
+            good = idx[better]
+            theta[good] += step[better]
+            r[good], cost[good] = r_new[better], c_new[better]
+            lam[good] *= 0.3
+            delta[trying[better]] = step[better]
+            improved[trying[better]] = True
+            lam[idx[~better]] *= 10.0
+            trying = trying[~better]
+        done = stuck | ~improved
+        done[improved] |= tol(live[improved], delta[improved])
+        live = live[~done]
     return theta
 
 
-def _linear_rest(vals: Array, prof: Array) -> tuple[Array, Array, Array]:
-    """Best ``base`` and ``depth`` of ``vals ~ base - depth * prof`` per row of ``prof``
-    ``(k, N)`` (linear least squares), and the residuals ``(k, N)``."""
-    n = vals.size
-    sp, spp = prof.sum(axis=1), (prof * prof).sum(axis=1)
-    sv, svp = vals.sum(), (prof * vals[None]).sum(axis=1)
+def _linear_rest(vals: Array, weight: Array, prof: Array) -> tuple[Array, Array, Array]:
+    """Best ``base`` and ``depth`` of ``vals ~ base - depth * prof`` (linear least squares
+    over the pixels of ``weight`` 1) per line ``i`` and row ``j`` of ``prof`` ``(m, k, N)``,
+    for ``vals`` and ``weight`` ``(m, N)``, and the residuals ``(m, k, N)`` (0 on padding)."""
+    w = weight[:, None]
+    prof = prof * w
+    n = weight.sum(axis=1)[:, None]
+    sp, spp = prof.sum(axis=2), (prof * prof).sum(axis=2)
+    sv, svp = vals.sum(axis=1)[:, None], (prof * vals[:, None]).sum(axis=2)
     det = n * spp - sp * sp
     det = np.where(np.abs(det) > 1e-12, det, 1e-12)
     base = (spp * sv - sp * svp) / det
@@ -431,112 +515,119 @@ def _linear_rest(vals: Array, prof: Array) -> tuple[Array, Array, Array]:
     return (
         base,
         depth,
-        np.asarray(vals[None] - (base[:, None] - depth[:, None] * prof), dtype=float),
+        np.asarray((vals[:, None] - (base[..., None] - depth[..., None] * prof)) * w, dtype=float),
     )
 
 
-def _fit_profiles(profiles: list[_Profile]) -> tuple[Array, float, float]:
+def _fit_profiles(pr: _Profiles) -> tuple[Array, float, float]:
     """Fit every graduation's line ``base - depth * line_profile(x - (alpha + beta y))``.
 
     One line a pixel or two wide covers two or three pixels across: too few to tell its
     position from its width and blur. Width and blur are the same for every graduation of a
     tape in one image, while the lines fall at different sub-pixel phases, so they are
-    fitted once for all, alternating with each line's ``alpha, beta``; ``base`` and
-    ``depth`` enter linearly and are solved for inside (variable projection). Returns the
-    ``(alpha, beta, base, depth)`` per line, the width and the blur.
+    fitted once for all, alternating with each line's ``alpha, beta`` (all lines' fits side
+    by side); ``base`` and ``depth`` enter linearly and are solved for inside (variable
+    projection). Returns the ``(alpha, beta, base, depth)`` per line, the width and the blur.
     """
     width, blur = 1.5, 0.5
-    lines = []
-    for pr in profiles:
-        base = float(np.median(pr.vals[:, [0, 1, -2, -1]]))
-        # start at the darkness centroid of every row: close, whatever the width
-        dark = np.clip(base - pr.vals, 0.0, None)
-        cen = (dark * pr.X).sum(axis=1) / np.maximum(dark.sum(axis=1), 1e-12)
-        beta, alpha = np.polyfit(pr.Yc[:, 0], cen, 1)
-        lines.append(np.array([alpha, beta]))
+    m = len(pr.y_mid)
+    rows = pr.weight.reshape(m, -1, 9)[:, :, 0]  # 1 on real rows
+    vals = pr.vals.reshape(m, -1, 9)
+    outer = np.where(rows[:, :, None] > 0, vals[:, :, [0, 1, -2, -1]], np.nan)
+    base = np.nanmedian(outer.reshape(m, -1), axis=1)
+    # start at the darkness centroid of every row: close, whatever the width
+    dark = np.clip(base[:, None, None] - vals, 0.0, None)
+    cen = (dark * pr.X.reshape(vals.shape)).sum(axis=2) / np.maximum(dark.sum(axis=2), 1e-12)
+    y = pr.Yc.reshape(vals.shape)[:, :, 0]
+    n_rows = rows.sum(axis=1)
+    y_bar, c_bar = (rows * y).sum(axis=1) / n_rows, (rows * cen).sum(axis=1) / n_rows
+    dy = rows * (y - y_bar[:, None])
+    beta = (dy * (cen - c_bar[:, None])).sum(axis=1) / (dy * dy).sum(axis=1)
+    lines = np.stack([c_bar - beta * y_bar, beta], axis=-1)  # (m, 2)
 
-    def profile_rows(pr: _Profile, ab: Array, w: Array, b: Array) -> Array:
-        # (k, N) profiles for parameter rows: ab (k, 2), w and b (k,)
-        x0 = ab[:, 0, None, None] + ab[:, 1, None, None] * pr.Yc[None]
-        prof = _line_profile(pr.X[None], x0, w[:, None, None], b[:, None, None])
-        return np.asarray(prof.reshape(len(ab), -1), dtype=float)
+    def profile_rows(idx: npt.NDArray[np.intp], ab: Array, w: Array, b: Array) -> Array:
+        # (b, k, N) profiles of lines idx for parameter rows ab (b, k, 2); w, b (b, k)
+        x0 = ab[..., 0, None] + ab[..., 1, None] * pr.Yc[idx][:, None]
+        return _line_profile(pr.X[idx][:, None], x0, w[..., None], b[..., None])
 
-    def position_residual(pr: _Profile) -> Callable[[Array], Array]:
-        def residual(ab: Array) -> Array:
-            k = len(ab)
-            prof = profile_rows(pr, ab, np.full(k, width), np.full(k, blur))
-            return _linear_rest(pr.vals.ravel(), prof)[2]
+    def position_residual(idx: npt.NDArray[np.intp], ab: Array) -> Array:
+        shape = np.ones(ab.shape[:2])
+        prof = profile_rows(idx, ab, width * shape, blur * shape)
+        return _linear_rest(pr.vals[idx], pr.weight[idx], prof)[2]
 
-        return residual
+    everyone = np.arange(m)
 
-    def shape_residual(ws: Array) -> Array:
-        out = []
-        for pr, ab in zip(profiles, lines):
-            prof = profile_rows(
-                pr, np.repeat(ab[None], len(ws), 0), np.exp(ws[:, 0]), np.exp(ws[:, 1])
-            )
-            out.append(_linear_rest(pr.vals.ravel(), prof)[2])
-        return np.concatenate(out, axis=1)
+    def shape_residual(_: npt.NDArray[np.intp], ws: Array) -> Array:
+        # one problem (width, blur) whose residuals are those of every line
+        k = ws.shape[1]
+        prof = profile_rows(
+            everyone,
+            np.broadcast_to(lines[:, None], (m, k, 2)),
+            np.exp(ws[:, :, 0]),
+            np.exp(ws[:, :, 1]),
+        )
+        res = _linear_rest(pr.vals, pr.weight, prof)[2]  # (m, k, N)
+        return np.asarray(res.transpose(1, 0, 2).reshape(1, k, -1), dtype=float)
 
-    def converged(span: float) -> Callable[[Array], bool]:
+    def moved_little(idx: npt.NDArray[np.intp], d: Array) -> npt.NDArray[np.bool_]:
         # the line moved by less than 1e-4 px anywhere along its rows
-        return lambda d: bool(abs(d[0]) + abs(d[1]) * span < 1e-4)
+        return np.asarray(np.abs(d[:, 0]) + np.abs(d[:, 1]) * pr.span[idx] < 1e-4)
+
+    def shape_settled(_: npt.NDArray[np.intp], d: Array) -> npt.NDArray[np.bool_]:
+        return np.asarray(np.max(np.abs(d), axis=1) < 1e-4)
 
     for _ in range(5):
-        lines = [
-            _levenberg_marquardt_small(
-                position_residual(pr), ab, np.array([1e-5, 1e-7]), tol=converged(pr.span)
-            )
-            for pr, ab in zip(profiles, lines)
-        ]
-        old = (width, blur)
-        ws = _levenberg_marquardt_small(
-            shape_residual,
-            np.log([width, blur]),
-            np.array([1e-5, 1e-5]),
-            tol=lambda d: bool(np.max(np.abs(d)) < 1e-4),
+        lines = _levenberg_marquardt_batch(
+            position_residual, lines, np.array([1e-5, 1e-7]), tol=moved_little
         )
+        old = (width, blur)
+        ws = _levenberg_marquardt_batch(
+            shape_residual, np.log([[width, blur]]), np.array([1e-5, 1e-5]), tol=shape_settled
+        )[0]
         width, blur = float(np.exp(max(ws[0], math.log(0.1)))), float(np.exp(ws[1]))
         if abs(width - old[0]) < 1e-3 and abs(blur - old[1]) < 1e-3:
             break
-    out = np.zeros((len(profiles), 4))
-    for i, (pr, ab) in enumerate(zip(profiles, lines)):
-        prof = profile_rows(pr, ab[None], np.array([width]), np.array([blur]))
-        level, depth, _ = _linear_rest(pr.vals.ravel(), prof)
-        out[i] = (ab[0], ab[1], level[0], depth[0])
-    return out, width, blur
+    prof = profile_rows(everyone, lines[:, None], np.full((m, 1), width), np.full((m, 1), blur))
+    level, depth, _ = _linear_rest(pr.vals, pr.weight, prof)
+    return np.column_stack([lines, level[:, 0], depth[:, 0]]), width, blur
 
 
-def _mark_on_edge(edge: _Edge, pr: _Profile, theta: Array) -> float | None:
-    """Where the fitted line ``x = alpha + beta y`` meets the edge (along ``e`` from ``p0``)."""
-    alpha, beta = theta[0] - theta[1] * pr.y_mid, theta[1]
+def _marks_on_edge(edge: _Edge, pr: _Profiles, theta: Array) -> Array:
+    """Where each fitted line ``x = alpha + beta y`` meets the edge (along ``e`` from
+    ``p0``); NaN where it does not (parallel to the edge, not finite, not dark)."""
+    alpha, beta = theta[:, 0] - theta[:, 1] * pr.y_mid, theta[:, 1]
     denom = edge.e[pr.ax] - beta * edge.e[pr.ay]
-    if abs(denom) < 1e-9 or not np.all(np.isfinite(theta)) or theta[3] <= 0:
-        return None
-    return float((alpha + beta * edge.p0[pr.ay] - edge.p0[pr.ax]) / denom)
+    ok = (np.abs(denom) >= 1e-9) & np.all(np.isfinite(theta), axis=1) & (theta[:, 3] > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (alpha + beta * edge.p0[pr.ay] - edge.p0[pr.ax]) / denom
+    return np.where(ok, s, np.nan)
 
 
-def _graduation_length(g: Array, edge: _Edge, s_mark: float, slope: float, unit: float) -> float:
-    """How far (px, along the normal) a graduation runs into the tape; NaN where it leaves
-    the image first."""
+def _graduation_lengths(g: Array, edge: _Edge, s_mark: Array, slope: Array, unit: float) -> Array:
+    """How far (px, along the normal) each graduation runs into the tape; NaN where it
+    leaves the image first."""
     t = np.arange(0.5, 12.0 * unit, 0.25)
-    s = s_mark + slope * t
+    s = s_mark[:, None] + slope[:, None] * t[None]
     u = edge.p0[0] + s * edge.e[0] + t * edge.n[0]
     v = edge.p0[1] + s * edge.e[1] + t * edge.n[1]
-    on = _sample(g, u, v)
-    off = _sample(g, u + 0.35 * unit * edge.e[0], v + 0.35 * unit * edge.e[1])
+    # on each line and beside it, in one sampling
+    on, off = _sample(
+        g,
+        np.stack([u, u + 0.35 * unit * edge.e[0]]),
+        np.stack([v, v + 0.35 * unit * edge.e[1]]),
+    )
     contrast = off - on
-    head = contrast[: max(4, int(unit))]
-    if not np.any(np.isfinite(head)):
-        return float("nan")
-    dark = contrast > 0.5 * np.nanmax(head)
-    light = np.flatnonzero(~dark & np.isfinite(contrast))
-    if len(light) == 0:
-        return float("nan")
-    end = int(light[0])
-    if not np.all(np.isfinite(on[: end + 4])):
-        return float("nan")
-    return float(t[end])
+    finite = np.isfinite(contrast)
+    head = max(4, int(unit))
+    seen = finite[:, :head].any(axis=1)
+    top = np.max(np.where(finite[:, :head], contrast[:, :head], -np.inf), axis=1)
+    dark = contrast > 0.5 * top[:, None]
+    light = ~dark & finite
+    end = np.argmax(light, axis=1)  # the first light sample
+    # all samples on the line finite up to 4 past its end
+    first_nan = np.where(np.isfinite(on).all(axis=1), len(t), np.argmin(np.isfinite(on), axis=1))
+    ok = seen & light.any(axis=1) & (first_nan >= np.minimum(end + 4, len(t)))
+    return np.where(ok, t[end], np.nan)
 
 
 def _graduation_marks(
@@ -547,48 +638,44 @@ def _graduation_marks(
     half_win = 0.4 * spacing
     offsets = np.arange(-half_win, half_win + 1e-9, 0.1)
     outer = np.abs(offsets) > 0.7 * half_win
-    centroid: list[tuple[float, float]] = []
-    for c in coarse:
-        centre = np.full(len(t_rows), c)
-        ok = True
-        for _ in range(3):
-            # centroid of the darkness below the tape's own brightness, per depth row
-            S = centre[:, None] + offsets[None, :]
-            T = np.broadcast_to(t_rows[:, None], S.shape)
-            blk = _sample(
-                g,
-                edge.p0[0] + S * edge.e[0] + T * edge.n[0],
-                edge.p0[1] + S * edge.e[1] + T * edge.n[1],
-            )
-            if not np.all(np.isfinite(blk)):
-                ok = False
-                break
-            base = np.median(blk[:, outer], axis=1, keepdims=True)
-            dark = base - blk
-            wgt = np.where(dark > 0.2 * dark.max(axis=1, keepdims=True), dark, 0.0)
-            wsum = wgt.sum(axis=1)
-            if np.any(wsum <= 0):
-                ok = False
-                break
-            centre = np.polyval(np.polyfit(t_rows, (wgt * S).sum(axis=1) / wsum, 1), t_rows)
-        if not ok:
-            continue
-        fit = np.polyfit(t_rows, centre, 1)
-        centroid.append((float(np.polyval(fit, 0.0)), float(fit[0])))
-    profiles = [_profile(g, edge, s_mark, slope, t_rows) for s_mark, slope in centroid]
-    fitted = [p for p in profiles if p is not None]
-    thetas = iter(_fit_profiles(fitted)[0]) if len(fitted) >= 3 else iter(np.zeros((0, 4)))
-    marks, lengths = [], []
-    for (s_mark, slope), pr in zip(centroid, profiles):
-        # the profile fit where it is possible and agrees; the centroid where it is not
-        refined = (
-            _mark_on_edge(edge, pr, next(thetas)) if pr is not None and len(fitted) >= 3 else None
+    # all graduations at once: (graduation, depth row, offset)
+    centre = np.repeat(np.asarray(coarse, dtype=float)[:, None], len(t_rows), axis=1)
+    ok = np.ones(len(coarse), dtype=bool)
+    for _ in range(3):
+        # centroid of the darkness below the tape's own brightness, per depth row
+        idx = np.flatnonzero(ok)
+        S = centre[idx, :, None] + offsets[None, None, :]
+        T = np.broadcast_to(t_rows[None, :, None], S.shape)
+        blk = _sample(
+            g,
+            edge.p0[0] + S * edge.e[0] + T * edge.n[0],
+            edge.p0[1] + S * edge.e[1] + T * edge.n[1],
         )
-        if refined is not None and abs(refined - s_mark) <= 1.0:
-            s_mark = refined
-        marks.append(s_mark)
-        lengths.append(_graduation_length(g, edge, s_mark, slope, unit))
-    return np.array(marks), np.array(lengths)
+        inside = np.all(np.isfinite(blk), axis=(1, 2))
+        ok[idx[~inside]] = False
+        idx, S, blk = idx[inside], S[inside], blk[inside]
+        base = np.median(blk[:, :, outer], axis=2, keepdims=True)
+        dark = base - blk
+        wgt = np.where(dark > 0.2 * dark.max(axis=2, keepdims=True), dark, 0.0)
+        wsum = wgt.sum(axis=2)
+        dark_rows = np.all(wsum > 0, axis=1)
+        ok[idx[~dark_rows]] = False
+        idx, S, wgt, wsum = idx[dark_rows], S[dark_rows], wgt[dark_rows], wsum[dark_rows]
+        if len(idx):
+            fit = np.polyfit(t_rows, ((wgt * S).sum(axis=2) / wsum).T, 1)
+            centre[idx] = fit[0][:, None] * t_rows[None] + fit[1][:, None]
+    if not ok.any():
+        return np.zeros(0), np.zeros(0)
+    fit = np.polyfit(t_rows, centre[ok].T, 1)
+    s_mark, slope = fit[1], fit[0]  # the centroid line at the edge (t = 0), and its slope
+    profiles, has_rows = _profiles(g, edge, s_mark, slope, t_rows)
+    if has_rows.sum() >= 3:
+        # the profile fit where it is possible and agrees; the centroid where it is not
+        refined = np.full(len(s_mark), np.nan)
+        refined[has_rows] = _marks_on_edge(edge, profiles, _fit_profiles(profiles)[0])
+        agrees = np.abs(refined - s_mark) <= 1.0  # False where NaN
+        s_mark = np.where(agrees, refined, s_mark)
+    return s_mark, _graduation_lengths(g, edge, s_mark, slope, unit)
 
 
 def _length_classes(lengths: Array) -> npt.NDArray[np.int64]:
