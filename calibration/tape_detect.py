@@ -230,20 +230,16 @@ def _dips(profile: Array, max_width: float) -> Array:
     if peak <= 0.08:  # no line darker than 8 % of the ground-to-tape range
         return np.zeros(0)
     above = dark > 0.4 * peak
-    out = []
-    k, m = 0, len(above)
-    while k < m:
-        if not above[k]:
-            k += 1
-            continue
-        stop = k
-        while stop < m and above[stop]:
-            stop += 1
-        if stop - k < max_width:
-            w = dark[k:stop]
-            out.append(float(np.sum(w * np.arange(k, stop)) / np.sum(w)))
-        k = stop
-    return np.array(out)
+    # the runs of dark samples, from where they start to where they stop
+    change = np.diff(np.concatenate([[0], above.astype(np.int8), [0]]))
+    start, stop = np.flatnonzero(change == 1), np.flatnonzero(change == -1)
+    if not len(start):
+        return np.zeros(0)
+    # weighted sums over each run and the light gap after it, which weighs nothing
+    w = np.where(above, dark, 0.0)
+    mass = np.add.reduceat(w, start)
+    moment = np.add.reduceat(w * np.arange(len(w)), start)
+    return np.asarray((moment / mass)[stop - start < max_width], dtype=float)
 
 
 def _coarse_graduations(g: Array, edge: _Edge, spacing_guess: float, unit: float) -> Array:
@@ -286,14 +282,15 @@ def _locate_edge(
     ground[ok_cols] = np.median(outside[:, ok_cols], axis=0)
     tape[ok_cols] = np.median(inside[:, ok_cols], axis=0)
     half = 0.5 * (ground + tape)
-    for j in np.flatnonzero(ok_cols & (tape - ground > 0.2)):
-        col = prof[:, j]
-        up = np.flatnonzero((col[:-1] < half[j]) & (col[1:] >= half[j]) & (np.abs(t[:-1]) < reach))
-        if len(up) == 0:
-            continue
-        k = int(up[-1])  # the last rise before the (uniform) tape; texture may rise earlier
-        f = (half[j] - col[k]) / (col[k + 1] - col[k])
-        cross[j] = t[k] + f * (t[k + 1] - t[k])
+    # per column, where the profile rises through the half-way level within reach
+    cj = np.flatnonzero(ok_cols & (tape - ground > 0.2))
+    col, hj = prof[:, cj], half[cj]
+    up = (col[:-1] < hj) & (col[1:] >= hj) & (np.abs(t[:-1]) < reach)[:, None]
+    rises = np.flatnonzero(up.any(axis=0))
+    # the last rise before the (uniform) tape; texture may rise earlier
+    k = len(t) - 2 - np.argmax(up[::-1, rises], axis=0)
+    lo, hi, hj = col[k, rises], col[k + 1, rises], hj[rises]
+    cross[cj[rises]] = t[k] + (hj - lo) / (hi - lo) * (t[k + 1] - t[k])
     ok = np.isfinite(cross)
     if ok.sum() < 10:
         return edge, float("nan")
