@@ -182,22 +182,23 @@ def _ransac_lines(pts: Array, *, min_inliers: int, tol: float = 1.5) -> list[tup
     for _ in range(2):
         if len(remaining) < min_inliers:
             break
-        best: npt.NDArray[np.bool_] | None = None
-        for _ in range(300):
-            i, j = rng.choice(len(remaining), 2, replace=False)
-            d = remaining[j] - remaining[i]
-            norm = float(np.hypot(*d))
-            if norm < 10:
-                continue
-            nrm = np.array([-d[1], d[0]]) / norm
-            inl = np.abs((remaining - remaining[i]) @ nrm) < tol
-            if best is None or inl.sum() > best.sum():
-                best = inl
-        if best is None or best.sum() < min_inliers:
+        # 300 candidate lines through two points each (drawn one pair at a time, as the
+        # seeded generator always gave them), scored together
+        pairs = np.array([rng.choice(len(remaining), 2, replace=False) for _ in range(300)])
+        d = remaining[pairs[:, 1]] - remaining[pairs[:, 0]]
+        norm = np.hypot(d[:, 0], d[:, 1])
+        long = np.flatnonzero(norm >= 10)
+        if not len(long):
+            break
+        nrm = np.stack([-d[long, 1], d[long, 0]], axis=-1) / norm[long, None]
+        rel = remaining[None] - remaining[pairs[long, 0]][:, None]  # (candidates, points, 2)
+        inl = np.abs((rel @ nrm[:, :, None])[..., 0]) < tol
+        best = inl[np.argmax(inl.sum(axis=1))]  # the first of the most supported
+        if best.sum() < min_inliers:
             break
         sel = remaining[best]
         c = sel.mean(axis=0)
-        _, _, vt = np.linalg.svd(sel - c)
+        _, _, vt = np.linalg.svd(sel - c, full_matrices=False)
         lines.append((c, vt[0]))
         remaining = remaining[~best]
     return lines
