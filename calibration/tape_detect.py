@@ -345,12 +345,12 @@ def _line_profile(x: Array, x0: Array, width: Array | float, sigma: Array | floa
 class _Profiles:
     """The raw pixels across each of ``m`` graduations, padded to a common number of rows.
 
-    Line ``i`` crosses the rows of the image along its row axis ``ay[i]`` (``0``: u, ``1``:
-    v), centred on ``y_mid[i]``; per row, 9 pixels along the sampled axis ``ax[i]``. All
-    arrays are ``(m, N)``, ``N`` = 9 per row of the line with the most rows: ``X`` the
-    sampled coordinate, ``Yc`` the centred row coordinate, ``vals`` the pixel values and
-    ``weight`` 1 on real pixels, 0 on the padding (where ``vals`` is 0). ``span`` is the
-    distance (px) from the first row to the last.
+    Line ``i`` crosses the image rows along its row axis ``ay[i]`` (``0``: u, ``1``: v),
+    centred on ``y_mid[i]`` (px); per row, 9 pixels along the sampled axis ``ax[i]``.
+    ``X`` (the sampled coordinate, px), ``Yc`` (the centred row coordinate, px), ``vals``
+    (the pixel values) and ``weight`` (1 on real pixels, 0 on the padding, where ``vals`` is
+    0) are ``(m, N)``, ``N`` = 9 per row of the line with the most rows; ``y_mid``,
+    ``span`` (px from the first row to the last), ``ax`` and ``ay`` are ``(m,)``.
     """
 
     X: Array
@@ -479,6 +479,8 @@ def _levenberg_marquardt_batch(
             step, singular = _solve_small(M, grad[trying])
             stuck[trying[singular]] = True  # no step: keep where it is
             step, trying = step[~singular], trying[~singular]
+            if not len(trying):
+                break
             idx = live[trying]
             r_new = residual(idx, (theta[idx] + step)[:, None])[:, 0]
             c_new = np.einsum("in,in->i", r_new, r_new)
@@ -642,6 +644,8 @@ def _graduation_marks(
     for _ in range(3):
         # centroid of the darkness below the tape's own brightness, per depth row
         idx = np.flatnonzero(ok)
+        if not len(idx):
+            break
         S = centre[idx, :, None] + offsets[None, None, :]
         T = np.broadcast_to(t_rows[None, :, None], S.shape)
         blk = _sample(

@@ -23,7 +23,12 @@ from calibration import synthetic
 from calibration.errors import CalibrationError, InputError
 from calibration.rig import Camera, Rig, default_rig
 from calibration.tape import calibrate_tape
-from calibration.tape_detect import detect_marks, detect_tape
+from calibration.tape_detect import (
+    _levenberg_marquardt_batch,
+    _solve_small,
+    detect_marks,
+    detect_tape,
+)
 from datasets.simulator.tape import TapeStyle, default_placements, render_tape_views
 
 NOMINAL = default_rig()
@@ -173,3 +178,39 @@ def test_bad_input() -> None:
         detect_marks([np.zeros((256, 256))], [cam, cam], [0.5], [0])
     with pytest.raises(InputError, match="pitch_m: expected a positive number"):
         detect_tape(np.zeros((256, 256)), cam, 0.5, pitch_m=0.0)
+
+
+def test_side_by_side_fits_are_the_fits_one_at_a_time() -> None:
+    # All graduations of an image are fitted side by side; each line must still damp,
+    # accept its steps and stop on its own, exactly as if fitted alone. A loose stopping
+    # tolerance leaves each fit short of the truth, where it stops depending on its own
+    # path: a shared damping or a shared stop would show.
+    x = np.linspace(0.0, 4.0, 30)
+    truth = np.array([[1.0, 0.5], [2.0, 1.5], [0.5, 3.0], [1.5, 0.8]])
+    start = np.array([[1.0, 0.5], [1.0, 0.2], [3.0, 0.5], [0.2, 4.0]])  # the first: exact
+    y = truth[:, :1] * np.exp(-truth[:, 1:] * x)
+
+    def fit(which: np.ndarray) -> np.ndarray:
+        def residual(idx: np.ndarray, ab: np.ndarray) -> np.ndarray:
+            model = ab[..., :1] * np.exp(-ab[..., 1:] * x)
+            return np.asarray(model - y[which[idx], None])
+
+        def small(idx: np.ndarray, d: np.ndarray) -> np.ndarray:
+            return np.asarray(np.max(np.abs(d), axis=1) < 1e-2)
+
+        return _levenberg_marquardt_batch(residual, start[which], np.array([1e-7, 1e-7]), tol=small)
+
+    together = fit(np.arange(len(truth)))
+    alone = np.concatenate([fit(np.array([i])) for i in range(len(truth))])
+    np.testing.assert_allclose(together, alone, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(together[0], truth[0])  # no step improves on the truth
+    assert np.all(np.abs(together - truth) < 0.05)  # close, not converged: the test bites
+    assert np.any(np.abs(together - truth) > 1e-6)
+
+
+def test_a_singular_system_stops_only_its_own_fit() -> None:
+    M = np.array([[[2.0, 0.0], [0.0, 4.0]], [[1.0, 1.0], [1.0, 1.0]], [[1.0, 0.5], [0.5, 1.0]]])
+    b = np.array([[2.0, 2.0], [1.0, 1.0], [1.5, 1.5]])
+    x, singular = _solve_small(M, b)
+    np.testing.assert_array_equal(singular, [False, True, False])
+    np.testing.assert_allclose(x[[0, 2]], [[1.0, 0.5], [1.0, 1.0]], atol=1e-12)
