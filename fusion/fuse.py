@@ -45,7 +45,7 @@ from datasets.trajectory import Trajectory
 from fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
 from fusion.smoother import Smoother
 from fusion.steps import InputProblems, MotionSteps, covariances_ok, motion_problem
-from fusion.wheels import WheelNoise, WheelOdometry, WheelSteps, wheel_motion_covariance
+from fusion.wheels import WheelNoise, WheelOdometry, WheelSteps, scaled_wheel_covariance
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -393,19 +393,23 @@ class Fuser:
                     for s in range(trig.first, min(trig.last, base)):
                         earlier.setdefault(s, set()).add(trig.channel)
             chans &= has[:, None]
-        wvar = wheel.var_m2
         wm, wc = wheel.motion, wheel.cov
         hit = np.flatnonzero(chans.any(axis=1))
         if hit.size:
-            wm, wc = wm.copy(), wc.copy()
-            wm[hit], wc[hit] = self._wheel_cov(
-                wheel.ds_m[hit], wvar[hit], wheel.lateral_var_m2[hit], chans[hit]
+            wc = wc.copy()
+            wc[hit] = self._wheel_cov(
+                wheel.cov_by_wheel[hit], wheel.lateral_var_m2[hit], chans[hit]
             )
             self.downweighted_steps += int(hit.size)
         if earlier:
             self._inflate_earlier(earlier)
         self._recent.extend(
-            base, ds=wheel.ds_m, var=wvar, lat=wheel.lateral_var_m2, chans=chans, has=has
+            base,
+            motion=wm,
+            parts=wheel.cov_by_wheel,
+            lat=wheel.lateral_var_m2,
+            chans=chans,
+            has=has,
         )
         # one call for the block (the smoother splits it into updates); in pieces behind a
         # progress bar for large batch runs
@@ -480,16 +484,14 @@ class Fuser:
         for message, _ in run:
             self._bad("no wheel data", message)
 
-    def _wheel_cov(
-        self, ds: Array, var: Array, lat: Array, chans: npt.NDArray[np.bool_]
-    ) -> tuple[Array, Array]:
-        """Wheel motions and covariances of steps with the slipping ``chans`` down-weighted:
-        a slipping wheel's distance variance (channels 0, 1) or the skid allowance (2)
-        multiplied by ``slip_variance_scale``."""
+    def _wheel_cov(self, parts: Array, lat: Array, chans: npt.NDArray[np.bool_]) -> Array:
+        """Wheel motion covariances of steps with the slipping ``chans`` down-weighted: a
+        slipping wheel's distance variance (channels 0, 1) or the skid allowance (2)
+        multiplied by ``slip_variance_scale`` (``parts``: :attr:`WheelSteps.cov_by_wheel`)."""
         scale = self.slip_variance_scale
-        v = var * np.where(chans[:, :2], scale, 1.0)
-        la = lat * np.where(chans[:, 2], scale, 1.0)
-        return wheel_motion_covariance(ds, v, la, self.wheels.wheelbase_m)
+        return scaled_wheel_covariance(
+            parts, lat, np.where(chans[:, :2], scale, 1.0), np.where(chans[:, 2], scale, 1.0)
+        )
 
     def _inflate_earlier(self, earlier: dict[int, set[int]]) -> None:
         """Down-weight the wheel factors of steps before the block on newly slipping channels."""
@@ -508,10 +510,8 @@ class Fuser:
         if not rows:
             return
         idx = np.array(rows, dtype=np.int64)
-        m, c = self._wheel_cov(
-            rec.take("ds", idx), rec.take("var", idx), rec.take("lat", idx), rec.take("chans", idx)
-        )
-        self.smoother.replace_wheel_factors(idx, m, c)
+        c = self._wheel_cov(rec.take("parts", idx), rec.take("lat", idx), rec.take("chans", idx))
+        self.smoother.replace_wheel_factors(idx, rec.take("motion", idx), c)
 
     # ------------------------------------------------------------------ absolute factors
 

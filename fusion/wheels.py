@@ -2,8 +2,13 @@
 
 Encoders and the exteroceptive source sample at different instants and rates, so the
 (already unwrapped) wheel angles are interpolated linearly to each step's start and end
-stamp. Per wheel ``w`` and step, the rolled distance is ``ds_w = r_w * dphi_w`` and the
-robot motion is the exact arc (:func:`calibration.kinematics.arc_motion`).
+stamp. Per wheel ``w`` and step, the rolled distance is ``ds_w = r_w * dphi_w``. The wheels
+are integrated at their own rate: each encoder interval inside a step is its own exact arc
+(:func:`calibration.kinematics.arc_motion`), and the step's motion is their composition. A
+step usually holds one or two encoder intervals and the composition differs from one arc
+over the step by far less than a tick; but across a gap in the exteroceptive source (a
+camera drop-out of seconds), one arc over the whole gap would replace the path driven by a
+circle through its ends.
 
 Noise model (per wheel, per step from stamp ``a`` to stamp ``b``)::
 
@@ -18,10 +23,16 @@ Noise model (per wheel, per step from stamp ``a`` to stamp ``b``)::
 
 Wheels measure no sideways motion, so the factor also carries a skid allowance on the
 sideways component: ``var_lat = k_lat * (|ds_left| + |ds_right|) / 2 + var_lat_floor``.
-The motion covariance is ``J diag(var_left, var_right) J^T``
+The motion covariance of one arc is ``J diag(var_left, var_right) J^T``
 (:func:`calibration.kinematics.arc_motion_jacobian`), expressed in GTSAM's local coordinates
 of the measured motion (rotate the translation rows by ``R(dtheta)^T``), plus ``var_lat`` on
-the local sideways axis.
+the local sideways axis. For a step of several encoder intervals, each interval ``p`` has
+its own distance variance ``k_dist * |ds_w,p|`` (the step's first and last also carry the
+quantisation of the step's end stamps), carried to the step's end through the adjoint of
+the rest of the step, ``Ad(R_p^-1) L_p`` with ``R_p`` the motion from the interval's end
+to the step's end (a perturbation ``Exp(xi)`` of one interval is ``Exp(Ad(R_p^-1) xi)`` of
+the step). The rounding of the readings inside a step moves a tick from one interval to
+the next: it cancels in each wheel's distance and in the heading, and is left out.
 
 Adjacent steps share an endpoint, so their quantisation errors are anti-correlated: summed
 over many steps the true error stays within a tick, while independent factors let it grow.
@@ -41,7 +52,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from calibration import kinematics
+from calibration import kinematics, se2
 from calibration.errors import InputError
 from calibration.rig import Wheels
 from fusion.steps import InputProblems
@@ -187,8 +198,12 @@ class WheelSteps:
     ``ds_m`` is ``(n, 2)`` rolled distance (left, right); ``quant_var_start_m2`` and
     ``quant_var_end_m2`` the quantisation variances of the two endpoint readings,
     ``dist_var_m2`` the distance-proportional variance (all ``(n, 2)``); ``lateral_var_m2``
-    ``(n,)`` the skid allowance; ``motion`` ``(n, 3)`` and ``cov`` ``(n, 3, 3)`` the exact-arc
-    motion and its covariance in local coordinates; ``has_data`` ``(n,)`` whether encoder
+    ``(n,)`` the skid allowance; ``motion`` ``(n, 3)`` and ``cov`` ``(n, 3, 3)`` the motion
+    (the encoder intervals' exact arcs, composed) and its covariance in local coordinates;
+    ``cov_by_wheel`` ``(n, 2, 3, 3)`` the parts of ``cov`` due to each wheel's distance
+    variance (``cov`` is their sum plus ``lateral_var_m2`` on the local sideways axis), so
+    that a wheel's variance can be scaled (:func:`scaled_wheel_covariance`);
+    ``has_data`` ``(n,)`` whether encoder
     readings cover the step (elsewhere the other fields are NaN); ``just_outside`` ``(n,)``
     whether a step without data lacks it only because its stamps lie just outside the
     readings (:meth:`WheelOdometry.just_outside`): the two sensors started or stopped at
@@ -202,6 +217,7 @@ class WheelSteps:
     lateral_var_m2: Array
     motion: Array
     cov: Array
+    cov_by_wheel: Array
     has_data: BoolArray
     just_outside: BoolArray
 
@@ -234,6 +250,30 @@ def wheel_motion_covariance(
     cov = np.einsum("nij,njk,nlk->nil", M, cov_xyt, M)
     cov[:, 1, 1] += lateral_var_m2
     return motion, 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
+
+
+def _local_arc_jacobian(ds_m: Array, wheelbase_m: float) -> tuple[Array, Array]:
+    """Exact arcs ``(n, 3)`` of ``ds_m`` ``(n, 2)`` and their ``(n, 3, 2)`` Jacobians with
+    respect to ``(ds_left, ds_right)`` in the arcs' local coordinates."""
+    dl, dr = ds_m[:, 0], ds_m[:, 1]
+    motion = kinematics.arc_motion(dl, dr, wheelbase_m)
+    J = kinematics.arc_motion_jacobian(dl, dr, wheelbase_m)
+    c, s = np.cos(motion[:, 2]), np.sin(motion[:, 2])
+    L = J.copy()
+    L[:, 0] = c[:, None] * J[:, 0] + s[:, None] * J[:, 1]
+    L[:, 1] = -s[:, None] * J[:, 0] + c[:, None] * J[:, 1]
+    return motion, L
+
+
+def scaled_wheel_covariance(
+    cov_by_wheel: Array, lateral_var_m2: Array, scale: Array, lateral_scale: Array
+) -> Array:
+    """The wheel motion covariance ``(n, 3, 3)`` with each wheel's distance variance
+    multiplied by ``scale`` ``(n, 2)`` and the skid allowance by ``lateral_scale`` ``(n,)``
+    (down-weighting a slipping wheel; :class:`WheelSteps` gives the parts)."""
+    cov: Array = np.einsum("nw,nwij->nij", scale, cov_by_wheel)
+    cov[:, 1, 1] += lateral_scale * lateral_var_m2
+    return 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
 
 
 class WheelOdometry:
@@ -390,14 +430,69 @@ class WheelOdometry:
             self.noise.lateral_var_m2_per_m * 0.5 * (np.abs(ds[:, 0]) + np.abs(ds[:, 1]))
             + self.noise.lateral_var_floor_m2
         )
-        motion = np.full((a.shape[0], 3), np.nan)
-        cov = np.full((a.shape[0], 3, 3), np.nan)
+        n = a.shape[0]
+        motion = np.full((n, 3), np.nan)
+        cov = np.full((n, 3, 3), np.nan)
+        by_wheel = np.full((n, 2, 3, 3), np.nan)
         if has.any():
-            m, c = wheel_motion_covariance(
-                ds[has], (qa + qb + dist_var)[has], lat_var[has], self.wheels.wheelbase_m
+            m, bw = self._composed(a[has], b[has], ang_a[has], ang_b[has], qa[has], qb[has])
+            motion[has], by_wheel[has] = m, bw
+            cov[has] = scaled_wheel_covariance(
+                bw, lat_var[has], np.ones((int(has.sum()), 2)), np.ones(int(has.sum()))
             )
-            motion[has], cov[has] = m, c
-        return WheelSteps(ds, qa, qb, dist_var, lat_var, motion, cov, has, outside)
+        return WheelSteps(ds, qa, qb, dist_var, lat_var, motion, cov, by_wheel, has, outside)
+
+    def _composed(
+        self, a: IntArray, b: IntArray, ang_a: Array, ang_b: Array, qa: Array, qb: Array
+    ) -> tuple[Array, Array]:
+        """Motions ``(n, 3)`` of steps ``a -> b`` as the composition of the exact arcs of
+        the encoder intervals inside each, and the per-wheel parts ``(n, 2, 3, 3)`` of their
+        covariance (module docstring), vectorised over all intervals of all steps."""
+        t = self._t
+        wb = self.wheels.wheelbase_m
+        r = np.array([self.wheels.radius_left_m, self.wheels.radius_right_m])
+        n = a.shape[0]
+        lo = np.searchsorted(t, a, side="right")  # first reading after the start
+        inner = np.maximum(np.searchsorted(t, b, side="left") - lo, 0)  # readings inside
+        npts = inner + 2
+        first = np.concatenate([[0], np.cumsum(npts)[:-1]])  # each step's first point
+        last = first + npts - 1
+        ang = np.empty((int(npts.sum()), 2))
+        ang[first], ang[last] = ang_a, ang_b
+        if inner.any():
+            of = np.repeat(np.arange(n), inner)
+            within = np.arange(of.size) - np.repeat(np.cumsum(inner) - inner, inner)
+            pos = first[of] + 1 + within
+            ang[pos, 0] = self._left[lo[of] + within]
+            ang[pos, 1] = self._right[lo[of] + within]
+        # interval p runs from point p to point p + 1 of its step
+        starts = np.ones(ang.shape[0], dtype=bool)
+        starts[last] = False
+        p0 = np.flatnonzero(starts)
+        step = np.repeat(np.arange(n), inner + 1)
+        ds = (ang[p0 + 1] - ang[p0]) * r
+        arc, L = _local_arc_jacobian(ds, wb)
+        # heading at each interval's start, relative to the step's start (exact arcs: linear
+        # in the wheel distances)
+        rel = (ang[p0] - ang[first][step]) * r
+        phi = (rel[:, 1] - rel[:, 0]) / wb
+        c, s = np.cos(phi), np.sin(phi)
+        wx = c * arc[:, 0] - s * arc[:, 1]
+        wy = s * arc[:, 0] + c * arc[:, 1]
+        head = first - np.arange(n)  # each step's first interval
+        total_d = (ang_b - ang_a) * r
+        theta = (total_d[:, 1] - total_d[:, 0]) / wb
+        motion = np.stack([np.add.reduceat(wx, head), np.add.reduceat(wy, head), theta], axis=1)
+        # each interval's end pose in the step's frame, and the rest of the step from there
+        cx, cy = np.cumsum(wx), np.cumsum(wy)
+        before = np.concatenate([[0.0], cx])[head][step], np.concatenate([[0.0], cy])[head][step]
+        ends = np.stack([cx - before[0], cy - before[1], phi + arc[:, 2]], axis=1)
+        G = se2.adjoint(se2.between(motion[step], ends)) @ L  # (P, 3, 2)
+        var = self.noise.distance_var_m2_per_m * np.abs(ds)
+        var[head] += qa
+        var[last - np.arange(1, n + 1)] += qb  # each step's last interval
+        parts = np.einsum("piw,pw,pjw->pwij", G, var, G)
+        return motion, np.add.reduceat(parts, head, axis=0)
 
 
 def wheel_steps(
@@ -421,6 +516,7 @@ __all__ = [
     "WheelSamples",
     "WheelSteps",
     "clean_samples",
+    "scaled_wheel_covariance",
     "wheel_motion_covariance",
     "wheel_steps",
 ]

@@ -117,3 +117,67 @@ def test_steps_without_wheel_data() -> None:
         WheelNoise(max_gap_s=0.0)
     with pytest.raises(InputError, match="lateral_var_floor_m2"):
         WheelNoise(lateral_var_floor_m2=0.0)
+
+
+def _turn_then_drive(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Wheel angles (rad) of a spot turn of 90 degrees in the first second, then a straight
+    drive at 0.2 m/s: a path no single arc through its ends follows."""
+    b, r = WHEELS.wheelbase_m, WHEELS.radius_left_m
+    turn = np.clip(t, 0.0, 1.0) * (math.pi / 2) * b / 2  # each wheel's rolled distance
+    drive = 0.2 * np.clip(t - 1.0, 0.0, None)
+    return (-turn + drive) / r, (turn + drive) * WHEELS.radius_left_m / WHEELS.radius_right_m / r
+
+
+def test_a_long_step_integrates_the_wheels_at_their_own_rate() -> None:
+    # A 5 s step (a camera drop-out) over a turn then a straight, encoders at 50 Hz: the
+    # motion is the composition of the 250 encoder intervals' arcs, which the readings
+    # (constant wheel speeds between them) drive exactly; one arc over the whole step would
+    # end about 0.3 m away.
+    t = np.arange(0.0, 6.0, 0.02)
+    left, right = _turn_then_drive(t)
+    odo = _odometry(t, left, right)
+    a, b = np.array([30_000_000]), np.array([5_030_000_000])
+    step = odo.steps(a, b)
+    assert step.has_data.all()
+    # the true path: dense integration of the same piecewise-constant wheel speeds
+    fine = np.linspace(0.03, 5.03, 500_001)
+    fl, fr = np.interp(fine, t, left), np.interp(fine, t, right)
+    d = np.diff(np.stack([fl, fr], axis=1), axis=0) * [WHEELS.radius_left_m, WHEELS.radius_right_m]
+    truth = se2.accumulate(np.zeros(3), kinematics.arc_motion(d[:, 0], d[:, 1], WHEELS.wheelbase_m))
+    np.testing.assert_allclose(step.motion[0], truth[-1], atol=1e-9)
+    one_arc = kinematics.arc_motion(step.ds_m[:, 0], step.ds_m[:, 1], WHEELS.wheelbase_m)
+    assert np.hypot(*(one_arc[0, :2] - truth[-1, :2])) > 0.2
+
+
+def test_covariance_of_a_long_step_matches_monte_carlo() -> None:
+    # One 1.5 s step over the turn and into the straight (75 encoder intervals): perturb
+    # every interval's wheel distances by the noise model (distance variance per interval,
+    # the quantisation of the two end stamps on the first and last) and compose; the
+    # spread in local coordinates must match the propagated covariance (5 % on 20,000).
+    t = np.arange(0.0, 3.0, 0.02)
+    left, right = _turn_then_drive(t)
+    k = 1e-5  # m^2 per m: large, so that the Monte Carlo is far above rounding
+    odo = _odometry(t, left, right, distance_var_m2_per_m=k)
+    a, b = 310_000_000, 1_810_000_000
+    step = odo.steps(np.array([a]), np.array([b]))
+    inside = t[(t > a * 1e-9) & (t < b * 1e-9)]
+    pts = np.concatenate([[a * 1e-9], inside, [b * 1e-9]])
+    r = np.array([WHEELS.radius_left_m, WHEELS.radius_right_m])
+    ds = np.diff(np.stack([np.interp(pts, t, left), np.interp(pts, t, right)], 1), axis=0) * r
+    var = k * np.abs(ds)
+    var[0] += step.quant_var_start_m2[0]
+    var[-1] += step.quant_var_end_m2[0]
+    rng = np.random.default_rng(1)
+    n = 20_000
+    noisy = ds[None] + rng.normal(size=(n, *ds.shape)) * np.sqrt(var)[None]
+    arcs = kinematics.arc_motion(noisy[..., 0], noisy[..., 1], WHEELS.wheelbase_m)
+    ends = np.repeat(np.zeros((1, 3)), n, axis=0)
+    for p in range(ds.shape[0]):
+        ends = se2.compose(ends, arcs[:, p])
+    local = se2.logmap(se2.between(np.repeat(step.motion, n, axis=0), ends))
+    emp = np.cov(local.T)
+    model = step.cov[0].copy()
+    model[1, 1] -= step.lateral_var_m2[0]  # the skid allowance is not in the samples
+    for i, j in [(0, 0), (1, 1), (2, 2), (0, 1), (1, 2)]:
+        scale = math.sqrt(model[i, i] * model[j, j])
+        assert abs(emp[i, j] - model[i, j]) < 0.05 * scale, (i, j, emp[i, j], model[i, j])
