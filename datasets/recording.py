@@ -28,7 +28,7 @@ import math
 import os
 import re
 from collections.abc import Collection, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -301,6 +301,11 @@ class FramePlan:
     by :meth:`Recording.frame_plan`; another process can iterate its camera's part with
     :meth:`Recording.set_frames` without computing it again, and where ``locations`` says
     where the frames are stored (bags read directly), without reading anything but them.
+
+    ``sizes_px`` (one ``(width, height)`` or ``None`` per camera; empty for none) are the
+    frame sizes a consumer expects, say from its rig (:meth:`expecting`): the first frame
+    of each camera read with this plan is checked against them, an error naming
+    ``size_source`` where it differs.
     """
 
     cameras: tuple[str, ...]
@@ -309,9 +314,36 @@ class FramePlan:
     period_ns: int
     tolerance_ns: int
     locations: FrameLocations | None = None
+    sizes_px: tuple[tuple[int, int] | None, ...] = ()
+    size_source: str = ""
 
     def __len__(self) -> int:
         return int(self.set_stamps.size)
+
+    def expecting(self, sizes_px: Mapping[str, tuple[int, int]], source: str) -> FramePlan:
+        """This plan, with the frames of each camera of ``sizes_px`` expected to be
+        ``(width, height)`` pixels; ``source`` says who expects it in the error message
+        (``"the rig (--rig rig.yaml)"``)."""
+        sizes = tuple(
+            (int(sizes_px[c][0]), int(sizes_px[c][1])) if c in sizes_px else None
+            for c in self.cameras
+        )
+        return replace(self, sizes_px=sizes, size_source=source)
+
+    def check_size(self, camera: int, frame: Frame, where: object) -> None:
+        """A :class:`DataError` if camera ``camera``'s frame is not the size expected
+        (:meth:`expecting`); ``where`` names the frame (file, topic, message, stamp)."""
+        want = self.sizes_px[camera] if camera < len(self.sizes_px) else None
+        if want is None:
+            return
+        h, w = int(frame.shape[0]), int(frame.shape[1])
+        if (w, h) != want:
+            raise DataError(
+                f"{where}: camera {self.cameras[camera]!r} gives {w}x{h} px frames, but "
+                f"{self.size_source or 'the rig'} says {want[0]}x{want[1]} px (its width_px, "
+                "height_px): the rig does not belong to these images (a different camera "
+                "mode or resolution); give the rig calibrated for them"
+            )
 
     def skipped(self) -> npt.NDArray[np.int64]:
         """Camera periods missing before each set (0 for consecutive frames; 0 first)."""
@@ -713,7 +745,7 @@ class Recording:
         self._plan = _Plan(set_stamps, members, member_stamps, period, tol, member_messages)
         return self._plan
 
-    def frame_sets(self) -> Iterator[FrameSet]:
+    def frame_sets(self, *, plan: FramePlan | None = None) -> Iterator[FrameSet]:
         """Time-ordered synchronised frame sets (one frame per camera) with wheel samples.
 
         Frames of different cameras are matched by stamp within the sync tolerance (a
@@ -723,10 +755,15 @@ class Recording:
         is yielded. If the wheel topic or joints could not be chosen, the sets carry no
         wheel samples (``wheels not used`` warning; :attr:`wheels` raises the reason).
 
+        ``plan``, this recording's :meth:`frame_plan`, may say what frame sizes to expect
+        (:meth:`FramePlan.expecting`); each camera's first frame is checked against them.
+        A frame whose size differs from its camera's first is always an error.
+
         A recording is read by one thread at a time: iterate here and hand the frames to
         worker threads.
         """
-        plan = self._ensure_plan()
+        expect = plan
+        sync = self._ensure_plan()
         names = self.camera_names
         index = self._ensure_index()
         unresolved = self._wheel_error or index.wheel_error
@@ -736,9 +773,9 @@ class Recording:
             wheels = None
         else:
             wheels = self.wheels
-        n_sets = plan.set_stamps.size
+        n_sets = sync.set_stamps.size
         buffer: dict[int, dict[int, tuple[int, Any]]] = {}
-        filled = [dict(m) for m in plan.members]
+        filled = [dict(m) for m in sync.members]
         next_pos = 0
         shapes: dict[int, tuple[tuple[int, ...], str | _Where]] = {}
         prev_stamp: int | None = None
@@ -752,20 +789,20 @@ class Recording:
                 frames = []
                 for c in range(len(names)):
                     mi, pl = parts[c]
-                    st = int(plan.member_stamps[next_pos, c])
+                    st = int(sync.member_stamps[next_pos, c])
                     where = _Where(self.path, self._cameras[names[c]], mi, st)
                     frame = self._decode(names[c], pl, where)
-                    self._check_shape(shapes, c, frame, where)
+                    self._check_shape(shapes, c, frame, where, expect)
                     frames.append(frame)
-                stamp_ns = int(plan.set_stamps[next_pos])
+                stamp_ns = int(sync.set_stamps[next_pos])
                 skipped = 0
-                if prev_stamp is not None and plan.period_ns > 0:
-                    skipped = max(round((stamp_ns - prev_stamp) / plan.period_ns) - 1, 0)
+                if prev_stamp is not None and sync.period_ns > 0:
+                    skipped = max(round((stamp_ns - prev_stamp) / sync.period_ns) - 1, 0)
                 yield FrameSet(
                     index=next_pos,
                     stamp_ns=stamp_ns,
                     cameras=names,
-                    stamps_ns=tuple(int(v) for v in plan.member_stamps[next_pos]),
+                    stamps_ns=tuple(int(v) for v in sync.member_stamps[next_pos]),
                     frames=tuple(frames),
                     wheels=None if wheels is None else wheels.between(prev_stamp, stamp_ns),
                     skipped=skipped,
@@ -775,7 +812,7 @@ class Recording:
         if next_pos < n_sets:
             raise DataError(
                 f"{self.path}: frame set {next_pos} of {n_sets} "
-                f"(t={_secs(int(plan.set_stamps[next_pos]))}) "
+                f"(t={_secs(int(sync.set_stamps[next_pos]))}) "
                 "could not be read back: the file changed or its messages are out of order"
             )
 
@@ -829,7 +866,7 @@ class Recording:
             for k, (stamp, payload) in enumerate(zip(stamps, located)):
                 where = _Where(self.path, topic, payload.message, stamp)
                 frame = self._decode(camera, payload, where)
-                self._check_shape(shapes, 0, frame, where)
+                self._check_shape(shapes, 0, frame, where, plan, ci)
                 yield k, stamp, frame
             return
         members = {int(t): k for k, t in enumerate(plan.member_stamps[:, ci])}
@@ -839,7 +876,7 @@ class Recording:
                 continue
             where = _Where(self.path, topic, msg_i, stamp)
             frame = self._decode(camera, payload, where)
-            self._check_shape(shapes, 0, frame, where)
+            self._check_shape(shapes, 0, frame, where, plan, ci)
             yield pos, stamp, frame
         if members:
             first = min(members.values())
@@ -855,9 +892,16 @@ class Recording:
         camera: int,
         frame: Frame,
         where: str | _Where,
+        plan: FramePlan | None = None,
+        plan_camera: int | None = None,
     ) -> None:
+        """The frame's size against its camera's first frame's, and the first against
+        ``plan``'s expected sizes (camera ``plan_camera`` of the plan, default ``camera``):
+        an error naming the frame (file, topic, message index and stamp)."""
         first = shapes.get(camera)
         if first is None:
+            if plan is not None:
+                plan.check_size(camera if plan_camera is None else plan_camera, frame, where)
             shapes[camera] = (frame.shape, where)
         elif frame.shape != first[0]:
             raise DataError(

@@ -627,6 +627,13 @@ def test_image_size_change_and_unknown_encoding(tmp_path: Path) -> None:
         ),
     ):
         list(rec.frames("a"))
+    with open_recording(path) as rec:
+        # the pipeline's readers: the sets, and one camera's part of them (read directly)
+        where = r"/camera/a/image_raw message 3 \(t=1700000000.120 s\): image size changed"
+        with pytest.raises(DataError, match=where):
+            list(rec.frame_sets())
+        with pytest.raises(DataError, match=where):
+            list(rec.set_frames("a"))
     path2 = target(tmp_path, "mcap", "enc")
     write_bag(
         path2, "mcap", cam_items("mcap", "/camera/a/image_raw", stamps(2), encoding="bayer_rggb8")
@@ -762,3 +769,27 @@ def test_real_rosbag1_from_ros(shared_data: Path) -> None:
             DataError, match=r"no image topics.*/imu/data \(sensor_msgs/msg/Imu, 3061 msgs\)"
         ):
             _ = rec.camera_names
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "folder"])
+def test_frames_are_checked_against_the_expected_size(tmp_path: Path, fmt: str) -> None:
+    # frames of 64x48 px read with a plan that expects the rig's 256x256: an error on the
+    # first frame, naming the camera, its topic, both sizes and who expects them; a plan
+    # expecting the true size reads every frame
+    path = target(tmp_path, fmt)
+    write_run(path, fmt)
+    with open_recording(path) as rec:
+        topic = rec.camera_topics["right"]
+        plan = rec.frame_plan()
+        wrong = plan.expecting({"right": (256, 256)}, "the rig (--rig rig.yaml)")
+        pattern = (
+            rf"{topic} message 0 \(t=.*\): camera 'right' gives 64x48 px frames, but the rig "
+            r"\(--rig rig.yaml\) says 256x256 px"
+        )
+        with pytest.raises(DataError, match=pattern):
+            list(rec.frame_sets(plan=wrong))
+        with pytest.raises(DataError, match=pattern):
+            next(iter(rec.set_frames("right", plan=wrong)))
+        right = plan.expecting({"left": (64, 48), "right": (64, 48)}, "the rig")
+        assert len(list(rec.frame_sets(plan=right))) == len(plan)
+        assert len(list(rec.set_frames("left", plan=right))) == len(plan)

@@ -396,7 +396,7 @@ def _track(
             (k, [f]) for k, _, f in recording.set_frames(names[local[0]], plan=plan)
         )
     else:
-        source = _sets_in_rig_order(recording, names, local)
+        source = _sets_in_rig_order(recording, plan, names, local)
     for k, frames in source:
         for c, frame in zip(local, frames):
             bufs[c].add(k, trackers[c].push(frame))
@@ -414,11 +414,11 @@ def _track(
 
 
 def _sets_in_rig_order(
-    recording: Recording, names: list[str], cams: list[int]
+    recording: Recording, plan: FramePlan, names: list[str], cams: list[int]
 ) -> Iterator[tuple[int, list[Frame]]]:
     """Frame sets (index, frames of cameras ``cams`` in rig order) from one reader."""
     order = [list(recording.camera_names).index(names[c]) for c in cams]
-    for fs in recording.frame_sets():
+    for fs in recording.frame_sets(plan=plan):
         yield fs.index, [fs.frames[i] for i in order]
 
 
@@ -428,6 +428,7 @@ def run_pipeline(
     *,
     options: PipelineOptions | None = None,
     absolute: Callable[[Fuser], None] | None = None,
+    rig_source: str | None = None,
 ) -> PipelineResult:
     """Process a recording end to end (module docstring).
 
@@ -442,6 +443,11 @@ def run_pipeline(
     absolute
         Called with the :class:`fusion.fuse.Fuser` after the last step, to add absolute
         factors (a surveyed end pose, a return-to-start constraint); needs ``mode="full"``.
+    rig_source
+        Where the rig came from, as messages say it (``"--rig rig.yaml"``, ``"stored in
+        the recording"``): each camera's first frame must have the size the rig gives it
+        (``width_px``, ``height_px``), else a :class:`datasets.errors.DataError` names the
+        camera, the topic, both sizes and this.
     """
     opts = options or PipelineOptions()
     t_start = time.perf_counter()
@@ -467,7 +473,10 @@ def run_pipeline(
     cols = Columns()
     reasons: list[str] = []
     counts: Counter[str] = Counter()
-    plan = recording.frame_plan()
+    plan = recording.frame_plan().expecting(
+        {c.name: (c.width_px, c.height_px) for c in rig.cameras},
+        f"the rig ({rig_source})" if rig_source else "the rig",
+    )
     if len(plan) < 2:
         raise InputError(
             f"{recording.path}: {len(plan)} synchronised frame set(s); at least two are "

@@ -100,7 +100,8 @@ def run_process(args: argparse.Namespace, verb: str) -> int:
                 f"{rec.path}: no wheel data ({rec.summary().wheel_problem or 'no wheel topic'}); "
                 f"'{verb}' needs wheel encoders (give --wheel-topic, or use 'track')"
             )
-        result = run_pipeline(rec, rig, options=options, absolute=absolute)
+        source = f"--rig {args.rig}" if args.rig else f"stored in {rec.path}"
+        result = run_pipeline(rec, rig, options=options, absolute=absolute, rig_source=source)
         labels = rec.labels
     methods = ("vis",) if verb == "track" else METHODS
     from visiodometry.outputs import write_run_folder
