@@ -122,6 +122,48 @@ def test_constant_frames_are_flagged_invalid() -> None:
     assert np.all(np.isnan(est.shift_px))
 
 
+@pytest.mark.parametrize("windows", ["aligned", "fixed"])
+def test_a_frozen_camera_is_flagged(windows: str) -> None:
+    # A stalled driver repeats its last image: bit-identical frames, or (re-encoded) frames
+    # differing in a few pixels by a level. Those steps are invalid, "camera frozen", and
+    # so is the first step after them (it pairs content older than its stamp says); then
+    # the tracker goes on as before.
+    a, b = render_pair(PairSpec("gravel", (6.0, -2.0), noise_dn=1.0, seed=5))
+    nearly = b.copy()
+    nearly[::10, ::10] ^= 1  # 1 % of the pixels one level off: far below any sensor noise
+    c, d = render_pair(PairSpec("gravel", (6.0, -2.0), noise_dn=1.0, seed=6))
+    t = ShiftTracker(windows=windows)
+    t.push(a)
+    first = t.push(b)
+    assert first is not None and first.valid
+    for repeat in (b, nearly, b):
+        est = t.push(repeat)
+        assert est is not None and not est.valid
+        assert est.reason.startswith(shifts.FROZEN) and "repeats the previous" in est.reason
+    est = t.push(c)
+    assert est is not None and not est.valid and est.reason.startswith(shifts.FROZEN)
+    est = t.push(d)
+    assert est is not None and est.valid, est.reason
+    assert np.abs(est.shift_px - (6.0, -2.0)).max() < 0.1
+    # the test can be turned off
+    off = ShiftTracker(windows=windows, frozen_grey=0.0)
+    off.push(b)
+    assert "frozen" not in off.push(b.copy()).reason  # type: ignore[union-attr]
+
+
+def test_a_still_robot_with_a_live_camera_is_not_frozen() -> None:
+    # Standing still, consecutive frames differ only by the sensor's noise: at the 0.5
+    # grey levels RMS of a quiet 8-bit sensor (the simulator's is 0.6 read noise plus
+    # shot noise) that is a mean absolute difference of about 0.5, ten times the
+    # threshold. The step is a valid zero shift.
+    for seed in range(4):
+        a, b = render_pair(PairSpec("gravel", (0.0, 0.0), noise_dn=0.5, seed=seed))
+        assert 0.3 < float(np.abs(a.astype(float) - b).mean()) < 0.7
+        est = estimate_shift(a, b)
+        assert est.valid, est.reason
+        assert np.abs(est.shift_px).max() < 0.02
+
+
 def test_pure_noise_is_flagged_invalid() -> None:
     rng = np.random.default_rng(1)
     for _ in range(5):

@@ -30,6 +30,12 @@ keeps the method and makes it sub-pixel, honest about its uncertainty and robust
    the local displacement, so under rotation it is the displacement at the frames'
    information centroid ``point_px``, computed from the moments of step 1.
 
+A frozen camera (a stalled driver repeating its last image) is flagged before any of this:
+a live sensor's consecutive frames always differ by its noise (shot and read noise, at
+least about 0.5 grey levels RMS at 8 bits, so a mean absolute difference of 0.4 or more),
+even when the robot stands still; frames that are bit-identical, or differ by far less
+than that, are a repeated image (:data:`FROZEN`).
+
 Conventions: a shift ``[du, dv]`` (pixels, u right, v down) is the displacement of image
 content from the previous frame to this one. Phase correlation is symmetric in its two
 frames, so it measures the displacement of the ground point that is at ``point_px``
@@ -53,6 +59,11 @@ Array = npt.NDArray[np.float64]
 CArray = npt.NDArray[np.complex64]
 
 _MIN_SIZE = 16
+#: How a shift estimate's reason starts when the camera repeated its previous image.
+FROZEN = "camera frozen"
+#: Every this many rows and columns are compared to tell a repeated frame (a 256x256
+#: frame: 4096 pixels, against noise that changes about every second pixel by a level).
+_FROZEN_STRIDE = 4
 #: Largest accepted magnitude of a float pixel: a float32 transform of a frame sums up to
 #: millions of them.
 _MAX_GREY = 1e30
@@ -404,6 +415,15 @@ class ShiftTracker:
         of up to 0.15 % of the shift.
     realign_px : float
         Largest accepted difference between the aligned windows' offset and the shift.
+    frozen_grey : float
+        A frame whose mean absolute difference from the previous one (on every 4th row and
+        column) is below this many grey levels repeats it: the camera is frozen, and the
+        estimate is invalid with a reason starting with :data:`FROZEN`, as is the next
+        one (its predecessor's content is older than its stamp says). Grey levels are
+        the pixels' own units (counts) for integer pixels, where a live sensor's noise
+        gives 0.4 or more (module docstring); for float pixels, whose grey scale the
+        tracker cannot know, only an exact repeat counts. A frame of one constant grey
+        level is textureless, not frozen. ``0`` turns the test off.
 
     References
     ----------
@@ -423,6 +443,7 @@ class ShiftTracker:
         max_std_px: float = 0.5,
         windows: str = "aligned",
         realign_px: float = 2.0,
+        frozen_grey: float = 0.05,
     ) -> None:
         if max_shift_px is not None and not (
             isinstance(max_shift_px, (int, float))
@@ -447,6 +468,11 @@ class ShiftTracker:
             raise InputError(f"windows: expected 'aligned' or 'fixed', got {windows!r}")
         if not (math.isfinite(realign_px) and realign_px >= 0.5):
             raise InputError(f"realign_px: expected a number >= 0.5 px, got {realign_px!r}")
+        if not (math.isfinite(frozen_grey) and frozen_grey >= 0):
+            raise InputError(
+                f"frozen_grey: expected a number of grey levels >= 0, got {frozen_grey!r}"
+            )
+        self.frozen_grey = float(frozen_grey)
         self.windows = windows
         self.realign_px = float(realign_px)
         self.max_shift_px = None if max_shift_px is None else float(max_shift_px)
@@ -463,6 +489,8 @@ class ShiftTracker:
         self._shape: tuple[int, ...] | None = None  # the previous frame's, if one is kept
         self._last_shift: Array | None = None
         self._last_change: Array = np.zeros(2)
+        self._prev_sample: npt.NDArray[Any] | None = None  # the previous frame, subsampled
+        self._repeated = False  # the previous frame repeated the one before it
 
     def reset(self) -> None:
         """Forget the previous frame; the next :meth:`push` returns ``None``."""
@@ -472,6 +500,8 @@ class ShiftTracker:
             self._shape = None
             self._last_shift = None
             self._last_change = np.zeros(2)
+            self._prev_sample = None
+            self._repeated = False
 
     def push(
         self, frame: npt.ArrayLike, *, predicted_shift_px: npt.ArrayLike | None = None
@@ -521,16 +551,28 @@ class ShiftTracker:
                 geom = _geometry(img.shape[0], img.shape[1], self.window, self.weight_sigma)
                 self._geom = geom
             self._shape = img.shape
+            frozen = self._frozen(img)
+            if frozen is not None:
+                # Nothing of this frame is kept: the next pairs with the frame it repeats,
+                # and is invalid too.
+                self._repeated = True
+                self._last_shift, self._last_change = None, np.zeros(2)
+                return frozen
+            after_repeat, self._repeated = self._repeated, False
             if self.windows == "fixed":
                 spec = _spectrum(_transform(img, geom), geom)
                 prev, self._prev = self._prev, spec
                 if prev is None:
                     return None
+                if after_repeat:
+                    return _invalid(_AFTER_REPEAT)
                 return _estimate(prev, spec, geom, self, pred)
             # Aligned windows: keep the transform for the next pair.
             prev_frame, self._prev_frame = self._prev_frame, _transform(img, geom)
             if prev_frame is None:
                 return None
+            if after_repeat:
+                return _invalid(_AFTER_REPEAT)
             # The windows follow the shift's recent trend (constant acceleration of the
             # robot), which keeps them within realign_px through starts and stops.
             last = self._last_shift
@@ -543,6 +585,32 @@ class ShiftTracker:
             else:
                 self._last_shift, self._last_change = None, np.zeros(2)
             return est
+
+    def _frozen(self, img: npt.NDArray[Any]) -> ShiftEstimate | None:
+        """The invalid estimate of a frame that repeats the previous one, else ``None``
+        (remembers the frame's subsample for the next)."""
+        import cv2
+
+        sample = np.ascontiguousarray(img[::_FROZEN_STRIDE, ::_FROZEN_STRIDE])
+        prev, self._prev_sample = self._prev_sample, sample
+        if prev is None or self.frozen_grey <= 0:
+            return None
+        mad = float(cv2.mean(cv2.absdiff(sample, prev))[0])
+        below = 0.0 if sample.dtype.kind == "f" else self.frozen_grey
+        if not (mad < below or mad == 0.0):
+            return None
+        lo, hi, _, _ = cv2.minMaxLoc(sample)
+        if lo == hi:
+            return None  # one grey level: textureless (a dark or saturated view), not frozen
+        return _invalid(
+            f"{FROZEN}: the frame repeats the previous one (mean absolute difference "
+            f"{mad:.3g} grey levels, where a live sensor's noise alone gives 0.4 or more)"
+        )
+
+
+_AFTER_REPEAT = (
+    f"{FROZEN}: the previous frame repeated an older one, so this step spans an unknown time"
+)
 
 
 def _estimate_aligned(
