@@ -5,10 +5,7 @@ end), a prior on the first; per step a wheel factor and, when the step is valid,
 exteroceptive factor between consecutive poses; optional absolute factors (a prior on a
 pose, a relative pose between any two such as the paper's surveyed start-to-end pose, a
 return-to-start constraint). Noise models are the steps' covariances in GTSAM's local
-coordinates, made with ``gtsam.noiseModel.Gaussian.Covariance(cov, False)``: by default
-("smart") GTSAM takes a covariance whose off-diagonal entries are all below 1e-9 in magnitude
-for a diagonal one, and visiodometry-grade covariances (entries of 1e-13 to 1e-11) would lose
-their correlations there.
+coordinates, given to GTSAM as their information (:func:`covariance_model`).
 
 Poses come one at a time (:meth:`Smoother.add_step`, one iSAM2 update each) or in blocks
 (:meth:`Smoother.add_steps`, one update per stretch: what the applications use; the same
@@ -144,9 +141,19 @@ def _gaussian(cov: Array, what: str, *, check: bool = True) -> Any:
 
 
 def covariance_model(cov: Array) -> Any:
-    """The Gaussian noise model of ``cov`` exactly as given (GTSAM's "smart" default would
-    drop correlations smaller than 1e-9 in absolute terms, see the module docstring)."""
-    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, dtype=float), False)
+    """The Gaussian noise model of ``cov`` exactly as given.
+
+    Not GTSAM's "smart" default, which takes a covariance whose off-diagonal entries are
+    all below 1e-9 in magnitude for a diagonal one: visiodometry-grade covariances (entries
+    of 1e-13 to 1e-11) would lose their correlations there. And made from the information
+    (NumPy's inverse, symmetrised), not with ``Gaussian.Covariance``: for a covariance of
+    condition number 1e12 (a one-camera step, whose rotation variance is a million times
+    its translation variances, :func:`visiodometry.motion.solve_one_camera_batch`) GTSAM's
+    own inversion gives 4,000 times the information along its loose direction (measured),
+    NumPy's within 1e-6 of it.
+    """
+    info = np.linalg.inv(np.asarray(cov, dtype=float))
+    return gtsam.noiseModel.Gaussian.Information(0.5 * (info + info.T), False)
 
 
 def _window_poses(values: Any, i0: int, i1: int) -> Array:

@@ -267,3 +267,54 @@ def test_end_to_end_from_rendered_frames() -> None:
         assert abs(r.motion[2] - vm[2]) < 5e-5
         # and the error is consistent with the reported covariance (3 sigma, per axis)
         assert np.all(np.abs(r.motion - vm) < 3 * np.sqrt(np.diag(r.cov)) + 1e-6)
+
+
+def test_one_camera_step_is_exact_at_the_true_rotation_and_says_nothing_of_it() -> None:
+    # One camera's shift fixes its ground point's motion: at the true rotation the
+    # one-camera motion is the true one; at any other it is the member of the family that
+    # keeps the camera's equation, and the covariance's information along the family is
+    # the 1 / s^2 given, with no coupling to the camera's two directions.
+    rng = np.random.default_rng(3)
+    s_rad = mo.ONE_CAMERA_ROTATION_STD_RAD
+    for _ in range(50):
+        rig = _random_rig(rng)
+        vm = _random_motion(rng)
+        for i, cam in enumerate(rig.cameras):
+            shift = cam.shift_for_motion(vm)
+            cov = np.diag([0.02, 0.03]) ** 2
+            for tau in (vm[2], vm[2] + rng.uniform(-0.01, 0.01)):
+                r = mo.solve_one_camera_batch(rig, [i], shift[None], cov[None], [tau])
+                assert r.valid.all() and np.isnan(r.rigidity_residual_m).all()
+                m, c = r.motion[0], r.cov[0]
+                assert m[2] == pytest.approx(tau, abs=1e-15)
+                a, b = cam.midpoint_points(shift)
+                assert np.allclose(se2.rot2(m[2]) @ b + m[:2], a, atol=1e-15, rtol=0)
+                if tau == vm[2]:
+                    assert np.allclose(m, vm, atol=1e-15, rtol=0)
+                u = np.array([-b[1], b[0]])  # moving along the family: xi = (-u, 1) delta
+                along = np.linalg.solve(c, np.array([-u[0], -u[1], 1.0]))
+                # (to 1e-4 of 1 / s^2: the covariance's condition number is about 1e11; a
+                # wheel step holds about 1e5 rad^-2 on the rotation)
+                assert np.allclose(along, [0.0, 0.0, s_rad**-2], atol=1e-4 * s_rad**-2)
+
+
+def test_one_camera_covariance_matches_monte_carlo() -> None:
+    # At a fixed rotation the motion's spread is the camera's alone: the covariance minus
+    # its rotation part must match the Monte Carlo spread of the translations (5 %).
+    rng = np.random.default_rng(4)
+    rig = _random_rig(rng)
+    vm = _random_motion(rng)
+    shift = rig.cameras[1].shift_for_motion(vm)
+    cov = np.array([[0.03**2, 0.0002], [0.0002, 0.02**2]])
+    n = 20_000
+    noisy = shift + rng.multivariate_normal(np.zeros(2), cov, n)
+    r = mo.solve_one_camera_batch(
+        rig, np.ones(n), noisy, np.repeat(cov[None], n, 0), np.full(n, vm[2])
+    )
+    xi = se2.logmap(se2.between(np.repeat(vm[None], n, 0), r.motion))
+    emp = np.cov(xi[:, :2].T)
+    _, b = rig.cameras[1].midpoint_points(noisy[0])  # the point of sample 0's covariance
+    u = np.array([-b[1], b[0]])
+    model = r.cov[0, :2, :2] - mo.ONE_CAMERA_ROTATION_STD_RAD**2 * np.outer(u, u)
+    for i, j in [(0, 0), (1, 1), (0, 1)]:
+        assert abs(emp[i, j] - model[i, j]) < 0.05 * math.sqrt(model[i, i] * model[j, j])

@@ -279,6 +279,125 @@ def solve_vis_motion_batch(
     return VisMotionBatch(motion, cov, rig_res, rig_std, ok, reasons)
 
 
+#: Standard deviation of the rotation of a one-camera step (:func:`solve_one_camera_batch`):
+#: its information on the rotation, 100 rad^-2, is 3e-4 of a wheel step's (about 3e5 rad^-2:
+#: a rotation of 1.8 mrad, the default rig's quantisation at 25 fps), while its covariance
+#: stays well conditioned (condition number about 1e10 for shifts of 0.02 px).
+ONE_CAMERA_ROTATION_STD_RAD = 0.1
+
+
+def solve_one_camera_batch(
+    rig: Rig,
+    camera: npt.ArrayLike,
+    shifts_px: npt.ArrayLike,
+    covs_px2: npt.ArrayLike,
+    rotation_rad: npt.ArrayLike,
+    *,
+    points_px: npt.ArrayLike | None = None,
+    model: str = "midpoint",
+    rotation_std_rad: float = ONE_CAMERA_ROTATION_STD_RAD,
+) -> VisMotionBatch:
+    """V-frame motions of ``n`` steps that only one camera measured, at a given rotation.
+
+    One camera's shift fixes the motion of its ground point: with the model of
+    :func:`solve_vis_motion_batch`, ``c - m/2 = R(tau) (c + m/2) + t``, so for every
+    rotation ``tau`` there is exactly one translation ``t(tau) = c - m/2 - R(tau)(c + m/2)``:
+    two of the three degrees of freedom, a one-parameter family of motions. This returns
+    the member at ``rotation_rad`` (another source's rotation for the step, the wheels'
+    in the pipeline) with a covariance that holds the camera's information and none about
+    the rotation, so that a ``BetweenFactorPose2`` with it adds only what the camera
+    measured and does not count the other source's rotation twice.
+
+    In the tangent space at the returned motion (right perturbation ``V Exp(xi)``), the
+    camera measures ``xi_xy + J q xi_theta = w`` (``q = c + m/2``, ``J`` the quarter turn),
+    with ``Cov(w) = R^T B Sigma_m B^T R``, ``B = (I + R)/2`` (``R`` for the centre model),
+    ``Sigma_m`` the metric shift covariance. Moving along the family by ``delta`` is
+    ``xi = (-J q delta, delta)``: the covariance is that of ``(w - J q delta, delta)`` with
+    ``delta ~ N(0, rotation_std_rad^2)``,
+    ``[[Cov(w) + s^2 u u^T, -s^2 u], [-s^2 u^T, s^2]]``, ``u = J q``. Its information
+    is the camera's on the two constrained directions plus ``1 / s^2`` on the rotation.
+    Why this and not a custom two-dimensional factor: the fusion layer takes any source's
+    steps as Pose2 motions with covariances, and in those coordinates the family is exactly
+    a straight line: ``V(tau)^-1 V(tau + delta)`` is a rotation by ``delta`` about the
+    camera's point, whose logarithm is ``(-J q delta, delta)`` for any ``delta``. So the
+    factor is exact whatever the error of the rotation it was linearised at.
+
+    Parameters
+    ----------
+    rig : Rig
+        The cameras (pixel-to-ground matrices, scene origins).
+    camera : array (n,) of int
+        The camera (index in ``rig.cameras``) that measured each step.
+    shifts_px, covs_px2 : arrays (n, 2) and (n, 2, 2)
+        Its shifts and their covariances (finite, positive definite).
+    rotation_rad : array (n,)
+        The rotation of each step to linearise at (robot and V frame turn alike).
+    points_px : array (n, 2), optional
+        Image offsets of the points the shifts refer to (``ShiftEstimate.point_px``).
+    model : {'midpoint', 'centre'}
+        The shift model (module docstring).
+    rotation_std_rad : float
+        ``s``: how little the step says about the rotation.
+
+    Returns
+    -------
+    VisMotionBatch
+        Rigidity residuals are NaN (one camera cannot be checked); steps whose inputs
+        are not finite are invalid.
+    """
+    if model not in MODELS:
+        raise InputError(f"model: expected one of {list(MODELS)}, got {model!r}")
+    idx = np.asarray(camera, dtype=np.int64).reshape(-1)
+    n = idx.shape[0]
+    if n and not (idx.min() >= 0 and idx.max() < len(rig.cameras)):
+        raise InputError(f"camera: expected indices of the rig's {len(rig.cameras)} cameras")
+    s = _as_array("shifts_px", shifts_px, (n, 2))
+    S = _as_array("covs_px2", covs_px2, (n, 2, 2))
+    tau = _as_array("rotation_rad", rotation_rad, (n,))
+    pts = np.zeros((n, 2)) if points_px is None else _as_array("points_px", points_px, (n, 2))
+    if not (math.isfinite(rotation_std_rad) and rotation_std_rad > 0):
+        raise InputError(f"rotation_std_rad: expected a positive angle, got {rotation_std_rad!r}")
+    A = np.stack([c.pixel_to_ground for c in rig.cameras])[idx]  # (n, 2, 2)
+    origins = np.stack([c.origin_m for c in rig.cameras])[idx]
+    ok = (
+        np.all(np.isfinite(s), axis=1)
+        & np.all(np.isfinite(S), axis=(1, 2))
+        & np.isfinite(tau)
+        & np.all(np.isfinite(pts), axis=1)
+    )
+    s, S, tau, pts = (np.where(_bc(ok, x), x, 0.0) for x in (s, S, tau, pts))
+    S = np.where(ok[:, None, None], S, np.eye(2))
+    At = np.swapaxes(A, 1, 2)
+    c_pt = origins + (A @ pts[..., None])[..., 0]
+    m = (A @ s[..., None])[..., 0]
+    Sm = A @ S @ At
+    P, Qp = (c_pt - 0.5 * m, c_pt + 0.5 * m) if model == "midpoint" else (c_pt, c_pt + m)
+    R = _rot(tau)
+    t = P - (R @ Qp[..., None])[..., 0]
+    B = 0.5 * (np.eye(2) + R) if model == "midpoint" else R
+    Rt = np.swapaxes(R, 1, 2)
+    Cw = Rt @ B @ Sm @ np.swapaxes(B, 1, 2) @ R
+    u = np.stack([-Qp[:, 1], Qp[:, 0]], axis=1)  # J q
+    var = rotation_std_rad**2
+    cov = np.zeros((n, 3, 3))
+    cov[:, :2, :2] = Cw + var * u[:, :, None] * u[:, None, :]
+    cov[:, :2, 2] = cov[:, 2, :2] = -var * u
+    cov[:, 2, 2] = var
+    motion = np.stack([t[:, 0], t[:, 1], se2.wrap_angle(tau)], axis=1)
+    motion[~ok] = np.nan
+    cov[~ok] = np.nan
+    reasons = ["" if k else "shift, covariance or rotation not finite" for k in ok]
+    nan = np.full(n, np.nan)
+    return VisMotionBatch(
+        motion, 0.5 * (cov + np.swapaxes(cov, 1, 2)), nan, nan.copy(), ok, reasons
+    )
+
+
+def _bc(ok: BoolArray, x: Array) -> BoolArray:
+    """``ok`` broadcast over the trailing axes of ``x``."""
+    return ok.reshape(ok.shape + (1,) * (x.ndim - 1))
+
+
 def _rot(theta: Array) -> Array:
     c, s = np.cos(theta), np.sin(theta)
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
