@@ -24,8 +24,14 @@ Bad input (skipped and counted in ``problems``, or with ``strict=True`` an
   before the first encoder reading), counted in ``edge_steps`` instead;
 * a gap between steps (the next starts after the previous ended): bridged by a wheel-only
   step;
-* a step with neither a usable exteroceptive motion nor wheel data breaks the chain: always
-  an error naming the step.
+* steps at the start of the run with neither a usable exteroceptive motion nor wheel data
+  (a black first frame before the first encoder reading): the run starts at the first step
+  that has one; those before are counted in ``start_skipped`` and noted in ``problems``;
+* a later step with neither breaks the chain: always an error naming the step.
+
+Steps the source marks with an input problem (``MotionSteps.problem``: a frozen camera,
+missing frames) are reported as stretches (``input_stretches``), apart from slip: an
+invalid step has no exteroceptive factor and no slip test, so no slip is inferred from it.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ from calibration.rig import Wheels
 from datasets.trajectory import Trajectory
 from fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
 from fusion.smoother import Smoother
-from fusion.steps import InputProblems, MotionSteps, covariances_ok, motion_problem
+from fusion.steps import InputProblems, InputStretch, MotionSteps, covariances_ok, motion_problem
 from fusion.wheels import WheelNoise, WheelOdometry, WheelSteps, scaled_wheel_covariance
 
 Array = npt.NDArray[np.float64]
@@ -65,7 +71,11 @@ class FusionResult:
     the switch-on; within a block they enter down-weighted); ``downweighted_steps``: steps
     whose wheel factor is down-weighted; ``edge_steps``: steps at the start or end of the
     run just outside the wheel readings (the sensors started or stopped a moment apart),
-    with the exteroceptive factor only: expected, so not in ``problems``.
+    with the exteroceptive factor only: expected, so not in ``problems``;
+    ``input_stretches``: stretches of steps the source marked with an input problem
+    (:class:`fusion.steps.InputStretch`); ``start_skipped``: input steps before the first
+    usable one, left out (the trajectory starts at the start of input step
+    ``start_skipped``).
     """
 
     trajectory: Trajectory
@@ -78,6 +88,8 @@ class FusionResult:
     downweighted_steps: int = 0
     edge_steps: int = 0
     config: dict[str, Any] = field(default_factory=dict)
+    input_stretches: list[InputStretch] = field(default_factory=list)
+    start_skipped: int = 0
 
 
 class _RecentSteps:
@@ -207,6 +219,9 @@ class Fuser:
         self._uncovered: list[tuple[str, bool]] = []
         self._wheels_reached = False
         self.edge_steps = 0
+        self.start_skipped = 0
+        self.stretches: list[InputStretch] = []
+        self._stretch: InputStretch | None = None  # the open one
         self._config = {
             "mode": mode,
             "lag_s": lag_s,
@@ -288,9 +303,11 @@ class Fuser:
         c_out: list[Array] = []
         v_out: list[bool] = []
         idx_out: list[int] = []
+        p_out: list[str] = []
         nan3 = np.full(3, np.nan)
         eye = np.eye(3)
         last = self._last_end
+        problems = steps.problems
         fine = np.isfinite(steps.motion).all(axis=1) & covariances_ok(steps.cov)
         t0, t1 = steps.stamp_ns_start, steps.stamp_ns_end
         if (
@@ -332,6 +349,7 @@ class Fuser:
                 m_out.append(nan3)
                 c_out.append(eye)
                 v_out.append(False)
+                p_out.append("")
                 idx_out.append(-1)
             valid = bool(steps.valid[i])
             if valid and not fine[i]:
@@ -347,6 +365,7 @@ class Fuser:
             m_out.append(steps.motion[i])
             c_out.append(steps.cov[i])
             v_out.append(valid)
+            p_out.append(problems[i])
             idx_out.append(k)
             last = b
         self._n_input += len(steps)
@@ -358,6 +377,7 @@ class Fuser:
             np.array(m_out, dtype=float).reshape(-1, 3),
             np.array(c_out, dtype=float).reshape(-1, 3, 3),
             np.array(v_out, dtype=bool),
+            tuple(p_out),
         )
 
     def add_steps(self, steps: MotionSteps) -> None:
@@ -367,12 +387,18 @@ class Fuser:
 
     def _process(self, steps: MotionSteps) -> None:
         block = self._screen(steps)
+        if len(block) == 0:
+            return
+        wheel = self.odometry.steps(block.stamp_ns_start, block.stamp_ns_end)
+        if self.smoother.n_poses == 0:
+            block, wheel = self._start_where_usable(block, wheel)
         n = len(block)
         if n == 0:
             return
-        wheel = self.odometry.steps(block.stamp_ns_start, block.stamp_ns_end)
         base = self.detector.n_steps
         self._note_wheel_coverage(block, wheel, base)
+        if block.problem is not None or self._stretch is not None:
+            self._note_stretches(block, base)
         meas = measure(block, wheel, self.wheels.wheelbase_m, checked=True)
         decisions = self.detector.add(meas)
         if self.smoother.n_poses == 0:
@@ -440,6 +466,49 @@ class Fuser:
         if self._last_end is not None:
             # readings before the newest stamp are no longer needed: memory stays bounded
             self.odometry.forget_before(self._last_end)
+
+    def _start_where_usable(
+        self, block: MotionSteps, wheel: WheelSteps
+    ) -> tuple[MotionSteps, WheelSteps]:
+        """Before the first pose: drop the steps with neither a valid exteroceptive motion
+        nor wheel data (counted, noted); the run starts at the first that has one."""
+        usable = np.flatnonzero(block.valid | wheel.has_data)
+        skip = int(usable[0]) if usable.size else len(block)
+        if skip == 0:
+            return block, wheel
+        index = self._block_index
+        first, last = int(index[0]), int(index[skip - 1])
+        self.start_skipped += skip
+        self.problems.note(
+            "no usable motion at the start",
+            f"steps {first}-{last} ({int(block.stamp_ns_start[0])}-"
+            f"{int(block.stamp_ns_end[skip - 1])} ns): neither a valid exteroceptive motion "
+            "nor wheel data; the run starts after them",
+        )
+        self._block_index = index[skip:]
+        block = block.slice(skip, len(block))
+        return block, self.odometry.steps(block.stamp_ns_start, block.stamp_ns_end)
+
+    def _note_stretches(self, block: MotionSteps, base: int) -> None:
+        """Extend or close the open stretch of steps with one input problem, open new ones."""
+        problems = block.problems
+        for j, problem in enumerate(problems):
+            k = base + j
+            open_ = self._stretch
+            if open_ is not None and (problem != open_.problem or k != open_.last_step + 1):
+                self.stretches.append(open_)
+                open_ = self._stretch = None
+            if not problem:
+                continue
+            valid = int(block.valid[j])
+            end = int(block.stamp_ns_end[j])
+            if open_ is None:
+                start = int(block.stamp_ns_start[j])
+                self._stretch = InputStretch(problem, start, end, k, k, valid)
+            else:
+                self._stretch = InputStretch(
+                    problem, open_.start_ns, end, open_.first_step, k, open_.valid_steps + valid
+                )
 
     def _note_wheel_coverage(self, block: MotionSteps, wheel: WheelSteps, base: int) -> None:
         """Record the steps of ``block`` without wheel data.
@@ -532,9 +601,17 @@ class Fuser:
     def result(self) -> FusionResult:
         """Close open slip intervals and collect the results."""
         self.flush()
+        if self.smoother.n_poses == 0 and self.start_skipped:
+            raise InputError(
+                f"steps 0-{self.start_skipped - 1}: none has a valid exteroceptive motion or "
+                "wheel data; nothing to fuse"
+            )
         if self._uncovered:
             # the run ends here: a trailing run is at the edge if wheels came before it
             self._end_uncovered(at_edge=self._wheels_reached)
+        if self._stretch is not None:
+            self.stretches.append(self._stretch)
+            self._stretch = None
         self.detector.finish()
         intervals = self.detector.intervals()
         table = self.detector.step_table(intervals)
@@ -551,6 +628,8 @@ class Fuser:
             downweighted_steps=self.downweighted_steps,
             edge_steps=self.edge_steps,
             config=dict(self._config),
+            input_stretches=list(self.stretches),
+            start_skipped=self.start_skipped,
         )
 
 

@@ -4,7 +4,9 @@ Files (written atomically: the folder appears complete or not at all):
 
 * ``slip.json``: format tag, the intervals (:meth:`fusion.slip.SlipInterval.to_dict`), a
   per-wheel summary (intervals, time slipping and displacement lost, by kind), input
-  problems and the configuration;
+  problems, the stretches of steps whose exteroceptive input had a problem (a frozen
+  camera, missing frames: :meth:`fusion.steps.InputStretch.to_dict`; no slip is inferred
+  there) and the configuration;
 * ``steps.csv``: one row per step: ``stamp_ns`` (end of the step), ``t_s`` (since the first
   stamp), ``d2`` and ``p_value`` (joint 3-dof test), ``slip_left_m``, ``slip_right_m``,
   ``skid_m``, ``ratio_left``, ``ratio_right``, the windowed statistics ``z2_left``,
@@ -14,7 +16,8 @@ Files (written atomically: the folder appears complete or not at all):
 * ``slip_ratio.png``: slip ratio per wheel and lateral skid ratio over time, intervals
   shaded by kind;
 * ``report.html``: one self-contained page (images embedded as base64) with a summary
-  table, the intervals, the plots and any sections the caller adds
+  table, the intervals, the input problems (when there are any), the plots and any
+  sections the caller adds
   (:meth:`SlipReport.add_section`): the application adds its own trajectory comparisons.
 """
 
@@ -38,6 +41,7 @@ from calibration.atomic import atomic_dir
 from calibration.plain import plain
 from fusion.fuse import FusionResult
 from fusion.slip import SlipInterval
+from fusion.steps import InputStretch
 
 Array = npt.NDArray[np.float64]
 
@@ -182,6 +186,7 @@ class SlipReport:
             "intervals": [iv.to_dict() for iv in r.intervals],
             "summary": wheel_summary(r.intervals),
             "problems": {"counts": dict(r.problems.counts), "examples": list(r.problems.examples)},
+            "input_stretches": [x.to_dict() for x in r.input_stretches],
             "downweighted_steps": r.downweighted_steps,
             "config": plain(self.config, other=str),
         }
@@ -309,7 +314,49 @@ class SlipReport:
         rows.append(["wheel factors down-weighted", self.result.downweighted_steps])
         for reason, count in self.result.problems.counts.items():
             rows.append([f"input problem: {reason}", count])
+        by_problem: dict[str, list[InputStretch]] = {}
+        for x in self.result.input_stretches:
+            by_problem.setdefault(x.problem, []).append(x)
+        for problem, found in by_problem.items():
+            rows.append(
+                [
+                    f"input problem: {problem}",
+                    f"{sum(x.steps for x in found)} steps, "
+                    f"{sum(x.duration_s for x in found):.2f} s in {len(found)} stretch(es)",
+                ]
+            )
         return rows
+
+    def _stretch_section(self, limit: int = 50) -> ReportSection | None:
+        """The stretches of steps with an input problem, or ``None`` without any."""
+        found = self.result.input_stretches
+        if not found:
+            return None
+        t = self.result.steps
+        t0 = int(t["stamp_ns_start"][0]) if t["stamp_ns_start"].size else 0
+        rows: list[list[Any]] = [
+            [
+                f"{(x.start_ns - t0) * 1e-9:.2f}",
+                f"{(x.end_ns - t0) * 1e-9:.2f}",
+                f"{x.duration_s:.2f}",
+                x.steps,
+                x.valid_steps,
+                x.problem,
+            ]
+            for x in found[:limit]
+        ]
+        paragraphs = [
+            "Stretches where the exteroceptive input itself was at fault: no slip is "
+            "inferred there (a step without a valid exteroceptive motion is not tested; the "
+            "wheels carry the estimate). Valid steps: those that still had one (a "
+            "one-camera step, say)."
+        ]
+        if len(found) > limit:
+            paragraphs.append(f"The first {limit} of {len(found)} stretches (all in slip.json).")
+        header = ["start (s)", "end (s)", "duration (s)", "steps", "valid steps", "problem"]
+        return ReportSection(
+            "Input problems (not slip)", paragraphs=paragraphs, tables=[("", header, rows)]
+        )
 
     def _interval_rows(self) -> list[list[Any]]:
         t = self.result.steps
@@ -358,6 +405,7 @@ class SlipReport:
                     )
                 ],
             ),
+            *filter(None, [self._stretch_section()]),
             ReportSection(
                 "Plots",
                 figures=[

@@ -10,7 +10,11 @@ wheels (visiodometry, a scan matcher, ...):
 * ``cov``: 3x3 covariance of the motion in GTSAM's local coordinates of ``motion`` (the
   true motion is ``motion * Exp(delta)`` with ``delta ~ N(0, cov)``), which is the noise model
   a ``BetweenFactorPose2`` expects;
-* ``valid``: whether the source trusts this step (a failed correlation, a dropped frame).
+* ``valid``: whether the source trusts this step (a failed correlation, a dropped frame);
+* ``problem`` (optional): the source's input problem at this step in a few words
+  (``"camera frozen: left"``, ``"camera frames missing"``), ``""`` for none: the fusion
+  reports stretches of steps with the same problem (:class:`InputStretch`) as input
+  problems, apart from slip. A step can be valid and have one (a one-camera step).
 
 Consecutive steps share their stamps (the end of one is the start of the next); each stamp
 is one pose of the graph.
@@ -40,6 +44,7 @@ class MotionStep:
     motion: Array
     cov: Array
     valid: bool = True
+    problem: str = ""
 
     def __post_init__(self) -> None:
         m = np.asarray(self.motion, dtype=float).reshape(-1)
@@ -55,6 +60,7 @@ class MotionStep:
         object.__setattr__(self, "stamp_ns_start", int(self.stamp_ns_start))
         object.__setattr__(self, "stamp_ns_end", int(self.stamp_ns_end))
         object.__setattr__(self, "valid", bool(self.valid))
+        object.__setattr__(self, "problem", str(self.problem))
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,6 +72,7 @@ class MotionSteps:
     motion: Array  # (n, 3)
     cov: Array  # (n, 3, 3)
     valid: BoolArray  # (n,)
+    problem: tuple[str, ...] | None = None  # (n,) or None: no problems
 
     def __post_init__(self) -> None:
         s = np.asarray(self.stamp_ns_start)
@@ -88,6 +95,18 @@ class MotionSteps:
         object.__setattr__(self, "motion", m)
         object.__setattr__(self, "cov", c)
         object.__setattr__(self, "valid", v)
+        if self.problem is not None:
+            problem = tuple(str(x) for x in self.problem)
+            if len(problem) != n:
+                raise InputError(
+                    f"motion steps: expected problem (n,) for {n} steps, got {len(problem)}"
+                )
+            object.__setattr__(self, "problem", problem if any(problem) else None)
+
+    @property
+    def problems(self) -> tuple[str, ...]:
+        """Each step's input problem (``""`` for none)."""
+        return self.problem if self.problem is not None else ("",) * len(self)
 
     def __len__(self) -> int:
         return int(self.stamp_ns_start.shape[0])
@@ -99,6 +118,7 @@ class MotionSteps:
             self.motion[index],
             self.cov[index],
             bool(self.valid[index]),
+            self.problems[index],
         )
 
     def __iter__(self) -> Iterator[MotionStep]:
@@ -113,6 +133,7 @@ class MotionSteps:
             self.motion[start:stop],
             self.cov[start:stop],
             self.valid[start:stop],
+            None if self.problem is None else self.problem[start:stop],
         )
 
     @classmethod
@@ -124,6 +145,7 @@ class MotionSteps:
             np.array([s.motion for s in steps], dtype=float).reshape(-1, 3),
             np.array([s.cov for s in steps], dtype=float).reshape(-1, 3, 3),
             np.array([s.valid for s in steps], dtype=bool),
+            tuple(s.problem for s in steps),
         )
 
 
@@ -163,6 +185,48 @@ def motion_problem(motion: Array, cov: Array) -> str | None:
     if not np.all(np.isfinite(motion)):
         return "motion has NaN or infinite entries"
     return covariance_problem(cov)
+
+
+@dataclass(frozen=True)
+class InputStretch:
+    """Consecutive steps that the exteroceptive source marked with the same input problem
+    (``MotionSteps.problem``): an input problem of the stretch, not slip.
+
+    ``first_step`` and ``last_step`` are step indices of the fused run (as those of
+    :class:`fusion.slip.SlipInterval`), ``start_ns`` the first step's start and ``end_ns``
+    the last's end; ``valid_steps`` how many of them still had a valid exteroceptive
+    motion (a one-camera step, say).
+    """
+
+    problem: str
+    start_ns: int
+    end_ns: int
+    first_step: int
+    last_step: int
+    valid_steps: int = 0
+
+    @property
+    def steps(self) -> int:
+        """Number of steps."""
+        return self.last_step - self.first_step + 1
+
+    @property
+    def duration_s(self) -> float:
+        """Length in seconds."""
+        return (self.end_ns - self.start_ns) * 1e-9
+
+    def to_dict(self) -> dict[str, object]:
+        """Plain values for JSON."""
+        return {
+            "problem": self.problem,
+            "start_ns": self.start_ns,
+            "end_ns": self.end_ns,
+            "duration_s": self.duration_s,
+            "first_step": self.first_step,
+            "last_step": self.last_step,
+            "steps": self.steps,
+            "valid_steps": self.valid_steps,
+        }
 
 
 @dataclass

@@ -280,3 +280,81 @@ def test_sensors_starting_a_moment_apart_is_not_a_problem() -> None:
     assert res.edge_steps == 0 and res.problems.counts["no wheel data"] > 2 * 0.25e9 / period
     with pytest.raises(InputError, match="no wheel readings"):
         _fuse_readings(run, holed, block_steps=4, strict=True)
+
+
+def test_a_run_starts_at_its_first_usable_step() -> None:
+    # issue 12: the first steps with neither a valid motion nor wheel data (a black first
+    # frame before the first encoder reading) refused the run. Now it starts at the first
+    # step that has one, the steps before are counted and noted; the trajectory from there
+    # is as good as ever.
+    run = generate_run(duration_s=6, seed=3, slip=False, invalid_fraction=0.0, drop_fraction=0.0)
+    t = run.samples.stamps_ns
+    st = run.steps
+    keep = t > st.stamp_ns_end[2] + 1  # the encoders start inside step 3
+    steps = _steps_with(run, valid=lambda v: v.__setitem__(slice(0, 3), False))
+    for block in (4, 32):
+        f = Fuser(run.wheels, block_steps=block)
+        f.add_wheel_samples(t[keep], run.samples.left_rad[keep], run.samples.right_rad[keep])
+        for s in steps:
+            f.add_step(s.stamp_ns_start, s.stamp_ns_end, s.motion, s.cov, s.valid)
+        res = f.result()
+        assert res.start_skipped == 3
+        assert res.problems.counts == {"no usable motion at the start": 1}
+        assert res.problems.examples[0].startswith("steps 0-2 (")
+        assert len(res.trajectory) == len(st) - 3 + 1
+        assert res.trajectory.stamps_ns[0] == st.stamp_ns_start[3]
+        truth = se2.between(run.truth_poses[3:4], run.truth_poses[3:])
+        assert ate_rmse(res.trajectory.poses, truth) < 1e-3
+    # with no usable step at all there is nothing to fuse: an error, not an empty result
+    f = Fuser(run.wheels)
+    f.add_steps(steps.slice(0, 3))
+    with pytest.raises(InputError, match="steps 0-2: none has a valid exteroceptive motion"):
+        f.result()
+
+
+def test_input_problems_are_stretches_not_slip() -> None:
+    # A frozen camera's steps measure no motion while the wheels turn: taken as valid they
+    # are slip of both wheels; marked invalid with the problem they are a stretch of input
+    # problems, and no slip is found. A valid step can carry a problem too (one camera).
+    run = generate_run(duration_s=8, seed=2, slip=False, invalid_fraction=0.0, drop_fraction=0.0)
+    s = run.samples
+    frozen = slice(60, 110)  # 2 s
+
+    def still(m: np.ndarray) -> None:
+        m[frozen] = 0.0
+
+    problem = [""] * len(run.steps)
+    problem[frozen] = ["camera frozen: left"] * 50
+    problem[150:160] = ["camera frozen: right"] * 10
+
+    def fuse(valid: bool) -> FusionResult:
+        steps = _steps_with(run, motion=still, valid=lambda v: v.__setitem__(frozen, valid))
+        steps = MotionSteps(
+            steps.stamp_ns_start,
+            steps.stamp_ns_end,
+            steps.motion,
+            steps.cov,
+            steps.valid,
+            tuple(problem),
+        )
+        f = Fuser(run.wheels)
+        f.add_wheel_samples(s.stamps_ns, s.left_rad, s.right_rad)
+        for i in range(0, len(steps), 37):  # stretches across blocks
+            f.add_steps(steps.slice(i, i + 37))
+        return f.result()
+
+    taken = fuse(True)
+    assert any(iv.wheels == ("left", "right") for iv in taken.intervals)
+    res = fuse(False)
+    assert res.intervals == []
+    a, b = res.input_stretches
+    st = run.steps
+    assert (a.problem, a.first_step, a.last_step, a.valid_steps) == (
+        "camera frozen: left",
+        60,
+        109,
+        0,
+    )
+    assert (a.start_ns, a.end_ns) == (st.stamp_ns_start[60], st.stamp_ns_end[109])
+    assert (b.problem, b.steps, b.valid_steps) == ("camera frozen: right", 10, 10)
+    assert ate_rmse(res.trajectory.poses, run.truth_poses) < 2e-3  # the wheels carry 2 s

@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import csv
 import json
+from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from fusion.report import (
     windowed_ratio,
     write_slip_report,
 )
+from fusion.steps import InputStretch
 from fusion.synthetic import generate_run
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -97,6 +99,34 @@ def test_report_folder(tmp_path: Path) -> None:
     assert 'src="http' not in page  # self-contained
     first = page.split("data:image/png;base64,")[1].split('"')[0]
     assert base64.b64decode(first).startswith(PNG)
+
+
+def test_input_problems_are_listed_apart_from_slip() -> None:
+    # stretches whose exteroceptive input was at fault (a frozen camera): in slip.json,
+    # the summary table and a section of their own; a clean run has neither
+    res = _result()
+    assert "input problem" not in SlipReport(res).html(_NO_IMAGES).lower()
+    t0 = int(res.steps["stamp_ns_start"][0])
+    frozen = InputStretch("camera frozen: right", t0 + 2 * 10**9, t0 + 4 * 10**9, 50, 99, 50)
+    report = SlipReport(replace(res, input_stretches=[frozen]))
+    (entry,) = report.slip_json()["input_stretches"]
+    assert entry == {
+        "problem": "camera frozen: right",
+        "start_ns": t0 + 2 * 10**9,
+        "end_ns": t0 + 4 * 10**9,
+        "duration_s": 2.0,
+        "first_step": 50,
+        "last_step": 99,
+        "steps": 50,
+        "valid_steps": 50,
+    }
+    page = report.html(_NO_IMAGES)
+    assert "Input problems (not slip)" in page
+    assert "<td>2.00</td><td>4.00</td><td>2.00</td><td>50</td><td>50</td>" in page
+    assert "input problem: camera frozen: right</td><td>50 steps, 2.00 s in 1 stretch(es)" in page
+
+
+_NO_IMAGES = {"trajectory_slip.png": PNG, "slip_ratio.png": PNG}
 
 
 def test_report_is_replaced_atomically(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
