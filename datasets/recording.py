@@ -157,13 +157,90 @@ class TopicSummary:
     role: str = ""
 
 
+#: A stream the toolkit uses that covers less than this share of the recording's span, or
+#: starts or ends more than ``COVERAGE_EDGE_S`` apart from it, is a problem: data that
+#: stops early (a cut file, a driver that died) would otherwise give a shorter or wrong
+#: result without a word.
+COVERAGE_SHARE = 0.9
+COVERAGE_EDGE_S = 2.0
+
+
+@dataclass(frozen=True)
+class StreamCoverage:
+    """The time span one stream the toolkit uses covers, against the recording's.
+
+    The recording's span runs from the first to the last stamp of the streams used
+    (cameras, wheels, ground truth). ``role`` is ``camera <name>``, ``wheels`` or ``ground
+    truth``; ``start_ns``/``end_ns`` the stream's first and last stamp (0 when empty).
+    """
+
+    role: str
+    topic: str
+    messages: int
+    start_ns: int
+    end_ns: int
+    span_start_ns: int
+    span_end_ns: int
+
+    @property
+    def duration_s(self) -> float:
+        """Time from the stream's first to its last stamp."""
+        return max(self.end_ns - self.start_ns, 0) * 1e-9
+
+    @property
+    def share(self) -> float:
+        """Share of the recording's span the stream covers (1 for a zero-length span)."""
+        span = self.span_end_ns - self.span_start_ns
+        if self.messages == 0:
+            return 0.0
+        return min(max(self.end_ns - self.start_ns, 0) / span, 1.0) if span > 0 else 1.0
+
+    @property
+    def late_s(self) -> float:
+        """How long after the recording's start the stream starts."""
+        return max(self.start_ns - self.span_start_ns, 0) * 1e-9 if self.messages else 0.0
+
+    @property
+    def early_s(self) -> float:
+        """How long before the recording's end the stream ends."""
+        return max(self.span_end_ns - self.end_ns, 0) * 1e-9 if self.messages else 0.0
+
+    @property
+    def problem(self) -> str:
+        """Why the stream covers much less than the recording, or ``""``."""
+        span_s = max(self.span_end_ns - self.span_start_ns, 0) * 1e-9
+        if self.messages == 0:
+            return f"{self.topic} ({self.role}): no messages in a recording of {span_s:.1f} s"
+        late = self.late_s > COVERAGE_EDGE_S
+        early = self.early_s > COVERAGE_EDGE_S
+        if not (late or early or self.share < COVERAGE_SHARE):
+            return ""
+        where = [f"starts {self.late_s:.1f} s after"] if late else []
+        where += [f"ends {self.early_s:.1f} s before"] if early else []
+        return (
+            f"{self.topic} ({self.role}): covers {self.duration_s:.1f} s of the recording's "
+            f"{span_s:.1f} s ({self.share:.0%}"
+            + (f"; {' and '.join(where)} the others" if where else "")
+            + "): its data stops short (a cut file, a stopped driver?)"
+        )
+
+    def format_line(self, width: int) -> str:
+        """One line for ``inspect``: role, topic, span relative to the recording's start."""
+        a = (self.start_ns - self.span_start_ns) * 1e-9 if self.messages else 0.0
+        b = (self.end_ns - self.span_start_ns) * 1e-9 if self.messages else 0.0
+        line = f"  {self.role:<14} {self.topic:<{width}}  {a:8.3f} to {b:8.3f} s  {self.share:4.0%}"
+        return line + ("  (too short)" if self.problem else "")
+
+
 @dataclass(frozen=True)
 class RecordingSummary:
     """What a recording holds and what the toolkit would use from it.
 
     Printed by ``visiodometry inspect`` (``str(summary)``): topics with types, counts,
     rates and stamp problems, the streams chosen for cameras, wheels and ground truth (or
-    why none could be chosen), frame sets, stored rigs, labels, and counted warnings.
+    why none could be chosen) and the time each covers (``coverage``), frame sets, stored
+    rigs, labels, and counted warnings. A stream that covers much less of the recording
+    than the others is one of the ``problems``.
     """
 
     path: str
@@ -185,6 +262,14 @@ class RecordingSummary:
     tape_marks: int
     warnings: WarningCounter
     problems: tuple[str, ...]
+    coverage: tuple[StreamCoverage, ...] = ()
+
+    def coverage_problems(self, roles: Collection[str] | None = None) -> list[str]:
+        """The coverage problems of the streams in ``roles`` (``camera <name>``,
+        ``wheels``, ``ground truth``; default all)."""
+        return [
+            c.problem for c in self.coverage if c.problem and (roles is None or c.role in roles)
+        ]
 
     @property
     def duration_s(self) -> float:
@@ -239,6 +324,15 @@ class RecordingSummary:
             f"{'stored' if self.has_truth_rig else 'none'}; slip labels: {self.labels}; "
             f"tape marks: {self.tape_marks}"
         )
+        if self.coverage:
+            cov = self.coverage[0]
+            span = max(cov.span_end_ns - cov.span_start_ns, 0) * 1e-9
+            out.append(
+                f"coverage:  {span:.3f} s from {format_stamp(cov.span_start_ns)} s "
+                "(times below from there)"
+            )
+            tw = max(len(c.topic) for c in self.coverage)
+            out += [c.format_line(tw) for c in self.coverage]
         out.append("problems:" if self.problems else "problems: none")
         out += [f"  {p}" for p in self.problems]
         out.append("warnings:" if len(self.warnings) else "warnings: none")
@@ -990,6 +1084,8 @@ class Recording:
                 cam_problem = str(err)
                 problems.append(str(err))
         wheel_problem = self._wheel_error or index.wheel_error
+        coverage = self._coverage(index)
+        problems += [c.problem for c in coverage if c.problem]
         all_t = [t for t in index.stamps.values() if t.size]
         start = int(min(t.min() for t in all_t)) if all_t else 0
         end = int(max(t.max() for t in all_t)) if all_t else 0
@@ -1014,6 +1110,33 @@ class Recording:
             tape_marks=0 if meta.tape_marks is None else len(meta.tape_marks),
             warnings=self.warnings,
             problems=tuple(problems),
+            coverage=coverage,
+        )
+
+    def _coverage(self, index: _Index) -> tuple[StreamCoverage, ...]:
+        """The time each stream the toolkit uses covers (:class:`StreamCoverage`)."""
+        used = [(f"camera {n}", t) for n, t in self._cameras.items()]
+        if self._wheel_topic:
+            used.append(("wheels", self._wheel_topic))
+        if self._gt_topic:
+            used.append(("ground truth", self._gt_topic))
+        stamps = [index.stamps.get(t, np.zeros(0, dtype=np.int64)) for _, t in used]
+        filled = [t for t in stamps if t.size]
+        if not filled:
+            return ()
+        lo = int(min(int(t.min()) for t in filled))
+        hi = int(max(int(t.max()) for t in filled))
+        return tuple(
+            StreamCoverage(
+                role,
+                topic,
+                int(t.size),
+                int(t.min()) if t.size else 0,
+                int(t.max()) if t.size else 0,
+                lo,
+                hi,
+            )
+            for (role, topic), t in zip(used, stamps)
         )
 
     @staticmethod

@@ -26,7 +26,7 @@ from datasets import (
     open_recording,
 )
 from datasets import messages as msgs
-from datasets.recording import camera_name_of, detect_format
+from datasets.recording import StreamCoverage, camera_name_of, detect_format
 
 RIG = default_rig()
 T0 = 1_700_000_000_000_000_000
@@ -793,3 +793,41 @@ def test_frames_are_checked_against_the_expected_size(tmp_path: Path, fmt: str) 
         right = plan.expecting({"left": (64, 48), "right": (64, 48)}, "the rig")
         assert len(list(rec.frame_sets(plan=right))) == len(plan)
         assert len(list(rec.set_frames("left", plan=right))) == len(plan)
+
+
+def test_summary_reports_each_streams_coverage(tmp_path: Path) -> None:
+    # issue 12: wheels.csv cut at a line end kept 58 of 644 rows and the summary said
+    # "problems: none". Each stream used has its span and share of the recording's; one
+    # covering under 90 % (or ending over 2 s before the others) is a problem.
+    path = target(tmp_path, "folder")
+    write_run(path, "folder", n=100)  # 4 s of frames, wheels and ground truth
+    with open_recording(path) as rec:
+        summary = rec.summary()
+    assert [c.role for c in summary.coverage] == [
+        "camera left",
+        "camera right",
+        "wheels",
+        "ground truth",
+    ]
+    assert all(c.share > 0.99 and not c.problem for c in summary.coverage)
+    assert summary.coverage_problems() == []
+    wheels = path / "wheels.csv"
+    lines = wheels.read_text().splitlines(keepends=True)
+    wheels.write_text("".join(lines[:41]))  # 40 rows of 200: 0.8 s
+    with open_recording(path) as rec:
+        summary = rec.summary()
+    cov = {c.role: c for c in summary.coverage}["wheels"]
+    assert cov.messages == 40
+    assert cov.share == pytest.approx(0.78 / 3.965, abs=0.01)
+    assert cov.early_s == pytest.approx(3.96 - 0.78, abs=0.01)
+    (problem,) = summary.coverage_problems(["wheels"])
+    assert problem.startswith("wheels.csv (wheels): covers 0.8 s of the recording's 4.0 s (20%")
+    assert summary.coverage_problems(["camera left", "camera right"]) == []
+    text = summary.format_text()
+    assert "problems: none" not in text and problem in text
+    assert "(too short)" in next(x for x in text.splitlines() if x.startswith("  wheels "))
+    # a long run: 97 % covered, but ending 3 s before the others is a problem too; starting
+    # 1 s late is not (drivers start a moment apart)
+    late = StreamCoverage("wheels", "/wheels", 9_000, 10**9, 97 * 10**9, 0, 100 * 10**9)
+    assert "ends 3.0 s before the others" in late.problem
+    assert not StreamCoverage("wheels", "/w", 9_000, 10**9, 100 * 10**9, 0, 100 * 10**9).problem
