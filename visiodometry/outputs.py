@@ -13,7 +13,8 @@ complete or not at all, and an earlier result is replaced only once the new one 
   some), with the paper's percentage heading error, computed from the values the folder's
   files hold (:func:`metrics_json`): what ``visiodometry evaluate trajectory_<method>.tum
   --gt ground_truth.tum`` prints, and for every ATE and RPE the evo command that gives it;
-* ``summary.json``: counts (frame sets, invalid steps and why, bridged steps), timings,
+* ``summary.json``: counts (frame sets, invalid steps and why, bridged steps), warnings
+  (streams that cover much less of the recording than the others), timings,
   problems, the recording's path and the toolkit version;
 * ``config.yaml``: the resolved configuration of the command.
 """
@@ -158,6 +159,7 @@ def summary_json(
         "duration_s": float((s.stamps_ns[-1] - s.stamps_ns[0]) * 1e-9),
         "valid_steps": int(np.count_nonzero(s.valid)),
         "counts": dict(result.counts),
+        "warnings": list(result.warnings),
         "timings_s": dict(result.timings_s),
     }
     if result.fusion is not None:

@@ -40,8 +40,12 @@ from datasets.model import Frame, PoseSeries
 from datasets.recording import FramePlan, Recording, RecordingSummary
 from fusion.metrics import TrajectoryMetrics, trajectory_metrics
 from fusion.steps import MotionSteps
-from visiodometry.motion import robot_motion_batch, solve_vis_motion_batch
-from visiodometry.shifts import WINDOWS, ShiftEstimate, ShiftTracker
+from visiodometry.motion import (
+    robot_motion_batch,
+    solve_one_camera_batch,
+    solve_vis_motion_batch,
+)
+from visiodometry.shifts import FROZEN, WINDOWS, ShiftEstimate, ShiftTracker
 
 if TYPE_CHECKING:  # fusion.fuse imports gtsam: loaded once the trackers are running
     from fusion.fuse import Fuser, FusionResult
@@ -83,6 +87,12 @@ class PipelineOptions:
         (most accurate) or ``fixed`` (fastest).
     block_steps
         Steps solved and fused together (vectorised); memory is bounded by it.
+    one_camera_steps
+        Where only one camera has a valid shift (the other frozen, say) and the wheels
+        have data, give the fusion a one-camera step: the camera's shift fixes the motion
+        of its ground point, the wheels' rotation is the linearisation point, and the
+        step says nothing of the rotation (:func:`visiodometry.motion.solve_one_camera_batch`).
+        The visiodometry-only trajectory does not use them (their rotation is the wheels').
     calibration_uncertainty
         Add the rig's stated calibration uncertainty (its ``uncertainty`` 1-sigma values of
         the cameras and of ``T_robot_vis``) to the fused covariances, propagated through
@@ -91,6 +101,11 @@ class PipelineOptions:
         covariances cannot express; without this the fused covariances of a calibrated rig
         are too small over long runs. Not with absolute factors (``absolute``), which pin
         that drift.
+    strict
+        A stream the run uses (its cameras, the wheels when fusing, the ground truth) that
+        covers much less of the recording than the others
+        (:attr:`datasets.recording.StreamCoverage.problem`) is an error before anything
+        is tracked; otherwise a warning on stderr, kept in :attr:`PipelineResult.warnings`.
     progress
         Progress bar on stderr.
     """
@@ -103,7 +118,9 @@ class PipelineOptions:
     threads: int = 2
     windows: str = "aligned"
     block_steps: int = 128
+    one_camera_steps: bool = True
     calibration_uncertainty: bool = True
+    strict: bool = False
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -135,7 +152,9 @@ class Steps:
 
     Step ``k`` goes from ``stamps_ns[k]`` to ``stamps_ns[k + 1]``. Shift arrays have a camera
     axis in the rig's camera order. ``robot_motion``/``robot_cov`` are NaN where
-    ``valid`` is False; ``reason`` says why.
+    ``valid`` is False; ``reason`` says why (``camera frozen: <cameras> ...`` where a
+    camera repeated its image). ``one_camera`` marks invalid steps the fusion got a
+    one-camera step for (:attr:`PipelineOptions.one_camera_steps`).
     """
 
     stamps_ns: IntArray
@@ -153,9 +172,17 @@ class Steps:
     valid: BoolArray  # (n,)
     reason: list[str]
     skipped_frames: IntArray  # (n,) camera periods missing inside the step
+    one_camera: BoolArray  # (n,)
 
     def __len__(self) -> int:
         return int(self.valid.size)
+
+    def since(self, first: int) -> Steps:
+        """Steps ``first`` onwards (stamps ``first`` onwards)."""
+        out: dict[str, Any] = {}
+        for name, value in vars(self).items():
+            out[name] = value[first:]
+        return Steps(**out)
 
 
 @dataclass
@@ -170,6 +197,7 @@ class PipelineResult:
     fusion: FusionResult | None
     counts: dict[str, int]
     timings_s: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def stamps_ns(self) -> IntArray:
@@ -467,6 +495,7 @@ def run_pipeline(
     summary = recording.summary()
     # a ground-truth topic that cannot be chosen fails now, not after tracking the whole run
     _ = recording.ground_truth_topic
+    warnings = _coverage_warnings(summary, names, opts)
     period_s = _frame_period_s(summary, recording.camera_topics[names[0]])
     bound = max_shift_px(rig, period_s, opts.max_speed_m_s)
 
@@ -534,21 +563,29 @@ def run_pipeline(
         valid=cols.get("valid", (), bool),
         reason=reasons,
         skipped_frames=cols.get("skipped", (), np.int64),
+        one_camera=cols.get("one_camera", (), bool),
     )
     if len(steps) != last:
         raise RuntimeError(f"pipeline: {len(steps)} steps for {len(plan)} frame sets")
 
-    truth = _truth_at(recording.ground_truth, steps.stamps_ns)
-    start = truth[0] if truth is not None else np.zeros(3)
-    poses: dict[str, Array] = {"vis": _integrate_vis(start, steps, counts)}
-    covs: dict[str, Array] = {}
     fused: FusionResult | None = None
     if fuser is not None:
         if absolute is not None:
             absolute(fuser)
         fused = fuser.result()
+        if fused.start_skipped:
+            # the run starts where it can: every trajectory from the first usable step
+            steps = steps.since(fused.start_skipped)
+            counts["steps before the start (no usable motion)"] = fused.start_skipped
         if fused.edge_steps:
             counts["steps before the first or after the last wheel reading"] = fused.edge_steps
+        for stretch in fused.input_stretches:
+            counts[f"steps with input problem: {stretch.problem}"] += stretch.steps
+    truth = _truth_at(recording.ground_truth, steps.stamps_ns)
+    start = truth[0] if truth is not None else np.zeros(3)
+    poses: dict[str, Array] = {"vis": _integrate_vis(start, steps, counts)}
+    covs: dict[str, Array] = {}
+    if fused is not None:
         poses["wheels"] = _integrate_wheels(start, fused.wheel_motion)
         poses["fused"] = _rebase(start, fused.trajectory.poses)
         if fused.trajectory.cov is not None:
@@ -575,7 +612,27 @@ def run_pipeline(
         fusion=fused,
         counts=dict(counts),
         timings_s={"tracking": t_tracked - t_start, "total": t_end - t_start},
+        warnings=warnings,
     )
+
+
+def _coverage_warnings(
+    summary: RecordingSummary, names: list[str], opts: PipelineOptions
+) -> list[str]:
+    """The coverage problems of the streams the run uses: an error with ``opts.strict``,
+    else printed on stderr (one line each) and returned."""
+    roles = [f"camera {n}" for n in names] + ["ground truth"]
+    if opts.fuse:
+        roles.append("wheels")
+    found = summary.coverage_problems(roles)
+    if found and opts.strict:
+        raise InputError(
+            f"{summary.path}: {found[0]} ({option_name('strict')}: a stream that covers much "
+            "less of the recording than the others is an error)"
+        )
+    for w in found:
+        print(f"visiodometry: warning: {summary.path}: {w}", file=sys.stderr)
+    return [f"{summary.path}: {w}" for w in found]
 
 
 def _fuser(recording: Recording, rig: Rig, opts: PipelineOptions) -> Fuser | None:
@@ -624,20 +681,29 @@ def _solve_steps(
     rig_std = np.hypot(batch.rigidity_std_m, opts.rigidity_rel * motion_m)
     bad_rigid = ok & np.isfinite(rig_res) & (np.abs(rig_res) > opts.rigidity_sigma * rig_std)
     names = [c.name for c in rig.cameras]
+    n = k1 - k0
+    frozen = np.zeros((n, len(names)), dtype=bool)
     why = []
-    for j in range(k1 - k0):
+    for j in range(n):
+        cam_reasons = {
+            c: est.reason[(k0 + j + 1, c)]
+            for c in range(len(names))
+            if (k0 + j + 1, c) in est.reason
+        }
+        for c, r in cam_reasons.items():
+            frozen[j, c] = r.startswith(FROZEN)
         if bad_rigid[j]:
             ok[j] = False
             why.append(
                 f"rigidity: camera points moved {abs(rig_res[j]) * 1e6:.1f} um apart "
                 f"({abs(rig_res[j]) / rig_std[j]:.0f} sigma)"
             )
+        elif not ok[j] and frozen[j].any():
+            which = ", ".join(names[c] for c in np.flatnonzero(frozen[j]))
+            detail = cam_reasons[int(np.flatnonzero(frozen[j])[0])][len(FROZEN) + 2 :]
+            why.append(f"{FROZEN}: {which} ({detail})")
         elif not ok[j]:
-            cams = [
-                f"{names[c]}: {est.reason[(k0 + j + 1, c)]}"
-                for c in range(len(names))
-                if (k0 + j + 1, c) in est.reason
-            ]
+            cams = [f"{names[c]}: {r}" for c, r in sorted(cam_reasons.items())]
             why.append(cams[0] if cams else batch.reason[j] or "not solvable")
         else:
             why.append("")
@@ -647,6 +713,32 @@ def _solve_steps(
             counts["invalid: " + r.split(":")[0]] += 1
     motion = np.where(ok[:, None], motion, np.nan)
     mcov = np.where(ok[:, None, None], mcov, np.nan)
+    # what the fusion gets: the steps solved, and one-camera steps where only one camera
+    # has a valid shift and the wheels give the rotation
+    fuse_ok = ok.copy()
+    fuse_motion = np.where(ok[:, None], motion, 0.0)
+    fuse_cov = np.where(ok[:, None, None], mcov, np.eye(3))
+    one_camera = np.zeros(n, dtype=bool)
+    single = ~ok & ~bad_rigid & (valid.sum(axis=1) == 1)
+    if fuser is not None and opts.one_camera_steps and single.any():
+        js = np.flatnonzero(single)
+        wheel = fuser.odometry.steps(stamps[k0 + js], stamps[k0 + js + 1])
+        js = js[wheel.has_data]
+        if js.size:
+            cam = np.argmax(valid[js], axis=1)
+            one = solve_one_camera_batch(
+                rig,
+                cam,
+                shift[js, cam],
+                cov[js, cam],
+                wheel.motion[wheel.has_data, 2],
+                points_px=point[js, cam],
+            )
+            m1, c1 = robot_motion_batch(rig, one)
+            use = js[one.valid]
+            fuse_motion[use], fuse_cov[use] = m1[one.valid], c1[one.valid]
+            fuse_ok[use] = one_camera[use] = True
+            counts["one-camera steps fused"] += int(use.size)
     cols.add(
         shift_px=shift,
         shift_cov_px2=cov,
@@ -661,13 +753,22 @@ def _solve_steps(
         rigidity_std_m=rig_std,
         valid=ok,
         skipped=skipped[sl],
+        one_camera=one_camera,
     )
     reasons.extend(why)
     if fuser is not None:
-        safe_cov = np.where(ok[:, None, None], mcov, np.eye(3))
-        safe_motion = np.where(ok[:, None], motion, 0.0)
+        problem = tuple(
+            f"{FROZEN}: " + ", ".join(names[c] for c in np.flatnonzero(frozen[j]))
+            if frozen[j].any()
+            else "camera frames missing"
+            if skipped[k0 + 1 + j]
+            else ""
+            for j in range(n)
+        )
         fuser.add_steps(
-            MotionSteps(stamps[k0:k1], stamps[k0 + 1 : k1 + 1], safe_motion, safe_cov, ok)
+            MotionSteps(
+                stamps[k0:k1], stamps[k0 + 1 : k1 + 1], fuse_motion, fuse_cov, fuse_ok, problem
+            )
         )
 
 

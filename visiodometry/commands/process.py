@@ -65,6 +65,12 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
             action="store_true",
             help="the run ended where it started: add that constraint to the graph",
         )
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help="fail (exit 1) instead of warning when a stream the run uses (a camera, the "
+        "wheels, the ground truth) covers much less of the recording than the others",
+    )
     add_quiet_argument(parser)
 
 
@@ -91,6 +97,7 @@ def run_process(args: argparse.Namespace, verb: str) -> int:
         threads=args.threads,
         windows=args.windows,
         calibration_uncertainty=bool(getattr(args, "calibration_uncertainty", True)),
+        strict=bool(args.strict),
         progress=not args.quiet,
     )
     with open_from_args(args, rig=rig) as rec:
@@ -162,6 +169,22 @@ def _print_outcome(result: Any, verb: str, path: Any) -> None:
         f"{n_bad} without a visiodometry estimate"
         + (f"; {len(result.fusion.intervals)} slip interval(s)" if result.fusion else "")
     )
+    invalid = {
+        k[len("invalid: ") :]: v for k, v in result.counts.items() if k.startswith("invalid: ")
+    }
+    if invalid:
+        print("  without an estimate: " + ", ".join(f"{k} {v}" for k, v in invalid.items()))
+    if result.fusion is not None:
+        for x in result.fusion.input_stretches:
+            print(
+                f"  input problem: {x.problem} for {x.steps} step(s), {x.duration_s:.2f} s "
+                f"from t={x.start_ns * 1e-9:.3f} s (no slip inferred there)"
+            )
+    if result.counts.get("steps before the start (no usable motion)"):
+        print(
+            f"  the run starts after {result.counts['steps before the start (no usable motion)']}"
+            " step(s) with neither a visiodometry estimate nor wheel data"
+        )
     for name, m in result.metrics().items():
         print(
             f"  {name:<7} heading error {m.heading_error_pct:6.3f} % of "
