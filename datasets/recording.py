@@ -28,7 +28,7 @@ import math
 import os
 import re
 from collections.abc import Collection, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -158,13 +158,90 @@ class TopicSummary:
     role: str = ""
 
 
+#: A stream the toolkit uses that covers less than this share of the recording's span, or
+#: starts or ends more than ``COVERAGE_EDGE_S`` apart from it, is a problem: data that
+#: stops early (a cut file, a driver that died) would otherwise give a shorter or wrong
+#: result without a word.
+COVERAGE_SHARE = 0.9
+COVERAGE_EDGE_S = 2.0
+
+
+@dataclass(frozen=True)
+class StreamCoverage:
+    """The time span one stream the toolkit uses covers, against the recording's.
+
+    The recording's span runs from the first to the last stamp of the streams used
+    (cameras, wheels, ground truth). ``role`` is ``camera <name>``, ``wheels`` or ``ground
+    truth``; ``start_ns``/``end_ns`` the stream's first and last stamp (0 when empty).
+    """
+
+    role: str
+    topic: str
+    messages: int
+    start_ns: int
+    end_ns: int
+    span_start_ns: int
+    span_end_ns: int
+
+    @property
+    def duration_s(self) -> float:
+        """Time from the stream's first to its last stamp."""
+        return max(self.end_ns - self.start_ns, 0) * 1e-9
+
+    @property
+    def share(self) -> float:
+        """Share of the recording's span the stream covers (1 for a zero-length span)."""
+        span = self.span_end_ns - self.span_start_ns
+        if self.messages == 0:
+            return 0.0
+        return min(max(self.end_ns - self.start_ns, 0) / span, 1.0) if span > 0 else 1.0
+
+    @property
+    def late_s(self) -> float:
+        """How long after the recording's start the stream starts."""
+        return max(self.start_ns - self.span_start_ns, 0) * 1e-9 if self.messages else 0.0
+
+    @property
+    def early_s(self) -> float:
+        """How long before the recording's end the stream ends."""
+        return max(self.span_end_ns - self.end_ns, 0) * 1e-9 if self.messages else 0.0
+
+    @property
+    def problem(self) -> str:
+        """Why the stream covers much less than the recording, or ``""``."""
+        span_s = max(self.span_end_ns - self.span_start_ns, 0) * 1e-9
+        if self.messages == 0:
+            return f"{self.topic} ({self.role}): no messages in a recording of {span_s:.1f} s"
+        late = self.late_s > COVERAGE_EDGE_S
+        early = self.early_s > COVERAGE_EDGE_S
+        if not (late or early or self.share < COVERAGE_SHARE):
+            return ""
+        where = [f"starts {self.late_s:.1f} s after"] if late else []
+        where += [f"ends {self.early_s:.1f} s before"] if early else []
+        return (
+            f"{self.topic} ({self.role}): covers {self.duration_s:.1f} s of the recording's "
+            f"{span_s:.1f} s ({self.share:.0%}"
+            + (f"; {' and '.join(where)} the others" if where else "")
+            + "): its data stops short (a cut file, a stopped driver?)"
+        )
+
+    def format_line(self, width: int) -> str:
+        """One line for ``inspect``: role, topic, span relative to the recording's start."""
+        a = (self.start_ns - self.span_start_ns) * 1e-9 if self.messages else 0.0
+        b = (self.end_ns - self.span_start_ns) * 1e-9 if self.messages else 0.0
+        line = f"  {self.role:<14} {self.topic:<{width}}  {a:8.3f} to {b:8.3f} s  {self.share:4.0%}"
+        return line + ("  (too short)" if self.problem else "")
+
+
 @dataclass(frozen=True)
 class RecordingSummary:
     """What a recording holds and what the toolkit would use from it.
 
     Printed by ``visiodometry inspect`` (``str(summary)``): topics with types, counts,
     rates and stamp problems, the streams chosen for cameras, wheels and ground truth (or
-    why none could be chosen), frame sets, stored rigs, labels, and counted warnings.
+    why none could be chosen) and the time each covers (``coverage``), frame sets, stored
+    rigs, labels, and counted warnings. A stream that covers much less of the recording
+    than the others is one of the ``problems``.
     """
 
     path: str
@@ -186,6 +263,14 @@ class RecordingSummary:
     tape_marks: int
     warnings: WarningCounter
     problems: tuple[str, ...]
+    coverage: tuple[StreamCoverage, ...] = ()
+
+    def coverage_problems(self, roles: Collection[str] | None = None) -> list[str]:
+        """The coverage problems of the streams in ``roles`` (``camera <name>``,
+        ``wheels``, ``ground truth``; default all)."""
+        return [
+            c.problem for c in self.coverage if c.problem and (roles is None or c.role in roles)
+        ]
 
     @property
     def duration_s(self) -> float:
@@ -240,6 +325,15 @@ class RecordingSummary:
             f"{'stored' if self.has_truth_rig else 'none'}; slip labels: {self.labels}; "
             f"tape marks: {self.tape_marks}"
         )
+        if self.coverage:
+            cov = self.coverage[0]
+            span = max(cov.span_end_ns - cov.span_start_ns, 0) * 1e-9
+            out.append(
+                f"coverage:  {span:.3f} s from {format_stamp(cov.span_start_ns)} s "
+                "(times below from there)"
+            )
+            tw = max(len(c.topic) for c in self.coverage)
+            out += [c.format_line(tw) for c in self.coverage]
         out.append("problems:" if self.problems else "problems: none")
         out += [f"  {p}" for p in self.problems]
         out.append("warnings:" if len(self.warnings) else "warnings: none")
@@ -302,6 +396,11 @@ class FramePlan:
     by :meth:`Recording.frame_plan`; another process can iterate its camera's part with
     :meth:`Recording.set_frames` without computing it again, and where ``locations`` says
     where the frames are stored (bags read directly), without reading anything but them.
+
+    ``sizes_px`` (one ``(width, height)`` or ``None`` per camera; empty for none) are the
+    frame sizes a consumer expects, say from its rig (:meth:`expecting`): the first frame
+    of each camera read with this plan is checked against them, an error naming
+    ``size_source`` where it differs.
     """
 
     cameras: tuple[str, ...]
@@ -310,9 +409,36 @@ class FramePlan:
     period_ns: int
     tolerance_ns: int
     locations: FrameLocations | None = None
+    sizes_px: tuple[tuple[int, int] | None, ...] = ()
+    size_source: str = ""
 
     def __len__(self) -> int:
         return int(self.set_stamps.size)
+
+    def expecting(self, sizes_px: Mapping[str, tuple[int, int]], source: str) -> FramePlan:
+        """This plan, with the frames of each camera of ``sizes_px`` expected to be
+        ``(width, height)`` pixels; ``source`` says who expects it in the error message
+        (``"the rig (--rig rig.yaml)"``)."""
+        sizes = tuple(
+            (int(sizes_px[c][0]), int(sizes_px[c][1])) if c in sizes_px else None
+            for c in self.cameras
+        )
+        return replace(self, sizes_px=sizes, size_source=source)
+
+    def check_size(self, camera: int, frame: Frame, where: object) -> None:
+        """A :class:`DataError` if camera ``camera``'s frame is not the size expected
+        (:meth:`expecting`); ``where`` names the frame (file, topic, message, stamp)."""
+        want = self.sizes_px[camera] if camera < len(self.sizes_px) else None
+        if want is None:
+            return
+        h, w = int(frame.shape[0]), int(frame.shape[1])
+        if (w, h) != want:
+            raise DataError(
+                f"{where}: camera {self.cameras[camera]!r} gives {w}x{h} px frames, but "
+                f"{self.size_source or 'the rig'} says {want[0]}x{want[1]} px (its width_px, "
+                "height_px): the rig does not belong to these images (a different camera "
+                "mode or resolution); give the rig calibrated for them"
+            )
 
     def skipped(self) -> npt.NDArray[np.int64]:
         """Camera periods missing before each set (0 for consecutive frames; 0 first)."""
@@ -714,7 +840,7 @@ class Recording:
         self._plan = _Plan(set_stamps, members, member_stamps, period, tol, member_messages)
         return self._plan
 
-    def frame_sets(self) -> Iterator[FrameSet]:
+    def frame_sets(self, *, plan: FramePlan | None = None) -> Iterator[FrameSet]:
         """Time-ordered synchronised frame sets (one frame per camera) with wheel samples.
 
         Frames of different cameras are matched by stamp within the sync tolerance (a
@@ -724,10 +850,15 @@ class Recording:
         is yielded. If the wheel topic or joints could not be chosen, the sets carry no
         wheel samples (``wheels not used`` warning; :attr:`wheels` raises the reason).
 
+        ``plan``, this recording's :meth:`frame_plan`, may say what frame sizes to expect
+        (:meth:`FramePlan.expecting`); each camera's first frame is checked against them.
+        A frame whose size differs from its camera's first is always an error.
+
         A recording is read by one thread at a time: iterate here and hand the frames to
         worker threads.
         """
-        plan = self._ensure_plan()
+        expect = plan
+        sync = self._ensure_plan()
         names = self.camera_names
         index = self._ensure_index()
         unresolved = self._wheel_error or index.wheel_error
@@ -737,9 +868,9 @@ class Recording:
             wheels = None
         else:
             wheels = self.wheels
-        n_sets = plan.set_stamps.size
+        n_sets = sync.set_stamps.size
         buffer: dict[int, dict[int, tuple[int, Any]]] = {}
-        filled = [dict(m) for m in plan.members]
+        filled = [dict(m) for m in sync.members]
         next_pos = 0
         shapes: dict[int, tuple[tuple[int, ...], str | _Where]] = {}
         prev_stamp: int | None = None
@@ -753,20 +884,20 @@ class Recording:
                 frames = []
                 for c in range(len(names)):
                     mi, pl = parts[c]
-                    st = int(plan.member_stamps[next_pos, c])
+                    st = int(sync.member_stamps[next_pos, c])
                     where = _Where(self.path, self._cameras[names[c]], mi, st)
                     frame = self._decode(names[c], pl, where)
-                    self._check_shape(shapes, c, frame, where)
+                    self._check_shape(shapes, c, frame, where, expect)
                     frames.append(frame)
-                stamp_ns = int(plan.set_stamps[next_pos])
+                stamp_ns = int(sync.set_stamps[next_pos])
                 skipped = 0
-                if prev_stamp is not None and plan.period_ns > 0:
-                    skipped = max(round((stamp_ns - prev_stamp) / plan.period_ns) - 1, 0)
+                if prev_stamp is not None and sync.period_ns > 0:
+                    skipped = max(round((stamp_ns - prev_stamp) / sync.period_ns) - 1, 0)
                 yield FrameSet(
                     index=next_pos,
                     stamp_ns=stamp_ns,
                     cameras=names,
-                    stamps_ns=tuple(int(v) for v in plan.member_stamps[next_pos]),
+                    stamps_ns=tuple(int(v) for v in sync.member_stamps[next_pos]),
                     frames=tuple(frames),
                     wheels=None if wheels is None else wheels.between(prev_stamp, stamp_ns),
                     skipped=skipped,
@@ -776,7 +907,7 @@ class Recording:
         if next_pos < n_sets:
             raise DataError(
                 f"{self.path}: frame set {next_pos} of {n_sets} "
-                f"(t={_secs(int(plan.set_stamps[next_pos]))}) "
+                f"(t={_secs(int(sync.set_stamps[next_pos]))}) "
                 "could not be read back: the file changed or its messages are out of order"
             )
 
@@ -830,7 +961,7 @@ class Recording:
             for k, (stamp, payload) in enumerate(zip(stamps, located)):
                 where = _Where(self.path, topic, payload.message, stamp)
                 frame = self._decode(camera, payload, where)
-                self._check_shape(shapes, 0, frame, where)
+                self._check_shape(shapes, 0, frame, where, plan, ci)
                 yield k, stamp, frame
             return
         members = {int(t): k for k, t in enumerate(plan.member_stamps[:, ci])}
@@ -840,7 +971,7 @@ class Recording:
                 continue
             where = _Where(self.path, topic, msg_i, stamp)
             frame = self._decode(camera, payload, where)
-            self._check_shape(shapes, 0, frame, where)
+            self._check_shape(shapes, 0, frame, where, plan, ci)
             yield pos, stamp, frame
         if members:
             first = min(members.values())
@@ -856,9 +987,16 @@ class Recording:
         camera: int,
         frame: Frame,
         where: str | _Where,
+        plan: FramePlan | None = None,
+        plan_camera: int | None = None,
     ) -> None:
+        """The frame's size against its camera's first frame's, and the first against
+        ``plan``'s expected sizes (camera ``plan_camera`` of the plan, default ``camera``):
+        an error naming the frame (file, topic, message index and stamp)."""
         first = shapes.get(camera)
         if first is None:
+            if plan is not None:
+                plan.check_size(camera if plan_camera is None else plan_camera, frame, where)
             shapes[camera] = (frame.shape, where)
         elif frame.shape != first[0]:
             raise DataError(
@@ -947,6 +1085,8 @@ class Recording:
                 cam_problem = str(err)
                 problems.append(str(err))
         wheel_problem = self._wheel_error or index.wheel_error
+        coverage = self._coverage(index)
+        problems += [c.problem for c in coverage if c.problem]
         all_t = [t for t in index.stamps.values() if t.size]
         start = int(min(t.min() for t in all_t)) if all_t else 0
         end = int(max(t.max() for t in all_t)) if all_t else 0
@@ -971,6 +1111,33 @@ class Recording:
             tape_marks=0 if meta.tape_marks is None else len(meta.tape_marks),
             warnings=self.warnings,
             problems=tuple(problems),
+            coverage=coverage,
+        )
+
+    def _coverage(self, index: _Index) -> tuple[StreamCoverage, ...]:
+        """The time each stream the toolkit uses covers (:class:`StreamCoverage`)."""
+        used = [(f"camera {n}", t) for n, t in self._cameras.items()]
+        if self._wheel_topic:
+            used.append(("wheels", self._wheel_topic))
+        if self._gt_topic:
+            used.append(("ground truth", self._gt_topic))
+        stamps = [index.stamps.get(t, np.zeros(0, dtype=np.int64)) for _, t in used]
+        filled = [t for t in stamps if t.size]
+        if not filled:
+            return ()
+        lo = int(min(int(t.min()) for t in filled))
+        hi = int(max(int(t.max()) for t in filled))
+        return tuple(
+            StreamCoverage(
+                role,
+                topic,
+                int(t.size),
+                int(t.min()) if t.size else 0,
+                int(t.max()) if t.size else 0,
+                lo,
+                hi,
+            )
+            for (role, topic), t in zip(used, stamps)
         )
 
     @staticmethod
