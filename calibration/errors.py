@@ -36,6 +36,16 @@ class InputError(VisiodometryError, ValueError):
     """An array handed to an algorithm has the wrong shape, type or non-finite values."""
 
 
+class OutputError(VisiodometryError):
+    """An output cannot go where it was asked to: the path holds something else, is an input
+    of the run, the working directory or one of its parents, or another run is writing it."""
+
+
+class WorkerError(VisiodometryError):
+    """A helper process of a run (a camera's shift tracker) ended before its work was done:
+    killed, or out of memory."""
+
+
 class CalibrationWarning(UserWarning):
     """Calibration went ahead, but some data was weak, excluded or not observable.
 

@@ -89,6 +89,10 @@ def calibrated_rig(
     )
 
 
+#: First line of :func:`dump_ros_diff_drive`'s files (how an earlier one is recognised).
+ROS_DIFF_DRIVE_HEADER = "# wheel geometry from visiodometry's joint calibration (metres)\n"
+
+
 def ros_diff_drive_parameters(wheels: Wheels) -> dict[str, float]:
     """The wheels as ROS ``diff_drive_controller`` parameters.
 
@@ -117,8 +121,7 @@ def dump_ros_diff_drive(
 
     params: Mapping[str, Any] = ros_diff_drive_parameters(wheels)
     body = {controller: {"ros__parameters": dict(params)} if ros2 else dict(params)}
-    header = "# wheel geometry from visiodometry's joint calibration (metres)\n"
-    return header + yaml.safe_dump(body, sort_keys=False)
+    return ROS_DIFF_DRIVE_HEADER + yaml.safe_dump(body, sort_keys=False)
 
 
 def save_ros_diff_drive(
