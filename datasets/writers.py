@@ -3,6 +3,11 @@
 Messages go to disk as they are written (nothing but the current chunk is held in memory),
 under a temporary name next to the target; :meth:`RecordingWriter.close` moves the result
 into place, so an interrupted run never leaves a half-written recording where a good one was.
+The target is claimed when the writer opens (:func:`calibration.atomic.claim_output`, whose
+rules say what may never be replaced): an existing path is replaced only with
+``overwrite``, even an earlier recording of this writer (recordings are the inputs of other
+runs and slow to make again). A recording folder carries the marker
+``.visiodometry-output.json``; a rosbag1 file is recognised by its metadata topic.
 
 Topic conventions (what the simulator writes and the readers detect)::
 
@@ -20,8 +25,6 @@ bag (log) time of each message may be later, as on a real robot, and defaults to
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
@@ -33,7 +36,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
-from calibration.errors import option_name
+from calibration.atomic import OutputKind, claim_output
 from calibration.rig import Rig
 from datasets import messages as msgs
 from datasets.errors import DataError
@@ -56,32 +59,26 @@ def camera_topic(camera: str, image_format: str = "raw") -> str:
     return base if image_format == "raw" else base + "/compressed"
 
 
-class _Staging:
-    """A temporary folder next to ``target`` holding ``<tmp>/<target.name>`` until commit."""
+def _bag_written_here(path: Path) -> bool:
+    """Whether the rosbag1 file ``path`` was written by :class:`RecordingWriter`."""
+    from rosbags.rosbag1 import Reader as Reader1
 
-    def __init__(self, target: Path, *, overwrite: bool) -> None:
-        if target.exists() and not overwrite:
-            raise DataError(
-                f"{target}: already exists; choose another path, remove it, or replace it "
-                f"with {option_name('overwrite', 'overwrite=True')}"
-            )
-        target.parent.mkdir(parents=True, exist_ok=True)
-        self.target = target
-        self.tmpdir = Path(
-            tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        )
-        self.path = self.tmpdir / target.name
+    with Reader1(path) as reader:
+        return any(c.topic == METADATA_TOPIC for c in reader.connections)
 
-    def commit(self) -> None:
-        old = None
-        if self.target.exists() or self.target.is_symlink():
-            old = self.tmpdir / (self.target.name + ".old")
-            os.replace(self.target, old)
-        os.replace(self.path, self.target)
-        shutil.rmtree(self.tmpdir, ignore_errors=True)
 
-    def discard(self) -> None:
-        shutil.rmtree(self.tmpdir, ignore_errors=True)
+#: A recording folder (rosbag2 or plain) written by :class:`RecordingWriter`.
+RECORDING_FOLDER = OutputKind(
+    "recording", "a recording written by this toolkit", folder=True, replace_own=False
+)
+#: A rosbag1 file written by :class:`RecordingWriter`.
+RECORDING_BAG = OutputKind(
+    "recording",
+    "a rosbag1 recording written by this toolkit",
+    folder=False,
+    recognise=_bag_written_here,
+    replace_own=False,
+)
 
 
 class RecordingWriter:
@@ -106,7 +103,9 @@ class RecordingWriter:
     rig, truth_rig
         Stored with the recording (the rig to process it with; the simulator's true rig).
     overwrite
-        Replace an existing target (atomically, at :meth:`close`).
+        Replace an existing target (atomically, at :meth:`close`) as far as
+        :func:`calibration.atomic.claim_output` allows: never a folder with a rosbag1 file, a
+        file with a folder, the working directory or a folder holding it.
 
     Use as a context manager: on an exception the partial output is removed.
     :attr:`metadata` may be completed (labels, notes, survey, extra) until :meth:`close`.
@@ -153,7 +152,9 @@ class RecordingWriter:
             rig=rig,
             truth_rig=truth_rig,
         )
-        self._stage = _Staging(self.path, overwrite=overwrite)
+        self._stage = claim_output(
+            self.path, RECORDING_BAG if format == "bag1" else RECORDING_FOLDER, overwrite=overwrite
+        )
         self._closed = False
         self._max_log_ns = 0
         self.counts: dict[str, int] = {}
@@ -161,9 +162,9 @@ class RecordingWriter:
             if format == "folder":
                 from datasets.folder import FolderWriter
 
-                self._backend: _Backend = FolderWriter(self._stage.path, self.metadata)
+                self._backend: _Backend = FolderWriter(self._stage.staging, self.metadata)
             else:
-                self._backend = _BagWriter(self._stage.path, format, self.metadata, image_format)
+                self._backend = _BagWriter(self._stage.staging, format, self.metadata, image_format)
         except BaseException:
             self._stage.discard()
             raise

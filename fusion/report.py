@@ -1,6 +1,7 @@
 """The slip report: an output folder a person or a program can read.
 
-Files (written atomically: the folder appears complete or not at all):
+Files (written atomically: the folder appears complete or not at all; it replaces only an
+earlier slip report, which its marker file ``.visiodometry-output.json`` makes recognisable):
 
 * ``slip.json``: format tag, the intervals (:meth:`fusion.slip.SlipInterval.to_dict`), a
   per-wheel summary (intervals, time slipping and displacement lost, by kind), input
@@ -34,7 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from calibration import kinematics
-from calibration.atomic import atomic_dir
+from calibration.atomic import OutputKind, claim_output
 from calibration.plain import plain
 from fusion.fuse import FusionResult
 from fusion.slip import SlipInterval
@@ -42,6 +43,8 @@ from fusion.slip import SlipInterval
 Array = npt.NDArray[np.float64]
 
 FORMAT = "visiodometry-slip/1"
+#: A slip report folder written by :meth:`SlipReport.write` (recognised by its marker).
+SLIP_REPORT = OutputKind("slip-report", "a slip report folder", folder=True)
 KIND_COLOURS = {"spin": "#d62728", "slide": "#1f77b4", "lateral": "#ff7f0e"}
 
 STEP_COLUMNS = (
@@ -368,12 +371,16 @@ class SlipReport:
         ]
         return html_page(self.title, [*builtin, *self.sections])
 
-    def write(self, out_dir: str | os.PathLike[str]) -> Path:
-        """Write the folder atomically; returns its path."""
-        target = Path(out_dir)
-        with atomic_dir(target) as tmp:
-            self.write_into(tmp)
-        return target
+    def write(self, out_dir: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+        """Write the folder atomically; returns its path.
+
+        An earlier slip report there is replaced; anything else only with ``overwrite``
+        (:func:`calibration.atomic.claim_output` says what never is).
+        """
+        with claim_output(out_dir, SLIP_REPORT, overwrite=overwrite) as out:
+            out.staging.mkdir()
+            self.write_into(out.staging)
+        return Path(out_dir)
 
     def write_into(self, folder: Path) -> None:
         """Write the report's files into an existing (temporary) folder, for callers that
@@ -399,12 +406,14 @@ def write_slip_report(
     title: str = "Slip report",
     sections: list[ReportSection] | None = None,
     config: dict[str, Any] | None = None,
+    overwrite: bool = False,
 ) -> Path:
-    """Write the slip report folder (module docstring) for ``result``."""
+    """Write the slip report folder (module docstring) for ``result``; ``overwrite`` as
+    :meth:`SlipReport.write`."""
     report = SlipReport(result, title=title, config=config)
     for s in sections or []:
         report.add_section(s)
-    return report.write(out_dir)
+    return report.write(out_dir, overwrite=overwrite)
 
 
 def ratio_limit(windowed: Array, intervals: list[SlipInterval], which: str) -> float:

@@ -15,6 +15,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
+from calibration.errors import OutputError
 from calibration.rig import default_rig
 from datasets import (
     DataError,
@@ -707,7 +708,7 @@ def test_writer_refuses_bad_targets(tmp_path: Path) -> None:
         RecordingWriter(tmp_path / "x", format="zip", cameras=("a",))
     path = target(tmp_path, "mcap")
     write_run(path, "mcap", n=2)
-    with pytest.raises(DataError, match="already exists"):
+    with pytest.raises(OutputError, match="already exists"):
         RecordingWriter(path, format="mcap", cameras=("a",))
     # an exception inside the writer leaves no partial output and keeps the old recording
     with (

@@ -53,6 +53,7 @@ def test_report_folder(tmp_path: Path) -> None:
     out = write_slip_report(res, tmp_path / "slip", sections=[extra], config={"run": "test"})
     names = sorted(p.name for p in out.iterdir())
     assert names == [
+        ".visiodometry-output.json",  # the marker that makes it replaceable by the next report
         "report.html",
         "slip.json",
         "slip_ratio.png",

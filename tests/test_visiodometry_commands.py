@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import math
+import os
 import shutil
+import subprocess
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -312,3 +318,135 @@ def test_errors_name_the_flags_a_user_types(
         pytest.raises(DataError, match="choose with camera_topics"),
     ):
         _ = r.camera_names
+
+
+# ----------------------------------------------------------------- issue 12: outputs, processes
+
+
+def snapshot(*folders: Path) -> dict[str, str]:
+    """Every entry under ``folders`` (hidden ones too): a file's SHA-256, ``dir`` for folders."""
+    out = {}
+    for folder in folders:
+        entries = [folder] if folder.is_file() else sorted(folder.rglob("*"))
+        for p in entries:
+            out[str(p)] = "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+def test_output_never_replaces_what_is_not_its_own(
+    recording: Path,
+    true_rig_file: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # issue 12 section 1: `-o` replaced whatever stood at the path
+    work = tmp_path / "lab" / "work"
+    work.mkdir(parents=True)
+    (work / "notes.txt").write_text("field notes")
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / "robot.jpg").write_bytes(b"\xff\xd8 a photograph")
+    rig_dir = tmp_path / "rigs"
+    rig_dir.mkdir()
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("HOME", str(tmp_path / "lab"))
+    rec, rig = str(recording), str(true_rig_file)
+    smooth = ["smooth", rec, "--rig", rig, "-q", "-o"]
+    before = snapshot(tmp_path, recording, true_rig_file)
+    cases = [
+        ([*smooth, rig], f"{rig}: is an input of this run; an output never replaces it"),
+        ([*smooth, rec], f"{rec}: is an input of this run"),
+        ([*smooth, f"{rec}/out"], f"{rec}/out: lies inside {rec}, an input of this run"),
+        ([*smooth, str(recording.parent)], f"contains {rec}, an input of this run"),
+        ([*smooth, "."], ".: is the working directory; an output never replaces it, choose "),
+        ([*smooth, ".."], "..: contains the working directory"),
+        ([*smooth, str(tmp_path)], "contains the working directory"),
+        ([*smooth, "/"], "/: is a filesystem root"),
+        ([*smooth, str(photos)], "photos: exists and is not a 'smooth' output folder (a "),
+        ([*smooth, "notes.txt"], "notes.txt: is a file, and a 'smooth' output folder goes there"),
+        (["calibrate", "tape", rec, "-o", str(rig_dir)], "rigs: is a folder with 0 entries, "),
+        (["simulate", ".", "--preset", "tape", "-q"], ".: is the working directory"),
+    ]
+    for argv, match in cases:
+        for flags in ([], ["--overwrite"]):
+            if flags and "photos" in match:
+                continue  # replaced on request: below
+            one_line_error(capsys, [*argv, *flags], match)
+    one_line_error(capsys, [*smooth, str(photos)], "choose another --output, or replace it with")
+    assert snapshot(tmp_path, recording, true_rig_file) == before
+    # what --overwrite may replace: an unrelated folder, then the run's own earlier output
+    assert cli.main(["track", rec, "--rig", rig, "-q", "-o", str(photos), "--overwrite"]) == 0
+    assert json.loads((photos / ".visiodometry-output.json").read_text())["kind"] == "track"
+    # a saved configuration never carries --overwrite to a later run, nor does a file set it
+    assert "overwrite" not in (photos / "config.yaml").read_text()
+    cfg = tmp_path / "lab" / "run.yaml"
+    cfg.write_text("overwrite: true\n")
+    one_line_error(capsys, [*smooth, "x", "--config", str(cfg)], "overwrite: only on the command")
+    cfg.unlink()
+    first = (photos / "trajectory_vis.tum").read_text()
+    one_line_error(capsys, [*smooth, str(photos)], "photos: exists and is not a 'smooth' output")
+    assert cli.main(["track", rec, "--rig", rig, "-q", "-o", str(photos)]) == 0
+    assert (photos / "trajectory_vis.tum").read_text() == first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lab", "photos", "rigs"]
+
+
+def _start(argv: list[str], cwd: Path) -> subprocess.Popen[str]:
+    """``visiodometry ARGV`` in a process of its own."""
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.Popen(
+        [sys.executable, "-m", "visiodometry.cli", *argv],
+        cwd=cwd,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for f in Path(f"/proc/{pid}/task").glob("*/children"):
+        with contextlib.suppress(OSError):
+            kids += [int(k) for k in f.read_text().split()]
+    return kids
+
+
+def _running(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] not in "ZX"  # a zombie has ended
+
+
+def _trackers(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> list[int]:
+    """The camera tracker processes of ``proc``, once both run."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and proc.poll() is None:
+        kids = [k for k in _children(proc.pid) if _running(k)]
+        if len(kids) == 2:
+            return kids
+        time.sleep(0.005)
+    raise AssertionError(f"no two trackers seen: {proc.communicate()}")
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_a_second_run_into_the_same_output_refuses(
+    recording: Path, true_rig_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # issue 12 section 3: two runs into one folder both exited 0, the later silently won
+    out = tmp_path / "out"
+    argv = ["smooth", str(recording), "--rig", str(true_rig_file), "-o", str(out), "-q"]
+    first = _start(argv, tmp_path)
+    _trackers(first)  # it holds the output from its start
+    assert cli.main([*argv, "--overwrite"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"visiodometry smooth: error: {out}: another run is writing it ")
+    assert f"(process {first.pid}, `" in err and " smooth " in err and ", started 20" in err
+    assert err.count("\n") == 1
+    stdout, stderr = first.communicate(timeout=60)
+    assert first.returncode == 0, stderr
+    assert f"wrote {out}" in stdout
+    assert (out / "trajectory_fused.tum").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

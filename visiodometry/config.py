@@ -18,6 +18,9 @@ from calibration.plain import plain
 _DEFAULTS = "_config_defaults"
 _CHOICES = "_config_choices"
 _SKIP = {"help", "config", "version"}
+#: Options only the command line sets, never a file: a run's saved configuration must not
+#: let a later run replace what it names.
+COMMAND_LINE_ONLY = {"overwrite"}
 
 
 def add_config_option(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +44,7 @@ def add_config_option(parser: argparse.ArgumentParser) -> None:
     defaults: dict[str, Any] = {}
     choices: dict[str, list[Any]] = {}
     for action in parser._actions:
-        if action.dest in _SKIP or action.dest == argparse.SUPPRESS:
+        if action.dest in _SKIP | COMMAND_LINE_ONLY or action.dest == argparse.SUPPRESS:
             continue
         if isinstance(action, argparse._SubParsersAction):
             continue
@@ -98,6 +101,10 @@ def load_config_file(
             raise ConfigError(f"{where}: expected a mapping of option names to values")
         for key, value in layer.items():
             dest = str(key).replace("-", "_")
+            if dest in COMMAND_LINE_ONLY:
+                raise ConfigError(
+                    f"{where}: {key}: only on the command line (--{dest.replace('_', '-')})"
+                )
             if dest not in known:
                 raise ConfigError(
                     f"{where}: {key}: unknown option for '{verb}'; expected one of "
@@ -123,7 +130,9 @@ def resolve(args: argparse.Namespace) -> dict[str, Any]:
     settings.pop("verb", None)
     for key, value in settings.items():
         setattr(args, key, value)
-    return {k: plain(v, other=str) for k, v in sorted(settings.items())}
+    return {
+        k: plain(v, other=str) for k, v in sorted(settings.items()) if k not in COMMAND_LINE_ONLY
+    }
 
 
 def dump_settings(verb: str, settings: Mapping[str, Any]) -> str:

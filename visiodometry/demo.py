@@ -39,7 +39,18 @@ RUNS = ("paper-run1", "paper-run2", "slip")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("-o", "--output", default="visiodometry-demo", help="report folder")
+    parser.add_argument(
+        "-o",
+        "--output",
+        default="visiodometry-demo",
+        help="report folder; an earlier demo report there is replaced, anything else refused",
+    )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace what is at --output even when it is not an earlier demo report (never "
+        "the working directory or a folder holding it)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of every simulated run")
     parser.add_argument(
         "--keep-recordings",
@@ -88,12 +99,16 @@ class _Stages:
 
 
 def run(args: argparse.Namespace) -> int:
-    from calibration.atomic import atomic_dir
+    from calibration.atomic import claim_output
+    from visiodometry.commands.common import run_inputs
+    from visiodometry.outputs import DEMO
 
     out = Path(args.output)
     stages = _Stages(12, args.quiet)
     res = DemoResults(seed=args.seed)
-    with atomic_dir(out) as tmp:
+    with claim_output(out, DEMO, overwrite=args.overwrite, inputs=run_inputs(args)) as claim:
+        tmp = claim.staging
+        tmp.mkdir()
         rec_dir = tmp / "recordings"
         rec_dir.mkdir()
         _calibrate(res, rec_dir, stages)
@@ -176,7 +191,7 @@ def _process(res: DemoResults, path: Path, name: str, tmp: Path) -> None:
         res.labels[name] = rec.labels
         t0 = int(rec.frame_plan().set_stamps[0])
     res.runs[name] = result
-    from visiodometry.outputs import write_run_folder
+    from visiodometry.outputs import write_run_files
 
     report = None
     if name == "slip" and result.fusion is not None:
@@ -190,7 +205,8 @@ def _process(res: DemoResults, path: Path, name: str, tmp: Path) -> None:
             result.fusion.intervals, labels, slip_free_s=max(duration - slipping, 0.0)
         )
         report = SlipReport(result.fusion, title="Slip report: the demo's slip run")
-    write_run_folder(
+    (tmp / name).mkdir()
+    write_run_files(
         tmp / name,
         result,
         methods=METHODS,

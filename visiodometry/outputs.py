@@ -1,7 +1,11 @@
 """Output folders of ``track``, ``smooth`` and ``slip``: files a person or a program can use.
 
-Every folder is written atomically (:func:`calibration.atomic.atomic_dir`): it appears
-complete or not at all, and an earlier result is replaced only once the new one is whole.
+Every folder is claimed at the start of its run and written atomically
+(:func:`calibration.atomic.claim_output`): it appears complete or not at all, an earlier
+result is replaced only once the new one is whole, and only an earlier output of the same
+command is replaced without ``--overwrite``. What each command writes is an
+:class:`~calibration.atomic.OutputKind` here (:data:`RUN_KINDS`, :data:`DEMO`,
+:data:`RIG_FILE`, :data:`DIFF_DRIVE_FILE`, :data:`EVALUATION_FILE`).
 
 * ``trajectory_<method>.tum``: TUM trajectories (``t x y z qx qy qz qw``, evo reads them) of
   ``vis`` (visiodometry alone), ``wheels`` (wheel odometry alone) and ``fused``;
@@ -15,7 +19,9 @@ complete or not at all, and an earlier result is replaced only once the new one 
   --gt ground_truth.tum`` prints, and for every ATE and RPE the evo command that gives it;
 * ``summary.json``: counts (frame sets, invalid steps and why, bridged steps), timings,
   problems, the recording's path and the toolkit version;
-* ``config.yaml``: the resolved configuration of the command.
+* ``config.yaml``: the resolved configuration of the command;
+* ``.visiodometry-output.json``: the marker that makes the folder recognisable as this
+  command's output (:data:`calibration.atomic.MARKER`).
 """
 
 from __future__ import annotations
@@ -29,8 +35,10 @@ from typing import Any
 
 import numpy as np
 
-from calibration.atomic import atomic_dir
+from calibration.atomic import Output, OutputKind, claim_output
+from calibration.export import ROS_DIFF_DRIVE_HEADER
 from calibration.plain import plain
+from calibration.rig import RIG_FORMAT
 from datasets.trajectory import (
     Trajectory,
     csv_text,
@@ -39,6 +47,32 @@ from datasets.trajectory import (
     tum_text,
 )
 from visiodometry.pipeline import PipelineResult
+
+#: The output folders of ``track``, ``smooth`` and ``slip``, by command.
+RUN_KINDS = {
+    verb: OutputKind(verb, f"a '{verb}' output folder", folder=True)
+    for verb in ("track", "smooth", "slip")
+}
+#: The report folder of ``demo``.
+DEMO = OutputKind("demo", "a 'demo' report folder", folder=True)
+#: A rig YAML file (``calibrate``), recognised by its format line.
+RIG_FILE = OutputKind("rig", "a rig YAML file", folder=False, signature=f"format: {RIG_FORMAT}")
+#: The ``diff_drive_controller`` parameters of ``calibrate joint``, by their first line.
+DIFF_DRIVE_FILE = OutputKind(
+    "diff-drive",
+    "a diff_drive_controller YAML file of 'calibrate joint'",
+    folder=False,
+    signature=ROS_DIFF_DRIVE_HEADER,
+)
+#: Format of the metrics JSON of ``evaluate -o``.
+EVALUATION_FORMAT = "visiodometry-evaluation/1"
+#: The metrics JSON of ``evaluate -o``, by its format field.
+EVALUATION_FILE = OutputKind(
+    "evaluation",
+    "a metrics JSON file of 'evaluate'",
+    folder=False,
+    signature=f'"format": "{EVALUATION_FORMAT}"',
+)
 
 
 def json_text(data: Any) -> str:
@@ -174,7 +208,7 @@ def summary_json(
 
 
 def write_run_folder(
-    out_dir: str | Path,
+    out_dir: str | Path | Output,
     result: PipelineResult,
     *,
     methods: Iterable[str],
@@ -183,31 +217,66 @@ def write_run_folder(
     config_yaml: str,
     extra_files: Mapping[str, str | bytes] | None = None,
     slip_report: Any = None,
+    overwrite: bool = False,
 ) -> Path:
-    """Write one command's output folder atomically (module docstring)."""
-    target = Path(out_dir)
-    files = run_files(result)
-    with atomic_dir(target) as tmp:
-        for name in methods:
-            for fname in (f"trajectory_{name}.tum", f"trajectory_{name}.csv"):
-                if fname in files:
-                    (tmp / fname).write_text(files[fname], encoding="utf-8")
-        if result.truth is not None:
-            (tmp / "ground_truth.tum").write_text(files["ground_truth.tum"], encoding="utf-8")
-            metrics = metrics_json(result, files)
-            (tmp / "metrics.json").write_text(json_text(metrics), encoding="utf-8")
-        name = "steps.csv" if slip_report is None else "vis_steps.csv"
-        (tmp / name).write_text(steps_csv(result), encoding="utf-8")
-        (tmp / "summary.json").write_text(
-            json_text(summary_json(result, recording=recording, command=command)),
-            encoding="utf-8",
+    """Write one command's output folder atomically (module docstring).
+
+    ``out_dir`` is a path (claimed here as an output of ``command``, one of
+    :data:`RUN_KINDS`, replacing what ``overwrite`` allows) or an output the caller
+    claimed at the start of its run. Returns the path as given.
+    """
+    if isinstance(out_dir, Output):
+        out = out_dir
+    else:
+        out = claim_output(out_dir, RUN_KINDS[command], overwrite=overwrite)
+    with out:
+        out.staging.mkdir()
+        write_run_files(
+            out.staging,
+            result,
+            methods=methods,
+            command=command,
+            recording=recording,
+            config_yaml=config_yaml,
+            extra_files=extra_files,
+            slip_report=slip_report,
         )
-        (tmp / "config.yaml").write_text(config_yaml, encoding="utf-8")
-        for fname, data in (extra_files or {}).items():
-            if isinstance(data, bytes):
-                (tmp / fname).write_bytes(data)
-            else:
-                (tmp / fname).write_text(data, encoding="utf-8")
-        if slip_report is not None:
-            slip_report.write_into(tmp)
-    return target
+    return Path(out.shown)
+
+
+def write_run_files(
+    folder: Path,
+    result: PipelineResult,
+    *,
+    methods: Iterable[str],
+    command: str,
+    recording: str,
+    config_yaml: str,
+    extra_files: Mapping[str, str | bytes] | None = None,
+    slip_report: Any = None,
+) -> None:
+    """Write a run's files (module docstring) into the existing folder ``folder``."""
+    files = run_files(result)
+    tmp = folder
+    for name in methods:
+        for fname in (f"trajectory_{name}.tum", f"trajectory_{name}.csv"):
+            if fname in files:
+                (tmp / fname).write_text(files[fname], encoding="utf-8")
+    if result.truth is not None:
+        (tmp / "ground_truth.tum").write_text(files["ground_truth.tum"], encoding="utf-8")
+        metrics = metrics_json(result, files)
+        (tmp / "metrics.json").write_text(json_text(metrics), encoding="utf-8")
+    name = "steps.csv" if slip_report is None else "vis_steps.csv"
+    (tmp / name).write_text(steps_csv(result), encoding="utf-8")
+    (tmp / "summary.json").write_text(
+        json_text(summary_json(result, recording=recording, command=command)),
+        encoding="utf-8",
+    )
+    (tmp / "config.yaml").write_text(config_yaml, encoding="utf-8")
+    for fname, data in (extra_files or {}).items():
+        if isinstance(data, bytes):
+            (tmp / fname).write_bytes(data)
+        else:
+            (tmp / fname).write_text(data, encoding="utf-8")
+    if slip_report is not None:
+        slip_report.write_into(tmp)

@@ -17,11 +17,13 @@ from pathlib import Path
 from typing import Any
 
 from visiodometry.commands.common import (
+    add_overwrite_argument,
     add_quiet_argument,
     add_recording_arguments,
     load_rig_option,
     open_from_args,
     rig_for,
+    run_inputs,
 )
 
 
@@ -41,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--rig", metavar="FILE", help="nominal rig (default: the recording's, else built-in)"
     )
     tape.add_argument("-o", "--output", required=True, metavar="YAML", help="calibrated rig")
+    add_overwrite_argument(tape)
     tape.add_argument(
         "--fixed-aspect",
         action="store_true",
@@ -62,6 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="YAML",
         help="diff_drive_controller parameters (default: <output stem>.diff_drive.yaml)",
     )
+    add_overwrite_argument(joint, "--output and --ros-params")
     add_quiet_argument(joint)
 
 
@@ -72,22 +76,27 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _tape(args: argparse.Namespace) -> int:
+    from calibration.atomic import claim_output
     from calibration.errors import ConfigError
-    from calibration.rig import default_rig, save_rig
+    from calibration.rig import default_rig, dump_rig
     from visiodometry.calibrate import calibrate_tape_source
+    from visiodometry.outputs import RIG_FILE
 
     source = Path(args.source)
     if not source.exists():
         raise ConfigError(f"{source}: marks file or tape recording not found")
-    nominal = load_rig_option(args.rig)
-    if nominal is None and source.suffix.lower() != ".csv":
-        from datasets import open_recording
+    with claim_output(
+        args.output, RIG_FILE, overwrite=args.overwrite, inputs=run_inputs(args)
+    ) as out:
+        nominal = load_rig_option(args.rig)
+        if nominal is None and source.suffix.lower() != ".csv":
+            from datasets import open_recording
 
-        with open_recording(source) as rec:
-            nominal = rec.rig
-    nominal = nominal or default_rig()
-    res = calibrate_tape_source(source, nominal, estimate_aspect=not args.fixed_aspect)
-    save_rig(res.rig, args.output)
+            with open_recording(source) as rec:
+                nominal = rec.rig
+        nominal = nominal or default_rig()
+        res = calibrate_tape_source(source, nominal, estimate_aspect=not args.fixed_aspect)
+        out.staging.write_text(dump_rig(res.rig), encoding="utf-8")
     stats = res.calibration.residual_stats()
     print(
         f"tape: {stats['marks']} marks ({res.marks_source}) in {stats['placements']} "
@@ -109,17 +118,31 @@ def _tape(args: argparse.Namespace) -> int:
 
 
 def _joint(args: argparse.Namespace) -> int:
-    from calibration.export import save_ros_diff_drive
-    from calibration.rig import save_rig
-    from visiodometry.calibrate import calibrate_joint_recording
+    import os
 
-    rig = load_rig_option(args.rig)
-    with open_from_args(args, rig=rig) as rec:
-        rig = rig_for(rec, rig, args.rig)
-        res = calibrate_joint_recording(rec, rig, progress=not args.quiet)
-    save_rig(res.rig, args.output)
+    from calibration.atomic import claim_output
+    from calibration.errors import OutputError
+    from calibration.export import dump_ros_diff_drive
+    from calibration.rig import dump_rig
+    from visiodometry.calibrate import calibrate_joint_recording
+    from visiodometry.outputs import DIFF_DRIVE_FILE, RIG_FILE
+
     ros = args.ros_params or str(Path(args.output).with_suffix("")) + ".diff_drive.yaml"
-    save_ros_diff_drive(res.rig.wheels, ros)
+    if os.path.realpath(ros) == os.path.realpath(args.output):
+        raise OutputError(f"{ros}: --ros-params and --output name the same file; choose another")
+    inputs = run_inputs(args)
+    with (
+        claim_output(args.output, RIG_FILE, overwrite=args.overwrite, inputs=inputs) as out,
+        claim_output(
+            ros, DIFF_DRIVE_FILE, overwrite=args.overwrite, inputs=inputs, option="ros_params"
+        ) as ros_out,
+    ):
+        rig = load_rig_option(args.rig)
+        with open_from_args(args, rig=rig) as rec:
+            rig = rig_for(rec, rig, args.rig)
+            res = calibrate_joint_recording(rec, rig, progress=not args.quiet)
+        out.staging.write_text(dump_rig(res.rig), encoding="utf-8")
+        ros_out.staging.write_text(dump_ros_diff_drive(res.rig.wheels), encoding="utf-8")
     w, T, unc = res.rig.wheels, res.rig.T_robot_vis, res.joint.uncertainty
     print(f"joint: {res.valid_steps} of {res.steps} steps used")
     print(

@@ -47,6 +47,34 @@ def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
+def add_overwrite_argument(parser: argparse.ArgumentParser, output: str = "--output") -> None:
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help=f"replace what is at {output} even when it is not an earlier output of this "
+        "command (never an input of the run, the working directory or a folder holding it)",
+    )
+
+
+#: Options whose values are input files or folders of a run.
+INPUT_OPTIONS = ("recording", "source", "rig", "survey", "config", "estimate", "gt")
+
+
+def run_inputs(args: argparse.Namespace) -> list[str]:
+    """The input paths of a run (its outputs may never replace, hold or lie inside them):
+    the recording (and the rosbag2 folder of a ``.mcap``/``.db3`` file given as one), the
+    rig, the survey, the configuration, the trajectories ``evaluate`` compares."""
+    paths = []
+    for name in INPUT_OPTIONS:
+        value = getattr(args, name, None)
+        if isinstance(value, (str, Path)) and str(value):
+            paths.append(str(value))
+            p = Path(value)
+            if p.suffix in (".mcap", ".db3") and (p.parent / "metadata.yaml").exists():
+                paths.append(str(p.parent))
+    return paths
+
+
 def parse_camera_topics(text: str | None) -> list[str] | dict[str, str] | None:
     """``a,b`` (topics in camera order) or ``left=/a,right=/b`` (by camera name)."""
     if not text:

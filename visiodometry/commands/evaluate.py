@@ -114,6 +114,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also write the metrics as JSON: the entries of a run's metrics.json (every ATE "
         "and RPE by name) and the chosen ATE and RPE with evo's statistics and flags",
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace what is at --output even when it is not an earlier metrics file of "
+        "this command (never EST, GT or the configuration)",
+    )
 
 
 def associate(
@@ -210,7 +216,19 @@ def _with_units(stats: dict[str, float]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from calibration.atomic import write_text_atomic
+    if not args.output:
+        return _evaluate(args, None)
+    from calibration.atomic import claim_output
+    from visiodometry.commands.common import run_inputs
+    from visiodometry.outputs import EVALUATION_FILE
+
+    with claim_output(
+        args.output, EVALUATION_FILE, overwrite=args.overwrite, inputs=run_inputs(args)
+    ) as out:
+        return _evaluate(args, out)
+
+
+def _evaluate(args: argparse.Namespace, out: Any) -> int:
     from calibration.errors import InputError
     from datasets import read_trajectory
     from fusion.metrics import ape_translation, rpe_translation, trajectory_metrics
@@ -282,8 +300,8 @@ def run(args: argparse.Namespace) -> int:
     width = max(len(r[0]) for r in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
-    if args.output:
-        from visiodometry.outputs import json_text
+    if out is not None:
+        from visiodometry.outputs import EVALUATION_FORMAT, json_text
 
         chosen: dict[str, Any] = {
             "ape": {
@@ -303,6 +321,8 @@ def run(args: argparse.Namespace) -> int:
                 **_with_units(rpe_stats),
             },
         }
-        write_text_atomic(args.output, json_text({"associated": n, **m.to_dict(), **chosen}))
+        data = {"format": EVALUATION_FORMAT, "associated": n, **m.to_dict(), **chosen}
+        out.staging.write_text(json_text(data), encoding="utf-8")
+        out.commit()
         print(f"wrote {args.output}")
     return 0

@@ -8,6 +8,7 @@ import sys
 from typing import Any
 
 from visiodometry.commands.common import (
+    add_overwrite_argument,
     add_quiet_argument,
     add_recording_arguments,
     add_rig_argument,
@@ -16,6 +17,7 @@ from visiodometry.commands.common import (
     load_rig_option,
     open_from_args,
     rig_for,
+    run_inputs,
 )
 
 
@@ -23,8 +25,13 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
     add_recording_arguments(parser)
     add_rig_argument(parser)
     parser.add_argument(
-        "-o", "--output", metavar="DIR", help=f"output folder (default: <REC name>.{verb})"
+        "-o",
+        "--output",
+        metavar="DIR",
+        help=f"output folder (default: <REC name>.{verb}); an earlier '{verb}' output there "
+        "is replaced when the new one is complete, anything else is refused",
     )
+    add_overwrite_argument(parser)
     parser.add_argument(
         "--max-speed",
         type=float,
@@ -69,16 +76,31 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
 
 
 def run_process(args: argparse.Namespace, verb: str) -> int:
+    from calibration.atomic import claim_output
     from calibration.errors import ConfigError
-    from visiodometry.pipeline import METHODS, PipelineOptions, run_pipeline
+    from visiodometry.outputs import RUN_KINDS
 
     # PipelineOptions checks its max_speed_m_s too, but names it so
     if not (
         isinstance(args.max_speed, float) and math.isfinite(args.max_speed) and args.max_speed > 0
     ):
         raise ConfigError(f"--max-speed: expected a positive speed in m/s, got {args.max_speed!r}")
+    # claimed first: a second run into the same folder refuses now, not after tracking
+    with claim_output(
+        args.output or default_output(args.recording, verb),
+        RUN_KINDS[verb],
+        overwrite=args.overwrite,
+        inputs=run_inputs(args),
+    ) as out:
+        return _process(args, verb, out)
+
+
+def _process(args: argparse.Namespace, verb: str, out: Any) -> int:
+    from calibration.errors import ConfigError
+    from visiodometry.outputs import write_run_folder
+    from visiodometry.pipeline import METHODS, PipelineOptions, run_pipeline
+
     rig = load_rig_option(args.rig)
-    out = args.output or default_output(args.recording, verb)
     survey = getattr(args, "survey", None)
     back_home = bool(getattr(args, "return_to_start", False))
     absolute = None
@@ -103,8 +125,6 @@ def run_process(args: argparse.Namespace, verb: str) -> int:
         result = run_pipeline(rec, rig, options=options, absolute=absolute)
         labels = rec.labels
     methods = ("vis",) if verb == "track" else METHODS
-    from visiodometry.outputs import write_run_folder
-
     report = None
     if verb == "slip":
         report = _slip_report(result, labels, args)

@@ -16,7 +16,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--image-format", default="raw", choices=["raw", "png", "jpeg"], help="image encoding"
     )
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace what is at OUT: an earlier simulated recording, or (of the same type, "
+        "file or folder) anything else but the working directory or a folder holding it",
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
