@@ -1,12 +1,18 @@
-"""The command line: version, help without heavy imports, one-line errors."""
+"""The command line: version, help without heavy imports, one-line errors, signals."""
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import signal
 import subprocess
 import sys
+from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 
+from calibration.atomic import OutputKind, claim_output
 from visiodometry import __version__, cli
 
 
@@ -43,3 +49,53 @@ def test_every_verb_has_help_with_example() -> None:
 def test_no_verb_prints_help_and_fails(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main([]) == 2
     assert "COMMAND" in capsys.readouterr().out
+
+
+def _swallowing_run(out: Path, signum: int) -> Callable[[argparse.Namespace], int]:
+    """A verb that stages an output, gets ``signum`` where its exception is lost (as in an
+    at-fork hook or a ``__del__``), and goes on to put the output in place."""
+
+    def run(args: argparse.Namespace) -> int:
+        with claim_output(out, OutputKind("t", "a test output", folder=True)) as claim:
+            claim.staging.mkdir()
+            (claim.staging / "result.txt").write_text("new")
+            with contextlib.suppress(BaseException):  # lost, as Python may lose it
+                signal.raise_signal(signum)
+        return 0
+
+    return run
+
+
+@pytest.mark.parametrize(
+    ("signum", "status", "word"), [(15, 143, "terminated"), (2, 130, "interrupted")]
+)
+def test_sigterm_and_ctrl_c_end_the_run_and_write_nothing(
+    signum: int,
+    status: int,
+    word: str,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # issue 12 section 3: SIGTERM is handled as Ctrl-C: one line, 143 (128 + 15) or 130
+    # (128 + 2), the outputs untouched, even when the signal's exception was swallowed
+    from visiodometry.commands import inspect
+
+    out = tmp_path / "out"
+    monkeypatch.setattr(inspect, "run", _swallowing_run(out, signum))
+    before = signal.getsignal(signum)
+    assert cli.main(["inspect", str(tmp_path)]) == status
+    assert capsys.readouterr().err == f"visiodometry inspect: {word}\n"
+    assert list(tmp_path.iterdir()) == []  # no output, no temporary, no lock file
+    assert signal.getsignal(signum) is before
+    # and the next run writes again
+    monkeypatch.setattr(inspect, "run", lambda args: _write(out))
+    assert cli.main(["inspect", str(tmp_path)]) == 0
+    assert (out / "result.txt").read_text() == "next"
+
+
+def _write(out: Path) -> int:
+    with claim_output(out, OutputKind("t", "a test output", folder=True)) as claim:
+        claim.staging.mkdir()
+        (claim.staging / "result.txt").write_text("next")
+    return 0

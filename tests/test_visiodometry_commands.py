@@ -8,6 +8,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -429,6 +430,69 @@ def _trackers(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> list[int]
             return kids
         time.sleep(0.005)
     raise AssertionError(f"no two trackers seen: {proc.communicate()}")
+
+
+def _gone(pids: list[int], timeout_s: float = 2.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if not any(_running(p) for p in pids):
+            return True
+        time.sleep(0.02)
+    return False
+
+
+@pytest.fixture(scope="module")
+def previous_output(
+    recording: Path, true_rig_file: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    """An earlier ``smooth`` output, copied by the tests that must not lose it."""
+    out = tmp_path_factory.mktemp("previous") / "out"
+    argv = ["smooth", str(recording), "--rig", str(true_rig_file), "-o", str(out), "-q"]
+    assert cli.main(argv) == 0
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL", "SIGKILL to a tracker"])
+def test_killed_runs_leave_no_process_and_lose_no_output(
+    how: str,
+    recording: Path,
+    true_rig_file: Path,
+    previous_output: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # issue 12 section 3: the trackers outlived a killed run (blocked on a dead pipe), a
+    # killed tracker was a RuntimeError, a SIGKILL left its temporary folder forever
+    out = tmp_path / "out"
+    shutil.copytree(previous_output, out)
+    before = snapshot(out)
+    argv = ["smooth", str(recording), "--rig", str(true_rig_file), "-o", str(out), "-q"]
+    run = _start(argv, tmp_path)
+    trackers = _trackers(run)
+    victim = trackers[0] if how.endswith("tracker") else run.pid
+    os.kill(victim, signal.SIGTERM if how == "SIGTERM" else signal.SIGKILL)
+    _, err = run.communicate(timeout=30)
+    assert _gone(trackers), [p for p in trackers if _running(p)]
+    assert snapshot(out) == before
+    left = sorted(p.name for p in tmp_path.iterdir())
+    if how == "SIGTERM":
+        # handled as Ctrl-C: 128 + 15, one line, nothing left behind
+        assert (run.returncode, err) == (143, "visiodometry smooth: terminated\n")
+        assert left == ["out"]
+    elif how == "SIGKILL":
+        assert run.returncode == -signal.SIGKILL
+        assert ".out.lock" in left and any(n.startswith(f".out.{run.pid}.") for n in left)
+        # the next run removes the dead run's temporary and replaces the output
+        assert cli.main([*argv[:-1], "-q"]) == 0
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+        assert json.loads((out / "summary.json").read_text())["command"] == "smooth"
+    else:
+        assert run.returncode == 1, err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert err.startswith("visiodometry smooth: error: shift tracking of camera '")
+        assert f"its process (pid {victim}) was killed by SIGKILL" in err
+        assert left == ["out"]
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")

@@ -177,3 +177,56 @@ def test_no_calibration_propagation_with_absolute_factors(clean_run: Path) -> No
     assert "calibration parameters propagated" not in pinned.counts
     extra = free.covariances["fused"][-1] - pinned.covariances["fused"][-1]
     assert np.all(np.linalg.eigvalsh(extra) > -1e-15) and extra[0, 0] + extra[1, 1] > 0
+
+
+def _running_children() -> list[int]:
+    """This process's running children (not zombies), from Linux /proc."""
+    kids = []
+    for f in Path("/proc/self/task").glob("*/children"):
+        for pid in f.read_text().split():
+            try:
+                stat = Path(f"/proc/{pid}/stat").read_text()
+            except OSError:
+                continue
+            if stat[stat.rindex(")") + 2] not in "ZX":
+                kids.append(int(pid))
+    return kids
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_a_killed_tracker_is_an_error_naming_its_camera(clean_run: Path) -> None:
+    # issue 12 section 3: a tracker killed mid-run (out of memory, by hand) ended the run in
+    # "RuntimeError: shift tracking of camera 'left' stopped", with a traceback
+    import os
+    import signal
+    import threading
+    import time
+
+    from calibration.errors import WorkerError
+
+    before = set(_running_children())
+    killed: list[int] = []
+
+    def kill_a_tracker() -> None:
+        end = time.monotonic() + 60
+        while time.monotonic() < end:
+            trackers = sorted(set(_running_children()) - before)
+            if len(trackers) == 2:
+                os.kill(trackers[0], signal.SIGKILL)
+                killed.append(trackers[0])
+                return
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_a_tracker, daemon=True)
+    killer.start()
+    with open_recording(clean_run) as rec, pytest.raises(WorkerError) as info:
+        run_pipeline(rec, rec.truth_rig, options=PipelineOptions(threads=2, progress=False))
+    killer.join()
+    message = str(info.value)
+    assert killed and f"its process (pid {killed[0]}) was killed by SIGKILL" in message
+    assert "\n" not in message
+    assert message.startswith("shift tracking of camera 'left'") or message.startswith(
+        "shift tracking of camera 'right'"
+    )
+    # the other tracker was ended with the run
+    assert not set(_running_children()) - before

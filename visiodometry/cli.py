@@ -4,9 +4,17 @@ One subcommand per verb. A verb's module is imported only when that verb is used
 ``visiodometry --help`` starts instantly. Each verb module provides
 ``add_arguments(parser)`` and ``run(args) -> int``.
 
-Expected problems (a missing file, a bad topic, an invalid field) are
-:class:`calibration.errors.VisiodometryError`: they print one line and exit with status 1.
-Anything else is a bug and keeps its traceback. While a verb runs, messages name options
+Expected problems (a missing file, a bad topic, an invalid field, an output path that may
+not be written) are :class:`calibration.errors.VisiodometryError`: they print one line and
+exit with status 1. Anything else is a bug and keeps its traceback.
+
+Ctrl-C (SIGINT) and SIGTERM end a command cleanly: the run stops, its tracker processes
+end, its outputs stay as they were (the new ones were only staged) and its temporaries
+are removed; one line says so and the status is 130 (Ctrl-C) or 143 (SIGTERM): 128 plus
+the signal's number, what a shell reports for a command that signal ended, so scripts and
+supervisors (systemd, a job queue) read a terminated run as terminated, neither as failed
+on bad input (1) nor as stopped by Ctrl-C. Further SIGTERMs while the run cleans up are
+ignored: it takes well under a second. While a verb runs, messages name options
 by the flags the user types (``--camera-topics``, not the library's ``camera_topics``):
 :func:`option_flags` maps each option's parameter name to its flag, installed with
 :func:`calibration.errors.naming_options`.
@@ -16,8 +24,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from types import FrameType
+from typing import Any
 
 from visiodometry._version import __version__
 
@@ -107,6 +120,53 @@ def option_flags(parser: argparse.ArgumentParser) -> dict[str, str]:
     return flags
 
 
+class Terminated(BaseException):
+    """SIGTERM arrived: the command ends as it does on Ctrl-C. (Not an ``Exception``, so
+    that no ``except Exception`` on the way swallows it.)"""
+
+
+_SIGNALLED: dict[int, bool] = {}
+
+
+def _on_signal(signum: int, frame: FrameType | None) -> None:
+    from calibration.atomic import cancel_outputs
+
+    exc: BaseException = Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+    if signum == signal.SIGTERM:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the cleanup finish
+    # Python may swallow the exception (raised in an at-fork hook or a __del__) or compiled
+    # code turn it into its own error (an import that fails): remembered, and no output of
+    # this run is put in place after it
+    _SIGNALLED[signum] = True
+    cancel_outputs(exc)
+    raise exc
+
+
+def _unraisable(hook: Any) -> None:
+    if not isinstance(hook.exc_value, (Terminated, KeyboardInterrupt)):
+        sys.__unraisablehook__(hook)  # (ours are remembered: see _on_signal)
+
+
+@contextmanager
+def _signals_end_the_run() -> Iterator[None]:
+    """SIGINT and SIGTERM end the run cleanly (module docstring)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _SIGNALLED.clear()
+    saved = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    hook, sys.unraisablehook = sys.unraisablehook, _unraisable
+    try:
+        yield
+    finally:
+        from calibration.atomic import cancel_outputs
+
+        for s, handler in saved.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
+        sys.unraisablehook = hook
+        cancel_outputs(None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     verb = next((a for a in args_list if not a.startswith("-")), None)
@@ -119,16 +179,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     from calibration.errors import VisiodometryError, naming_options
     from visiodometry.config import resolve
 
+    err: BaseException | None = None
     try:
-        with naming_options(option_flags(parser)):
+        with _signals_end_the_run(), naming_options(option_flags(parser)):
             args._settings = resolve(args)
-            return int(importlib.import_module(args._module).run(args) or 0)
-    except VisiodometryError as err:
-        print(f"visiodometry {args.verb}: error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
+            status = int(importlib.import_module(args._module).run(args) or 0)
+    except BaseException as caught:
+        err = caught
+    if isinstance(err, Terminated) or _SIGNALLED.get(signal.SIGTERM):
+        print(f"visiodometry {args.verb}: terminated", file=sys.stderr)
+        return 143
+    if isinstance(err, KeyboardInterrupt) or _SIGNALLED.get(signal.SIGINT):
         print(f"visiodometry {args.verb}: interrupted", file=sys.stderr)
         return 130
+    if isinstance(err, VisiodometryError):
+        print(f"visiodometry {args.verb}: error: {err}", file=sys.stderr)
+        return 1
+    if err is not None:
+        raise err
+    return status
 
 
 if __name__ == "__main__":

@@ -19,8 +19,12 @@ when the recording has one, else the origin):
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import signal
 import sys
+import threading
 import time
 import traceback
 from collections import Counter
@@ -32,8 +36,15 @@ import numpy as np
 import numpy.typing as npt
 
 from calibration import se2
+from calibration.atomic import signals_held
 from calibration.columns import Columns
-from calibration.errors import ConfigError, InputError, VisiodometryError, option_name
+from calibration.errors import (
+    ConfigError,
+    InputError,
+    VisiodometryError,
+    WorkerError,
+    option_name,
+)
 from calibration.rig import Rig, perturbed
 from datasets.errors import DataError
 from datasets.model import Frame, PoseSeries
@@ -262,8 +273,18 @@ def _camera_worker(
     tracker: dict[str, Any],
     conn: Any,
     batch: int,
+    parent_pid: int,
+    inherited_fds: tuple[int, ...] = (),
 ) -> None:
-    """Track one camera's frames of every set in a process of its own; send estimates."""
+    """Track one camera's frames of every set in a process of its own; send estimates.
+
+    ``inherited_fds``: the parent's ends of the trackers' pipes, which a forked child holds
+    too; closed here, so that a write to a pipe whose reader died fails instead of blocking.
+    """
+    _die_with_parent(parent_pid)
+    for fd in inherited_fds:
+        with contextlib.suppress(OSError):
+            os.close(fd)
     try:
         from datasets import open_recording
 
@@ -278,12 +299,48 @@ def _camera_worker(
                     conn.send(("data", buf.take()))
             conn.send(("data", buf.take()))
             conn.send(("done", None))
+    except (BrokenPipeError, ConnectionResetError):
+        return  # the run has ended (or ended this tracker's pipe): nobody to tell
     except VisiodometryError as err:
-        conn.send(("error", type(err).__name__, str(err)))
+        _send_quietly(conn, ("error", type(err).__name__, str(err)))
     except BaseException:
-        conn.send(("bug", traceback.format_exc()))
+        _send_quietly(conn, ("bug", traceback.format_exc()))
     finally:
         conn.close()
+
+
+def _send_quietly(conn: Any, msg: tuple[Any, ...]) -> None:
+    with contextlib.suppress(OSError):
+        conn.send(msg)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this tracker end when the process that started it ends, however that ends.
+
+    On Linux the kernel sends SIGKILL when the parent dies (``prctl(PR_SET_PDEATHSIG)``;
+    strictly, when the thread that forked this process ends, and the trackers are started
+    and closed by the same call); a parent that died before the call is seen by its pid.
+    Elsewhere a watchdog thread polls the parent's pid. Ctrl-C reaches the whole process
+    group: the tracker leaves it to the parent, which ends the run and this process.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0) == 0:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            return
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
 def _raise_from_worker(msg: tuple[Any, ...], camera: str) -> None:
@@ -296,7 +353,13 @@ def _raise_from_worker(msg: tuple[Any, ...], camera: str) -> None:
 
 
 class _Workers:
-    """Processes tracking one camera each; their estimates go into ``est``."""
+    """Processes tracking one camera each; their estimates go into ``est``.
+
+    The trackers die with this process, however it ends (:func:`_die_with_parent`), and
+    :meth:`close` ends those still running when the run stops early. A tracker that ends
+    before sending all its estimates (killed, out of memory) is a
+    :class:`calibration.errors.WorkerError` naming its camera.
+    """
 
     def __init__(
         self,
@@ -309,20 +372,30 @@ class _Workers:
     ) -> None:
         import multiprocessing as mp
 
-        ctx: Any = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        fork = "fork" in mp.get_all_start_methods()
+        ctx: Any = mp.get_context("fork" if fork else "spawn")
         topics = {n: recording.camera_topics[n] for n in names}
         self.procs: list[tuple[Any, Any, int, str]] = []
-        for c in range(len(names) - count, len(names)):  # the last ``count`` cameras
-            parent, child = ctx.Pipe(duplex=False)
-            proc = ctx.Process(
-                target=_camera_worker,
-                args=(str(recording.path), topics, plan, names[c], tracker, child, batch),
-                daemon=True,
-            )
-            proc.start()
-            child.close()
-            self.procs.append((proc, parent, c, names[c]))
-        self.open = set(range(len(self.procs)))
+        self.open: set[int] = set()
+        try:
+            for c in range(len(names) - count, len(names)):  # the last ``count`` cameras
+                parent, child = ctx.Pipe(duplex=False)
+                ours = (*[p.fileno() for _, p, _, _ in self.procs], parent.fileno())
+                proc = ctx.Process(
+                    target=_camera_worker,
+                    args=(str(recording.path), topics, plan, names[c], tracker, child, batch),
+                    kwargs={"parent_pid": os.getpid(), "inherited_fds": ours if fork else ()},
+                    daemon=True,
+                )
+                # a signal's exception raised in the parent's at-fork hooks would be lost
+                with signals_held():
+                    proc.start()
+                child.close()
+                self.procs.append((proc, parent, c, names[c]))
+                self.open.add(len(self.procs) - 1)
+        except BaseException:
+            self.close()
+            raise
 
     def cameras(self) -> set[int]:
         return {c for _, _, c, _ in self.procs}
@@ -345,7 +418,7 @@ class _Workers:
         try:
             msg = conn.recv()
         except EOFError:
-            raise RuntimeError(f"shift tracking of camera {name!r} stopped") from None
+            raise self._stopped(i) from None
         if msg[0] == "data":
             est.put(c, msg[1])
         elif msg[0] == "done":
@@ -353,12 +426,39 @@ class _Workers:
         else:
             _raise_from_worker(msg, name)
 
+    def _stopped(self, i: int) -> WorkerError:
+        proc, _, _, name = self.procs[i]
+        proc.join(timeout=2.0)
+        code = proc.exitcode
+        if code is None:
+            how = "closed its pipe"
+        elif code < 0:
+            try:
+                how = f"was killed by {signal.Signals(-code).name}"
+            except ValueError:
+                how = f"was killed by signal {-code}"
+            if -code == signal.SIGKILL:
+                how += " (out of memory, or killed by hand)"
+        else:
+            how = f"exited with status {code}"
+        return WorkerError(
+            f"shift tracking of camera {name!r} stopped before the end of the recording: its "
+            f"process (pid {proc.pid}) {how}; run again, or with {option_name('threads')} 1 "
+            "to track in one process"
+        )
+
     def close(self) -> None:
+        """End the trackers: wait for those that finished, stop those still running."""
+        unfinished = bool(self.open)
         for proc, conn, _, _ in self.procs:
             conn.close()
-            proc.join(timeout=5)
-            if proc.is_alive():
+            if unfinished and proc.is_alive():
                 proc.terminate()
+        for proc, _, _, _ in self.procs:
+            # (a tracker stopped a moment after its fork may not handle SIGTERM yet)
+            proc.join(timeout=1 if unfinished else 5)
+            if proc.is_alive():
+                proc.kill()
                 proc.join()
 
 
