@@ -54,6 +54,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
+from contextvars import ContextVar
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -139,11 +140,29 @@ def read_marker(folder: Path) -> dict[str, Any] | None:
     return data
 
 
+_COMMAND: ContextVar[str | None] = ContextVar("visiodometry_command", default=None)
+
+
 def command_line() -> str:
-    """This process's command line, as a user would type it (``visiodometry smooth ...``)."""
+    """The command being run, as a user would type it: what :func:`running_command`
+    installed (``visiodometry smooth run1 -o run1.smooth``), else this process's own."""
+    given = _COMMAND.get()
+    if given is not None:
+        return given
     argv = list(sys.argv) or ["python"]
     argv[0] = Path(argv[0]).name or "python"
     return shlex.join(argv)
+
+
+@contextlib.contextmanager
+def running_command(text: str) -> Iterator[None]:
+    """Within the block, markers and locks name the command ``text`` (the command line
+    installs the line the user typed, also when it is called in-process)."""
+    token = _COMMAND.set(text)
+    try:
+        yield
+    finally:
+        _COMMAND.reset(token)
 
 
 def _now() -> str:
@@ -176,14 +195,17 @@ def forbidden_reason(path: str | os.PathLike[str]) -> str | None:
     """
     lexical = _absolute(path)
     real = Path(os.path.realpath(lexical))
-    cwd = Path(os.path.realpath(os.getcwd()))
+    try:
+        cwd: Path | None = Path(os.path.realpath(os.getcwd()))
+    except FileNotFoundError:  # the working directory was removed: nothing to protect there
+        cwd = None
     home = _home()
     for p in dict.fromkeys((lexical, real)):
         if p.parent == p:
             return "is a filesystem root"
-        if p == cwd:
+        if cwd is not None and p == cwd:
             return "is the working directory"
-        if _within(cwd, p):
+        if cwd is not None and _within(cwd, p):
             return "contains the working directory"
         if home is not None and _within(home, p):
             return "is the home folder" if p == home else "contains the home folder"

@@ -156,6 +156,8 @@ def test_never_the_working_directory_home_roots_or_inputs(
         str(rig): "is an input of this run",
         "../../inputs/rec/../rig.yaml": "is an input of this run",
     }
+    if os.path.ismount("/proc"):
+        cases["/proc"] = "is a mount point"
     for path, reason in cases.items():
         with pytest.raises(OutputError) as info:
             claim_output(path, RUN, overwrite=True, inputs=inputs)

@@ -7,10 +7,12 @@ import hashlib
 import json
 import math
 import os
+import shlex
 import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -350,8 +352,13 @@ def test_output_never_replaces_what_is_not_its_own(
     (photos / "robot.jpg").write_bytes(b"\xff\xd8 a photograph")
     rig_dir = tmp_path / "rigs"
     rig_dir.mkdir()
+    home = tmp_path / "home"
+    home.mkdir()
     monkeypatch.chdir(work)
-    monkeypatch.setenv("HOME", str(tmp_path / "lab"))
+    monkeypatch.setenv("HOME", str(home))
+    survey, config = work / "lengths.csv", work / "run.yaml"
+    survey.write_text("name,length_m\n")  # refused before it is read
+    config.write_text("{}\n")
     rec, rig = str(recording), str(true_rig_file)
     smooth = ["smooth", rec, "--rig", rig, "-q", "-o"]
     before = snapshot(tmp_path, recording, true_rig_file)
@@ -360,14 +367,17 @@ def test_output_never_replaces_what_is_not_its_own(
         ([*smooth, rec], f"{rec}: is an input of this run"),
         ([*smooth, f"{rec}/out"], f"{rec}/out: lies inside {rec}, an input of this run"),
         ([*smooth, str(recording.parent)], f"contains {rec}, an input of this run"),
+        ([*smooth, "lengths.csv", "--survey", "lengths.csv"], "lengths.csv: is an input of"),
+        ([*smooth, "run.yaml", "--config", "run.yaml"], "run.yaml: is an input of this run"),
         ([*smooth, "."], ".: is the working directory; an output never replaces it, choose "),
         ([*smooth, ".."], "..: contains the working directory"),
         ([*smooth, str(tmp_path)], "contains the working directory"),
         ([*smooth, "/"], "/: is a filesystem root"),
+        ([*smooth, str(home)], "home: is the home folder"),
         ([*smooth, str(photos)], "photos: exists and is not a 'smooth' output folder (a "),
         ([*smooth, "notes.txt"], "notes.txt: is a file, and a 'smooth' output folder goes there"),
         (["calibrate", "tape", rec, "-o", str(rig_dir)], "rigs: is a folder with 0 entries, "),
-        (["simulate", ".", "--preset", "tape", "-q"], ".: is the working directory"),
+        (["simulate", ".", "--preset", "paper-run1", "-q"], ".: is the working directory"),
     ]
     for argv, match in cases:
         for flags in ([], ["--overwrite"]):
@@ -376,33 +386,48 @@ def test_output_never_replaces_what_is_not_its_own(
             one_line_error(capsys, [*argv, *flags], match)
     one_line_error(capsys, [*smooth, str(photos)], "choose another --output, or replace it with")
     assert snapshot(tmp_path, recording, true_rig_file) == before
-    # what --overwrite may replace: an unrelated folder, then the run's own earlier output
-    assert cli.main(["track", rec, "--rig", rig, "-q", "-o", str(photos), "--overwrite"]) == 0
-    assert json.loads((photos / ".visiodometry-output.json").read_text())["kind"] == "track"
+    # what --overwrite may replace: an unrelated folder
+    argv = ["track", rec, "--rig", rig, "-q", "-o", str(photos), "--overwrite"]
+    assert cli.main(argv) == 0
+    marker = json.loads((photos / ".visiodometry-output.json").read_text())
+    assert marker["kind"] == "track" and marker["command"] == shlex.join(["visiodometry", *argv])
     # a saved configuration never carries --overwrite to a later run, nor does a file set it
     assert "overwrite" not in (photos / "config.yaml").read_text()
-    cfg = tmp_path / "lab" / "run.yaml"
-    cfg.write_text("overwrite: true\n")
-    one_line_error(capsys, [*smooth, "x", "--config", str(cfg)], "overwrite: only on the command")
-    cfg.unlink()
-    first = (photos / "trajectory_vis.tum").read_text()
+    config.write_text("overwrite: true\n")
+    one_line_error(capsys, [*smooth, "x", "--config", "run.yaml"], "overwrite: only on the command")
+    assert (photos / "trajectory_vis.tum").exists() and not (photos / "robot.jpg").exists()
+    # now an earlier 'track' output: another command still needs --overwrite
     one_line_error(capsys, [*smooth, str(photos)], "photos: exists and is not a 'smooth' output")
-    assert cli.main(["track", rec, "--rig", rig, "-q", "-o", str(photos)]) == 0
-    assert (photos / "trajectory_vis.tum").read_text() == first
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["lab", "photos", "rigs"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["home", "lab", "photos", "rigs"]
+    assert sorted(p.name for p in work.iterdir()) == ["lengths.csv", "notes.txt", "run.yaml"]
 
 
-def _start(argv: list[str], cwd: Path) -> subprocess.Popen[str]:
-    """``visiodometry ARGV`` in a process of its own."""
-    root = Path(__file__).resolve().parents[1]
-    return subprocess.Popen(
-        [sys.executable, "-m", "visiodometry.cli", *argv],
-        cwd=cwd,
-        env={**os.environ, "PYTHONPATH": str(root)},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+class _Run:
+    """``visiodometry ARGV`` in a process of its own; its output in files (the trackers
+    inherit them: a pipe would stay open as long as any of them lives)."""
+
+    def __init__(self, argv: list[str], cwd: Path) -> None:
+        root = Path(__file__).resolve().parents[1]
+        (out_fd, out), (err_fd, err) = tempfile.mkstemp(), tempfile.mkstemp()
+        self.logs = (Path(out), Path(err))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "visiodometry.cli", *argv],
+            cwd=cwd,
+            env={**os.environ, "PYTHONPATH": str(root)},
+            stdout=out_fd,
+            stderr=err_fd,
+        )
+        os.close(out_fd)
+        os.close(err_fd)
+        self.pid = self.proc.pid
+
+    def finish(self, timeout_s: float = 60.0) -> tuple[int, str, str]:
+        """Exit status, standard output and standard error once it ended."""
+        status = self.proc.wait(timeout=timeout_s)
+        out, err = (p.read_text() for p in self.logs)
+        for p in self.logs:
+            p.unlink()
+        return status, out, err
 
 
 def _children(pid: int) -> list[int]:
@@ -421,15 +446,25 @@ def _running(pid: int) -> bool:
     return stat[stat.rindex(")") + 2] not in "ZX"  # a zombie has ended
 
 
-def _trackers(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> list[int]:
-    """The camera tracker processes of ``proc``, once both run."""
+def _trackers(run: _Run, timeout_s: float = 60.0) -> list[int]:
+    """The camera tracker processes of ``run``, once both are tracking (have used 50 ms of
+    processor time: past their start, far from their end)."""
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end and proc.poll() is None:
-        kids = [k for k in _children(proc.pid) if _running(k)]
+    while time.monotonic() < end and run.proc.poll() is None:
+        kids = [k for k in _children(run.pid) if _running(k) and _cpu_s(k) >= 0.05]
         if len(kids) == 2:
             return kids
         time.sleep(0.005)
-    raise AssertionError(f"no two trackers seen: {proc.communicate()}")
+    raise AssertionError(f"no two trackers seen: {run.finish()}")
+
+
+def _cpu_s(pid: int) -> float:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0.0
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _gone(pids: list[int], timeout_s: float = 2.0) -> bool:
@@ -468,27 +503,37 @@ def test_killed_runs_leave_no_process_and_lose_no_output(
     shutil.copytree(previous_output, out)
     before = snapshot(out)
     argv = ["smooth", str(recording), "--rig", str(true_rig_file), "-o", str(out), "-q"]
-    run = _start(argv, tmp_path)
+    run = _Run(argv, tmp_path)
     trackers = _trackers(run)
-    victim = trackers[0] if how.endswith("tracker") else run.pid
-    os.kill(victim, signal.SIGTERM if how == "SIGTERM" else signal.SIGKILL)
-    _, err = run.communicate(timeout=30)
-    assert _gone(trackers), [p for p in trackers if _running(p)]
+    try:
+        if how == "SIGKILL":
+            # paused, the trackers can neither finish their part nor write to the dead
+            # pipe: only dying with their parent ends them
+            for pid in trackers:
+                os.kill(pid, signal.SIGSTOP)
+        victim = trackers[0] if how.endswith("tracker") else run.pid
+        os.kill(victim, signal.SIGTERM if how == "SIGTERM" else signal.SIGKILL)
+        status, _, err = run.finish()
+        assert _gone(trackers, 2.0), [p for p in trackers if _running(p)]
+    finally:
+        for pid in trackers:  # survivors of a failed test
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
     assert snapshot(out) == before
     left = sorted(p.name for p in tmp_path.iterdir())
     if how == "SIGTERM":
         # handled as Ctrl-C: 128 + 15, one line, nothing left behind
-        assert (run.returncode, err) == (143, "visiodometry smooth: terminated\n")
+        assert (status, err) == (143, "visiodometry smooth: terminated\n")
         assert left == ["out"]
     elif how == "SIGKILL":
-        assert run.returncode == -signal.SIGKILL
+        assert status == -signal.SIGKILL
         assert ".out.lock" in left and any(n.startswith(f".out.{run.pid}.") for n in left)
         # the next run removes the dead run's temporary and replaces the output
         assert cli.main([*argv[:-1], "-q"]) == 0
         assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
         assert json.loads((out / "summary.json").read_text())["command"] == "smooth"
     else:
-        assert run.returncode == 1, err
+        assert status == 1, err
         assert err.count("\n") == 1 and "Traceback" not in err, err
         assert err.startswith("visiodometry smooth: error: shift tracking of camera '")
         assert f"its process (pid {victim}) was killed by SIGKILL" in err
@@ -502,15 +547,15 @@ def test_a_second_run_into_the_same_output_refuses(
     # issue 12 section 3: two runs into one folder both exited 0, the later silently won
     out = tmp_path / "out"
     argv = ["smooth", str(recording), "--rig", str(true_rig_file), "-o", str(out), "-q"]
-    first = _start(argv, tmp_path)
+    first = _Run(argv, tmp_path)
     _trackers(first)  # it holds the output from its start
     assert cli.main([*argv, "--overwrite"]) == 1
     err = capsys.readouterr().err
     assert err.startswith(f"visiodometry smooth: error: {out}: another run is writing it ")
-    assert f"(process {first.pid}, `" in err and " smooth " in err and ", started 20" in err
+    assert f"(process {first.pid}, `visiodometry {shlex.join(argv)}`, started 20" in err
     assert err.count("\n") == 1
-    stdout, stderr = first.communicate(timeout=60)
-    assert first.returncode == 0, stderr
+    status, stdout, stderr = first.finish()
+    assert status == 0, stderr
     assert f"wrote {out}" in stdout
     assert (out / "trajectory_fused.tum").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -176,12 +176,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
 
+    import shlex
+
+    from calibration.atomic import running_command
     from calibration.errors import VisiodometryError, naming_options
     from visiodometry.config import resolve
 
     err: BaseException | None = None
     try:
-        with _signals_end_the_run(), naming_options(option_flags(parser)):
+        with (
+            _signals_end_the_run(),
+            naming_options(option_flags(parser)),
+            running_command(shlex.join(["visiodometry", *args_list])),
+        ):
             args._settings = resolve(args)
             status = int(importlib.import_module(args._module).run(args) or 0)
     except BaseException as caught:
