@@ -8,16 +8,19 @@ Expected problems (a missing file, a bad topic, an invalid field, an output path
 not be written) are :class:`calibration.errors.VisiodometryError`: they print one line and
 exit with status 1. Anything else is a bug and keeps its traceback.
 
+While a verb runs, messages name options by the flags the user types
+(``--camera-topics``, not the library's ``camera_topics``): :func:`option_flags` maps each
+option's parameter name to its flag, installed with
+:func:`calibration.errors.naming_options`; markers and locks of its outputs name the
+command line as typed (:func:`calibration.atomic.running_command`).
+
 Ctrl-C (SIGINT) and SIGTERM end a command cleanly: the run stops, its tracker processes
 end, its outputs stay as they were (the new ones were only staged) and its temporaries
 are removed; one line says so and the status is 130 (Ctrl-C) or 143 (SIGTERM): 128 plus
 the signal's number, what a shell reports for a command that signal ended, so scripts and
 supervisors (systemd, a job queue) read a terminated run as terminated, neither as failed
-on bad input (1) nor as stopped by Ctrl-C. Further SIGTERMs while the run cleans up are
-ignored: it takes well under a second. While a verb runs, messages name options
-by the flags the user types (``--camera-topics``, not the library's ``camera_topics``):
-:func:`option_flags` maps each option's parameter name to its flag, installed with
-:func:`calibration.errors.naming_options`.
+on bad input (1) nor as stopped by Ctrl-C. Further SIGTERMs while the run cleans up (a
+second at most) are ignored.
 """
 
 from __future__ import annotations
