@@ -32,12 +32,19 @@ class CalibrationError(VisiodometryError):
     """Calibration data cannot determine the requested parameters."""
 
 
-class OutputError(VisiodometryError):
-    """An output cannot be written: the disk, the quota or the file-size limit is full."""
-
-
 class InputError(VisiodometryError, ValueError):
     """An array handed to an algorithm has the wrong shape, type or non-finite values."""
+
+
+class OutputError(VisiodometryError):
+    """An output cannot go where it was asked to (the path holds something else, is an input
+    of the run, the working directory or one of its parents, or another run is writing it),
+    or cannot be written (the disk, the quota or the file-size limit is full)."""
+
+
+class WorkerError(VisiodometryError):
+    """A helper process of a run (a camera's shift tracker) ended before its work was done:
+    killed, or out of memory."""
 
 
 class CalibrationWarning(UserWarning):

@@ -3,6 +3,11 @@
 Messages go to disk as they are written (nothing but the current chunk is held in memory),
 under a temporary name next to the target; :meth:`RecordingWriter.close` moves the result
 into place, so an interrupted run never leaves a half-written recording where a good one was.
+The target is claimed when the writer opens (:func:`calibration.atomic.claim_output`, whose
+rules say what may never be replaced): an existing path is replaced only with
+``overwrite``, even an earlier recording of this writer (recordings are the inputs of other
+runs and slow to make again). A recording folder carries the marker
+``.visiodometry-output.json``; a rosbag1 file is recognised by its metadata topic.
 
 Topic conventions (what the simulator writes and the readers detect)::
 
@@ -22,9 +27,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-import shutil
 import sqlite3
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
@@ -36,7 +39,8 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
-from calibration.errors import OutputError, option_name
+from calibration.atomic import OutputKind, claim_output
+from calibration.errors import OutputError
 from calibration.fileio import full_disk_error, output_error
 from calibration.rig import Rig
 from datasets import messages as msgs
@@ -60,32 +64,26 @@ def camera_topic(camera: str, image_format: str = "raw") -> str:
     return base if image_format == "raw" else base + "/compressed"
 
 
-class _Staging:
-    """A temporary folder next to ``target`` holding ``<tmp>/<target.name>`` until commit."""
+def _bag_written_here(path: Path) -> bool:
+    """Whether the rosbag1 file ``path`` was written by :class:`RecordingWriter`."""
+    from rosbags.rosbag1 import Reader as Reader1
 
-    def __init__(self, target: Path, *, overwrite: bool) -> None:
-        if target.exists() and not overwrite:
-            raise DataError(
-                f"{target}: already exists; choose another path, remove it, or replace it "
-                f"with {option_name('overwrite', 'overwrite=True')}"
-            )
-        target.parent.mkdir(parents=True, exist_ok=True)
-        self.target = target
-        self.tmpdir = Path(
-            tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        )
-        self.path = self.tmpdir / target.name
+    with Reader1(path) as reader:
+        return any(c.topic == METADATA_TOPIC for c in reader.connections)
 
-    def commit(self) -> None:
-        old = None
-        if self.target.exists() or self.target.is_symlink():
-            old = self.tmpdir / (self.target.name + ".old")
-            os.replace(self.target, old)
-        os.replace(self.path, self.target)
-        shutil.rmtree(self.tmpdir, ignore_errors=True)
 
-    def discard(self) -> None:
-        shutil.rmtree(self.tmpdir, ignore_errors=True)
+#: A recording folder (rosbag2 or plain) written by :class:`RecordingWriter`.
+RECORDING_FOLDER = OutputKind(
+    "recording", "a recording written by this toolkit", folder=True, replace_own=False
+)
+#: A rosbag1 file written by :class:`RecordingWriter`.
+RECORDING_BAG = OutputKind(
+    "recording",
+    "a rosbag1 recording written by this toolkit",
+    folder=False,
+    recognise=_bag_written_here,
+    replace_own=False,
+)
 
 
 class RecordingWriter:
@@ -110,7 +108,9 @@ class RecordingWriter:
     rig, truth_rig
         Stored with the recording (the rig to process it with; the simulator's true rig).
     overwrite
-        Replace an existing target (atomically, at :meth:`close`).
+        Replace an existing target (atomically, at :meth:`close`) as far as
+        :func:`calibration.atomic.claim_output` allows: never a folder with a rosbag1 file, a
+        file with a folder, the working directory or a folder holding it.
 
     Use as a context manager: on an exception the partial output is removed.
     :attr:`metadata` may be completed (labels, notes, survey, extra) until :meth:`close`.
@@ -158,7 +158,11 @@ class RecordingWriter:
             truth_rig=truth_rig,
         )
         try:
-            self._stage = _Staging(self.path, overwrite=overwrite)
+            self._stage = claim_output(
+                self.path,
+                RECORDING_BAG if format == "bag1" else RECORDING_FOLDER,
+                overwrite=overwrite,
+            )
         except OSError as err:
             if (full := _write_error(self.path, err)) is not None:
                 raise full from err
@@ -170,9 +174,9 @@ class RecordingWriter:
             if format == "folder":
                 from datasets.folder import FolderWriter
 
-                self._backend: _Backend = FolderWriter(self._stage.path, self.metadata)
+                self._backend: _Backend = FolderWriter(self._stage.staging, self.metadata)
             else:
-                self._backend = _BagWriter(self._stage.path, format, self.metadata, image_format)
+                self._backend = _BagWriter(self._stage.staging, format, self.metadata, image_format)
         except BaseException as err:
             self._stage.discard()
             if (full := _write_error(self.path, err)) is not None:
@@ -247,7 +251,7 @@ class RecordingWriter:
         try:
             self._backend.close(self.metadata, self._max_log_ns)
         except BaseException as err:
-            full = _write_error(self.path, err, self._stage.path)
+            full = _write_error(self.path, err, self._stage.staging)
             self._stage.discard()
             if full is not None:
                 raise full from err
@@ -258,7 +262,7 @@ class RecordingWriter:
     def _failed(self, err: OSError | sqlite3.OperationalError) -> NoReturn:
         """A write failed: on a full disk, discard the partial recording and say so in one
         line; anything else is raised as it is."""
-        full = _write_error(self.path, err, self._stage.path)
+        full = _write_error(self.path, err, self._stage.staging)
         if full is None:
             raise err
         self.abort()

@@ -518,14 +518,19 @@ def _disk_runs(w: World, disk: Path) -> list[dict[str, Any]]:
                 "--threads",
                 "1",
             ],
-            "earlier": {"run/trajectory_fused.tum": "earlier smooth\n"},
+            # an earlier smooth output: its marker says so (anything else is not replaced)
+            "earlier": {
+                "run/trajectory_fused.tum": "earlier smooth\n",
+                "run/.visiodometry-output.json": '{"format": "visiodometry-output/1", '
+                '"kind": "smooth"}\n',
+            },
             "free": 16 << 10,
             "limit": 4 << 10,
         },
         {
             "name": "tape",
             "argv": ["calibrate", "tape", str(w.marks), "-o", str(disk / "camera.yaml")],
-            "earlier": {"camera.yaml": "earlier rig\n"},
+            "earlier": {"camera.yaml": "format: visiodometry-rig/1\n# earlier rig\n"},
             "free": 0,
             "limit": 1 << 10,
         },
@@ -617,6 +622,6 @@ def size_limit(world: World, tmp_path_factory: pytest.TempPathFactory) -> dict[s
 
 
 EARLIER_FILES = sorted(
-    ["camera.yaml", "run", "run/trajectory_fused.tum"]
+    ["camera.yaml", "run", "run/.visiodometry-output.json", "run/trajectory_fused.tum"]
     + [f"sim-{fmt}{f}" for fmt in ("mcap", "sqlite3", "folder") for f in ("", "/metadata.yaml")]
 )

@@ -25,6 +25,9 @@ _FLAG_ACTIONS = (
     argparse._StoreFalseAction,
     argparse.BooleanOptionalAction,
 )
+#: Options only the command line sets, never a file: a run's saved configuration must not
+#: let a later run replace what it names.
+COMMAND_LINE_ONLY = {"overwrite"}
 
 
 def add_config_option(parser: argparse.ArgumentParser) -> None:
@@ -49,7 +52,7 @@ def add_config_option(parser: argparse.ArgumentParser) -> None:
     choices: dict[str, list[Any]] = {}
     kinds: dict[str, type] = {}
     for action in parser._actions:
-        if action.dest in _SKIP or action.dest == argparse.SUPPRESS:
+        if action.dest in _SKIP | COMMAND_LINE_ONLY or action.dest == argparse.SUPPRESS:
             continue
         if isinstance(action, argparse._SubParsersAction):
             continue
@@ -128,6 +131,10 @@ def load_config_file(
             raise ConfigError(f"{where}: expected a mapping of option names to values")
         for key, value in layer.items():
             dest = str(key).replace("-", "_")
+            if dest in COMMAND_LINE_ONLY:
+                raise ConfigError(
+                    f"{where}: {key}: only on the command line (--{dest.replace('_', '-')})"
+                )
             if dest not in known:
                 raise ConfigError(
                     f"{where}: {key}: unknown option for '{verb}'; expected one of "
@@ -154,7 +161,9 @@ def resolve(args: argparse.Namespace) -> dict[str, Any]:
     settings.pop("verb", None)
     for key, value in settings.items():
         setattr(args, key, value)
-    return {k: plain(v, other=str) for k, v in sorted(settings.items())}
+    return {
+        k: plain(v, other=str) for k, v in sorted(settings.items()) if k not in COMMAND_LINE_ONLY
+    }
 
 
 def dump_settings(verb: str, settings: Mapping[str, Any]) -> str:
