@@ -18,7 +18,9 @@ from visiodometry import cli, synthetic
 @pytest.fixture(scope="module")
 def demo_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("demo") / "report"
-    assert cli.main(["demo", "-o", str(out), "--quiet"]) == 0
+    # the quick configuration (demo.QUICK_S): the same workflow and targets on shortened
+    # runs; the full runs' figures are measured by tests/bench/bench_pipeline.py
+    assert cli.main(["demo", "-o", str(out), "--quiet", "--quick"]) == 0
     return out
 
 
@@ -34,8 +36,13 @@ def test_demo_reproduces_and_beats_the_paper(demo_folder: Path) -> None:
         assert m["fused"]["heading_error_pct"] <= best + 1e-3
         # Both runs turn about 360 degrees over 4 m: a few millimetres at the end at most.
         assert m["fused"]["end_translation_m"] < 5e-3
+    assert summary["quick"] is True
     scores = runs["slip"]["slip_scores"]
-    assert scores["matched"] == scores["n_events"] == 7
+    # the quick slip run keeps four of the seven events: a spin of either wheel, a slide
+    # and the lateral skid
+    kinds = {(lab["wheel"], lab["kind"]) for lab in runs["slip"]["slip_labels"]}
+    assert kinds == {("left", "spin"), ("right", "slide"), ("right", "spin"), ("both", "lateral")}
+    assert scores["matched"] == scores["n_events"] == 4
     assert scores["false_alarms"] == 0 and scores["attribution"] == 1.0
     assert all(
         summary["targets"][r][k]

@@ -36,6 +36,10 @@ PAPER_HEADING_PCT = {
     "paper-run2": {"vis": 2.1, "wheels": 0.5},
 }
 RUNS = ("paper-run1", "paper-run2", "slip")
+#: ``--quick``: seconds of each run that are kept: the first two legs and turns of each
+#: paper square, the slip run's first four events (a spin of either wheel, a slide and
+#: the lateral skid). The tape images and the calibration drive stay whole.
+QUICK_S = {"paper-run1": 30.0, "paper-run2": 50.0, "slip": 40.0}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of every simulated run")
     parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="half the paper's squares and the first half of the slip run (about half the "
+        "time; not the paper's full runs, so not comparable with its table)",
+    )
+    parser.add_argument(
         "--keep-recordings",
         action="store_true",
         help="keep the simulated recordings (about 1.2 GB) in OUTPUT/recordings",
@@ -65,6 +75,7 @@ class DemoResults:
     """Everything the report shows."""
 
     seed: int
+    quick: bool = False
     nominal: Any = None
     truth: Any = None
     rig: Any = None
@@ -105,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.output)
     stages = _Stages(12, args.quiet)
-    res = DemoResults(seed=args.seed)
+    res = DemoResults(seed=args.seed, quick=bool(getattr(args, "quick", False)))
     with claim_output(out, DEMO, overwrite=args.overwrite, inputs=run_inputs(args)) as claim:
         tmp = claim.staging
         tmp.mkdir()
@@ -113,7 +124,9 @@ def run(args: argparse.Namespace) -> int:
         rec_dir.mkdir()
         _calibrate(res, rec_dir, stages)
         for name in RUNS:
-            path = stages.run(f"simulating {name}", _simulate, rec_dir / name, name, args.seed)
+            path = stages.run(
+                f"simulating {name}", _simulate, rec_dir / name, name, args.seed, res.quick
+            )
             stages.run(f"processing {name}", _process, res, path, name, tmp)
             if not args.keep_recordings:
                 shutil.rmtree(path)
@@ -128,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _simulate(path: Path, name: str, seed: int) -> Path:
+def _simulate(path: Path, name: str, seed: int, quick: bool = False) -> Path:
     from dataclasses import replace
 
     from datasets.simulator.ground import GROUND_KINDS
@@ -137,6 +150,13 @@ def _simulate(path: Path, name: str, seed: int) -> Path:
     from visiodometry.synthetic import have_photo_textures
 
     cfg = preset(name, seed=seed)
+    if quick and name in QUICK_S:
+        keep_s = QUICK_S[name]
+        cfg = replace(
+            cfg,
+            n_frames=round(keep_s * cfg.fps),
+            slip=tuple(ev for ev in cfg.slip if ev.end_s < keep_s),
+        )
     if GROUND_KINDS[cfg.ground].needs_skimage and not have_photo_textures():
         print(
             f"\nnote: scikit-image is not installed (pip install 'visiodometry[sim]'): the "
@@ -266,6 +286,7 @@ def summary(res: DemoResults) -> dict[str, Any]:
     return {
         "format": "visiodometry-demo/1",
         "seed": res.seed,
+        "quick": res.quick,
         "targets": targets(res),
         "runs": runs,
         "calibration": {

@@ -388,6 +388,16 @@ def report_html(res: Any) -> str:
                 "too cautious). The fused covariances hold the measurement noise of every step "
                 "and, propagated through the motion solve, the calibration's stated "
                 "uncertainty, whose errors are the same at every step and so grow over a run.",
+                *(
+                    [
+                        "Quick demo (--quick): each run is cut short (the first two legs "
+                        "and turns of each square, the first half of the slip run), so its "
+                        "figures are not comparable with the paper's full runs; run the demo "
+                        "without --quick for the paper's experiment."
+                    ]
+                    if getattr(res, "quick", False)
+                    else []
+                ),
             ],
             tables=[
                 (
