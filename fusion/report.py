@@ -8,7 +8,7 @@ earlier slip report, which its marker file ``.visiodometry-output.json`` makes r
   problems, the stretches of steps whose exteroceptive input had a problem (a frozen
   camera, missing frames: :meth:`fusion.steps.InputStretch.to_dict`; no slip is inferred
   there) and the configuration;
-* ``steps.csv``: one row per step: ``stamp_ns`` (end of the step), ``t_s`` (since the first
+* ``slip_steps.csv``: one row per step: ``stamp_ns`` (end of the step), ``t_s`` (since the first
   stamp), ``d2`` and ``p_value`` (joint 3-dof test), ``slip_left_m``, ``slip_right_m``,
   ``skid_m``, ``ratio_left``, ``ratio_right``, the windowed statistics ``z2_left``,
   ``z2_right``, ``z2_lateral``, and 0/1 flags ``disagree`` (p below ``alpha_step``),
@@ -195,7 +195,7 @@ class SlipReport:
         }
 
     def steps_csv(self) -> str:
-        """The content of ``steps.csv``."""
+        """The content of ``slip_steps.csv``."""
         t = self.result.steps
         end = t["stamp_ns_end"]
         t0 = int(t["stamp_ns_start"][0]) if end.size else 0
@@ -441,7 +441,7 @@ class SlipReport:
         (folder / "slip.json").write_text(
             json.dumps(self.slip_json(), indent=2) + "\n", encoding="utf-8"
         )
-        (folder / "steps.csv").write_text(self.steps_csv(), encoding="utf-8")
+        (folder / "slip_steps.csv").write_text(self.steps_csv(), encoding="utf-8")
         for name, data in images.items():
             (folder / name).write_bytes(data)
         (folder / "report.html").write_text(page, encoding="utf-8")

@@ -59,7 +59,7 @@ def test_report_folder(tmp_path: Path) -> None:
         "report.html",
         "slip.json",
         "slip_ratio.png",
-        "steps.csv",
+        "slip_steps.csv",
         "trajectory_slip.png",
     ]
     data = json.loads((out / "slip.json").read_text())
@@ -77,7 +77,7 @@ def test_report_folder(tmp_path: Path) -> None:
         "mean_ratio",
         "displacement_lost_m",
     } <= set(iv)
-    with open(out / "steps.csv", newline="") as fh:
+    with open(out / "slip_steps.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == len(res.steps["d2"])
     assert {

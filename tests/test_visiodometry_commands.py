@@ -73,7 +73,8 @@ def test_smooth_writes_trajectories_metrics_and_config(
         "summary.json",
         "config.yaml",
         "steps.csv",
-    } <= names
+        ".visiodometry-output.json",
+    } == names
     # issue 11 section 4: a clean run reports no problems; the first frame comes 9 ms before
     # the first encoder reading (the simulator's latencies), which is not one
     summary = json.loads((out / "summary.json").read_text())
@@ -135,6 +136,15 @@ def test_track_and_slip_outputs(recording: Path, true_rig_file: Path, tmp_path: 
     assert slip["problems"] == {"counts": {}, "examples": []}  # nor any input problem
     page = (tmp_path / "s" / "report.html").read_text()
     assert page.startswith("<!DOCTYPE html>") and "input problem" not in page
+    # what each folder holds, exactly as visiodometry.outputs and the README list it
+    common = {"steps.csv", "ground_truth.tum", "metrics.json", "summary.json", "config.yaml"}
+    common |= {".visiodometry-output.json"}
+    assert {p.name for p in (tmp_path / "t").iterdir()} == common | {"trajectory_vis.tum"}
+    fused = {"trajectory_vis.tum", "trajectory_wheels.tum", "trajectory_fused.tum"}
+    fused |= {"trajectory_fused.csv"}
+    report = {"slip.json", "slip_steps.csv", "trajectory_slip.png", "slip_ratio.png"}
+    report |= {"report.html"}
+    assert {p.name for p in (tmp_path / "s").iterdir()} == common | fused | report
 
 
 def test_inspect_lists_topics(recording: Path, capsys: pytest.CaptureFixture[str]) -> None:

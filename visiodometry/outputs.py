@@ -7,12 +7,16 @@ command is replaced without ``--overwrite``. What each command writes is an
 :class:`~calibration.atomic.OutputKind` here (:data:`RUN_KINDS`, :data:`DEMO`,
 :data:`RIG_FILE`, :data:`DIFF_DRIVE_FILE`, :data:`EVALUATION_FILE`).
 
-* ``trajectory_<method>.tum``: TUM trajectories (``t x y z qx qy qz qw``, evo reads them) of
-  ``vis`` (visiodometry alone), ``wheels`` (wheel odometry alone) and ``fused``;
-  ``trajectory_<method>.csv`` the same with the 3x3 covariance per pose (where known);
-  ``ground_truth.tum`` when the recording has ground truth;
-* ``steps.csv`` (``track``) or ``vis_steps.csv``: per step the shifts, their standard
-  deviations and quality per camera, the robot motion and the rigidity check;
+* ``trajectory_<method>.tum``: TUM trajectories (``t x y z qx qy qz qw``, evo reads them):
+  ``track`` writes ``vis`` (visiodometry alone) only; ``smooth`` and ``slip`` write ``vis``,
+  ``wheels`` (wheel odometry alone) and ``fused``, and ``trajectory_fused.csv``, the same
+  with the 3x3 covariance per pose;
+* ``ground_truth.tum`` when the recording has ground truth;
+* ``steps.csv`` (every command): per step the shifts, their standard deviations and quality
+  per camera, the robot motion and the rigidity check, and why a step was rejected;
+* ``slip`` adds the slip report (:mod:`fusion.report`): ``slip.json``, ``slip_steps.csv``
+  (the detector's per-step table), ``trajectory_slip.png``, ``slip_ratio.png`` and
+  ``report.html``;
 * ``metrics.json``: the metrics of each trajectory against ground truth (when there is
   some), with the paper's percentage heading error, computed from the values the folder's
   files hold (:func:`metrics_json`): what ``visiodometry evaluate trajectory_<method>.tum
@@ -268,8 +272,7 @@ def write_run_files(
         (tmp / "ground_truth.tum").write_text(files["ground_truth.tum"], encoding="utf-8")
         metrics = metrics_json(result, files)
         (tmp / "metrics.json").write_text(json_text(metrics), encoding="utf-8")
-    name = "steps.csv" if slip_report is None else "vis_steps.csv"
-    (tmp / name).write_text(steps_csv(result), encoding="utf-8")
+    (tmp / "steps.csv").write_text(steps_csv(result), encoding="utf-8")
     (tmp / "summary.json").write_text(
         json_text(summary_json(result, recording=recording, command=command)),
         encoding="utf-8",

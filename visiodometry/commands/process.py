@@ -50,7 +50,7 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
         choices=("aligned", "fixed"),
         default="aligned",
         help="shift tracker windows: aligned (most accurate, the default) or fixed "
-        "(1.7x faster tracking, about 3x the heading error on the paper's runs)",
+        "(1.25x faster tracking, about 3x the heading error on the paper's runs)",
     )
     if verb != "track":
         parser.add_argument(
