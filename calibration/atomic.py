@@ -559,9 +559,13 @@ class Output:
                 f"{option_name(option, 'path')}"
             )
         self._check_existing()  # before anything is touched; again once the path is locked
+        # the folders made for it, deepest first: removed again when nothing is written
+        self._made = [p for p in (self.path.parent, *self.path.parent.parents) if not p.exists()]
+        self.committed = False
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as err:
+            self._remove_made()
             raise OutputError(f"{self.shown}: cannot make its folder ({err.strerror})") from None
         self._lock = _lock(self.path, self.shown, option)
         try:
@@ -570,9 +574,18 @@ class Output:
             self._staging = _Staging(self.path, self.shown, folder=kind.folder)
         except BaseException:
             _unlock(self.path, self._lock)
+            self._remove_made()
             raise
         self.staging = self._staging.path
         self.closed = False
+
+    def _remove_made(self) -> None:
+        """Remove the folders made for the output, where they are still empty."""
+        for folder in self._made:
+            try:
+                folder.rmdir()
+            except OSError:
+                return
 
     def _check_existing(self) -> None:
         """Refuse what is at the path now unless the rules allow replacing it."""
@@ -626,6 +639,7 @@ class Output:
                     )
                 self._check_existing()  # something may have appeared since the start
                 self._staging.commit()
+                self.committed = True
             finally:
                 self.close()
         return self.path
@@ -639,6 +653,8 @@ class Output:
             self.closed = True
             self._staging.discard()
             _unlock(self.path, self._lock)
+            if not self.committed:
+                self._remove_made()
 
     def __enter__(self) -> Output:
         return self
