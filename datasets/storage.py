@@ -227,12 +227,62 @@ def read_rosbag2_metadata(path: Path) -> Rosbag2Metadata:
     for name, file in zip(names, files):
         if not file.is_file():
             raise DataError(f"{meta}: {key}: {name!r} is not in {path}")
+    _check_counts(meta, info)
     mode = info.get("compression_mode") or ""
     if not isinstance(mode, str):
         raise DataError(
             f"{meta}: rosbag2_bagfile_information.compression_mode: expected text, got {mode!r}"
         )
     return Rosbag2Metadata(str(storage), files, mode.lower())
+
+
+def _check_counts(meta: Path, info: dict[str, Any]) -> None:
+    """The numbers and topics of ``rosbag2_bagfile_information`` that the readers use:
+    counts and nanoseconds are integers, each topic has a name and a type."""
+    from datasets.errors import DataError
+
+    def integer(value: Any, key: str, what: str) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise DataError(
+                f"{meta}: rosbag2_bagfile_information.{key}: expected {what} (an integer "
+                f">= 0), got {value!r} (rebuild it with `ros2 bag reindex`)"
+            )
+
+    integer(info.get("message_count"), "message_count", "the number of messages")
+    for key, inner in (("duration", "nanoseconds"), ("starting_time", "nanoseconds_since_epoch")):
+        node = info.get(key)
+        integer(
+            node.get(inner) if isinstance(node, dict) else node, f"{key}.{inner}", "nanoseconds"
+        )
+    topics = info.get("topics_with_message_count")
+    if not isinstance(topics, list):
+        raise DataError(
+            f"{meta}: rosbag2_bagfile_information.topics_with_message_count: expected a list "
+            f"of topics, got {topics!r}"
+        )
+    for i, entry in enumerate(topics):
+        key = f"topics_with_message_count[{i}]"
+        node = entry.get("topic_metadata") if isinstance(entry, dict) else None
+        if not isinstance(node, dict) or not all(
+            isinstance(node.get(k), str) for k in ("name", "type", "serialization_format")
+        ):
+            raise DataError(
+                f"{meta}: rosbag2_bagfile_information.{key}.topic_metadata: expected a "
+                f"mapping with the topic's name, type and serialization_format, got {node!r}"
+            )
+        integer(entry.get("message_count"), f"{key}.message_count", "the number of messages")
+
+
+def _check_rows(rows: Sequence[tuple[Any, ...]]) -> None:
+    """Rows of the sqlite3 ``messages`` table as the writers make them: the row id, the topic
+    id, the timestamp and the size integers, the data (where selected) a BLOB; a damaged
+    database can hold a NULL or a text there."""
+    for r in rows:
+        if not all(isinstance(v, int) for v in r[:4]) or not isinstance(r[4], (bytes, type(None))):
+            raise StorageError(
+                f"message row {r[0]!r}: expected integer id, topic_id, timestamp and size and "
+                f"BLOB data, got {tuple(type(v).__name__ for v in r)}"
+            )
 
 
 def _rosbag2_files(path: Path) -> list[Path]:
@@ -872,6 +922,7 @@ class Sqlite3Storage(Storage):
                 ).fetchall()
                 if not rows:
                     continue
+                _check_rows(rows)
                 rid = np.array([r[0] for r in rows], dtype=np.int64)
                 tid = np.array([ids[r[1]] for r in rows], dtype=np.int64)
                 log = np.array([r[2] for r in rows], dtype=np.int64)
