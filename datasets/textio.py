@@ -15,14 +15,24 @@ def read_text(path: str | os.PathLike[str], what: str) -> str:
     return fileio.read_text(path, what, error=DataError)
 
 
+#: The integers a CSV column may hold: 64-bit, as the stamps and counters they are.
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+
+
 def csv_int(source: str | os.PathLike[str], lineno: int, name: str, text: str) -> int:
-    """Column ``name`` of line ``lineno`` as an integer."""
+    """Column ``name`` of line ``lineno`` as an integer (a 64-bit one)."""
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
         raise DataError(
             f"{source}: line {lineno}: {name} must be an integer, got {text!r}"
         ) from None
+    if not INT64_MIN <= value <= INT64_MAX:
+        raise DataError(
+            f"{source}: line {lineno}: {name} {text.strip()!r} is out of range; expected a "
+            f"64-bit integer ({INT64_MIN} to {INT64_MAX})"
+        )
+    return value
 
 
 def csv_float(

@@ -114,7 +114,13 @@ def parse_stamp(text: str) -> int:
         raise ValueError(f"not a number: {text!r}") from None
     if not value.is_finite():
         raise ValueError(f"not finite: {text!r}")
+    # a stamp is a 64-bit count of nanoseconds: +-292 years about 1970
+    if value.copy_abs() >= _STAMP_LIMIT_S:
+        raise ValueError(f"stamp {text!r} is out of range; expected seconds within +-9.2e9")
     return int((value * 1_000_000_000).to_integral_value())
+
+
+_STAMP_LIMIT_S = Decimal(2**63) / 1_000_000_000
 
 
 # --------------------------------------------------------------------------- TUM
@@ -228,6 +234,11 @@ def parse_trajectory_csv(text: str, *, source: str = "trajectory") -> Trajectory
                 c[a, b] = c[b, a] = csv_float(source, lineno, name, cell, allow_nan=True)
             if not np.all(np.isfinite(c)):
                 raise DataError(f"{source}: line {lineno}: covariance must be finite")
+            if np.linalg.eigvalsh(c)[0] <= 0:
+                raise DataError(
+                    f"{source}: line {lineno}: covariance is not positive definite (a "
+                    "variance of 0 or less, or correlations beyond 1)"
+                )
             covs.append(c)
         if stamps and t <= stamps[-1]:
             raise DataError(f"{source}: line {lineno}: stamp_ns {t} is not after the previous one")
