@@ -799,7 +799,8 @@ class Recording:
                     j += 1
             idx = np.array(found, dtype=np.int64)
             matched &= idx >= 0
-            partner.append(np.where(idx >= 0, valid[ci][np.maximum(idx, 0)], -1))
+            mate = valid[ci][np.maximum(idx, 0)] if n_other else np.full(idx.size, -1)
+            partner.append(np.where(idx >= 0, mate, -1))
             position.append(np.maximum(idx, 0))
         member_stamps = (
             np.stack([p[matched] for p in partner], axis=1)
@@ -1121,7 +1122,11 @@ class Recording:
             used.append(("wheels", self._wheel_topic))
         if self._gt_topic:
             used.append(("ground truth", self._gt_topic))
+        # a stream whose stamps go backward has no span (that is its own problem, and an
+        # error where it is used): it neither gets a coverage nor sets the recording's
         stamps = [index.stamps.get(t, np.zeros(0, dtype=np.int64)) for _, t in used]
+        kept = [(u, t) for u, t in zip(used, stamps) if not np.any(np.diff(t) < 0)]
+        used, stamps = [u for u, _ in kept], [t for _, t in kept]
         filled = [t for t in stamps if t.size]
         if not filled:
             return ()
