@@ -140,6 +140,11 @@ def load_config_file(
                     f"{where}: {key}: unknown option for '{verb}'; expected one of "
                     f"{sorted(k.replace('_', '-') for k in known)}"
                 )
+            if value is None and known[dest] is not None:
+                raise ConfigError(
+                    f"{where}: {key}: no value; give one, or remove the key for the default "
+                    f"({known[dest]!r})"
+                )
             values[dest] = _check_type(str(key), value, (kinds or {}).get(dest), where)
             allowed = (choices or {}).get(dest)
             if allowed is not None and value not in allowed:
