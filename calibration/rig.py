@@ -456,10 +456,12 @@ def _vector(node: Mapping[str, Any], key: str, path: str, source: str, n: int) -
 
 
 def _reject_unknown(node: Mapping[str, Any], allowed: set[str], path: str, source: str) -> None:
-    unknown = sorted(set(node) - allowed)
+    # (a key YAML reads as a number, or as null, is unknown too: named as written)
+    unknown = sorted((k for k in node if k not in allowed), key=str)
     if unknown:
         raise ConfigError(
-            f"{_where(source, path + unknown[0])}: unknown key; expected one of {sorted(allowed)}"
+            f"{_where(source, path + str(unknown[0]))}: unknown key; expected one of "
+            f"{sorted(allowed)}"
         )
 
 
