@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
+from hypothesis.configuration import set_hypothesis_home_dir
 
 #: A run taking longer than this is a hang (a normal one takes well under a second).
 HANG_S = 20.0
@@ -1348,6 +1349,9 @@ def run_target(
     :func:`scale`), recording each verdict in ``tally``. Seeded by the target's name."""
     n = examples if examples is not None else max(1, round(t.examples * scale()))
     started = time.perf_counter()
+    # Hypothesis keeps caches (the constants of the code, Unicode tables) in .hypothesis/
+    # of the working directory, examples database or not: kept with the scratch files
+    set_hypothesis_home_dir(scratch / ".hypothesis")
 
     @settings(
         max_examples=n,
