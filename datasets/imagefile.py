@@ -10,17 +10,27 @@ damaged frame is refused with one line naming it:
   file cut short anywhere is caught), a valid ``IHDR`` first, and image data before
   ``IEND``. About 2-3 % of the decoding time of a 256x256 frame (40 us of 1.5 ms).
 - JPEG: the start-of-image marker, the marker segments up to the scan, and the
-  end-of-image marker (a file cut short). JPEG has no checksums: a flipped byte inside the
-  entropy-coded data cannot be found without decoding, and libjpeg still warns about it.
+  end-of-image marker (a file cut short). JPEG has no checksums: damage inside the
+  entropy-coded data shows only while decoding, where libjpeg prints a warning ("Corrupt
+  JPEG data: premature end of data segment") and makes up the pixels it could not decode.
+  So what the decoder writes to the standard error is caught while it decodes a JPEG frame
+  (a few microseconds): such a warning refuses the frame, with libjpeg's words; anything
+  else caught there is passed on to the standard error as it was.
 
-What remains for PNG: a compressed stream damaged before its CRCs were computed (a faulty
-encoder, not the disk or the transfer) still makes libpng print its line.
+What remains: a PNG stream damaged before its CRCs were computed (a faulty encoder, not
+the disk or the transfer) still makes libpng print its line, and a flipped bit in JPEG data
+that still decodes without a warning gives a frame with a damaged block.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import tempfile
+import threading
 import zlib
-from typing import Any
+from collections.abc import Iterator
+from typing import IO, Any
 
 import cv2
 import numpy as np
@@ -147,9 +157,56 @@ def decode_image_file(data: Any) -> tuple[npt.NDArray[np.generic] | None, str | 
     problem = png_problem(arr) if kind == "png" else jpeg_problem(arr)
     if problem is not None:
         return None, problem
-    img = cv2.imdecode(arr.reshape(-1), cv2.IMREAD_UNCHANGED)
+    if kind == "jpeg":
+        with _decoder_output() as said:
+            img = cv2.imdecode(arr.reshape(-1), cv2.IMREAD_UNCHANGED)
+        damage = [x for x in said if x.startswith(_LIBJPEG_DAMAGE)]
+        if damage:
+            return None, f"damaged: {damage[0].strip()} (libjpeg)"
+    else:
+        img = cv2.imdecode(arr.reshape(-1), cv2.IMREAD_UNCHANGED)
     if img is None:
         return None, f"the {kind} data cannot be decoded"
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
     return np.asarray(img), None
+
+
+# libjpeg's warnings about damaged data (jerror.h): the decoded image is made up in part
+_LIBJPEG_DAMAGE = ("Corrupt JPEG data", "Premature end of JPEG file")
+_CAPTURE: dict[int, IO[bytes]] = {}  # process id -> the file the decoder's output goes to
+_CAPTURE_LOCK = threading.Lock()  # one decoder's output at a time (file descriptor 2)
+
+
+@contextlib.contextmanager
+def _decoder_output() -> Iterator[list[str]]:
+    """Catch what compiled code writes to file descriptor 2 within the block: the lines
+    are in the yielded list afterwards; lines of other origins go on to descriptor 2."""
+    said: list[str] = []
+    with _CAPTURE_LOCK:
+        try:
+            f = _CAPTURE.get(os.getpid())
+            if f is None:  # a forked process writes its own file, not its parent's
+                _CAPTURE.clear()
+                f = _CAPTURE[os.getpid()] = tempfile.TemporaryFile()  # noqa: SIM115 (kept)
+            saved = os.dup(2)
+        except OSError:  # no descriptor 2, or no temporary folder: decode as it is
+            yield said
+            return
+        fd = f.fileno()
+        os.dup2(fd, 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            size = os.fstat(fd).st_size
+            if size:
+                text = os.pread(fd, size, 0).decode("utf-8", "replace")
+                os.ftruncate(fd, 0)
+                os.lseek(fd, 0, os.SEEK_SET)
+                said += text.splitlines(keepends=True)
+                other = "".join(x for x in said if not x.startswith(_LIBJPEG_DAMAGE))
+                if other:
+                    with contextlib.suppress(OSError):
+                        os.write(2, other.encode("utf-8", "replace"))

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 import pytest
@@ -77,3 +79,33 @@ def test_other_formats_are_named_not_decoded() -> None:
     assert img is None and why is not None and "a TIFF image" in why
     img, why = decode_image_file(b"not an image at all")
     assert img is None and "it begins with b'not an i'" in str(why)
+
+
+def test_jpeg_damaged_inside_its_scan_is_refused_in_libjpegs_words(
+    capfd: pytest.CaptureFixture[str],
+) -> None:
+    # found by the fuzzing suite: a flipped byte inside a JPEG frame's entropy-coded data
+    # passed the marker checks; libjpeg printed "Corrupt JPEG data: ..." on the terminal and
+    # made up the pixels it could not decode, and the run went on with that frame
+    rng = np.random.default_rng(3)
+    data = encode(rng.integers(0, 255, (64, 64), dtype=np.uint8), ".jpg")
+    scan = data.index(b"\xff\xda") + 20  # past the start-of-scan segment's header
+    refused = 0
+    for pos in range(scan, len(data) - 2, 7):
+        bad = bytearray(data)
+        bad[pos] ^= 0x5A
+        assert jpeg_problem(bytes(bad)) is None  # the markers cannot tell
+        got, why = decode_image_file(bytes(bad))
+        if why is not None:
+            assert got is None and why.startswith("damaged: Corrupt JPEG data") and "\n" not in why
+            refused += 1
+    assert refused >= 10, refused  # (a flip may also decode without any warning)
+    assert capfd.readouterr().err == ""  # nothing from libjpeg on the terminal
+    # whole data decodes as before, and other output of the block goes on to the terminal
+    got, why = decode_image_file(data)
+    assert why is None and np.array_equal(got, cv2.imdecode(np.frombuffer(data, np.uint8), 0))
+    from datasets.imagefile import _decoder_output
+
+    with _decoder_output() as said:
+        os.write(2, b"not the decoder's\n")
+    assert said == ["not the decoder's\n"] and capfd.readouterr().err == "not the decoder's\n"
