@@ -31,7 +31,7 @@ code, so a loop inside compiled code would hold the run until it returns (none w
 
 The harness imports the toolkit as installed and Hypothesis (the test extra). How many
 inputs each target gets is its ``examples`` times the environment variable
-``VISIODOMETRY_FUZZ_SCALE`` (default 1: the test suite's short run, about 15-20 s of CPU
+``VISIODOMETRY_FUZZ_SCALE`` (default 1: the test suite's short run, about 25 s of CPU
 for 305 inputs; ``tests/bench/bench_fuzz.py`` runs them long). Each target's seed is fixed
 (its name), so every run of one scale tries the same inputs.
 """
@@ -70,9 +70,11 @@ DEADLINE_S = 2 * HANG_S
 VERDICTS = ("ok", "traceback", "hang", "silent_wrong", "data_loss")
 
 # The seed recording: 0.02 m straight at 0.1 m/s and a 0.1 rad spot turn at 0.4 rad/s,
-# 13 frames per camera at 25 fps, 256x256 px at 0.1 mm/px.
+# 13 frames per camera at 25 fps, 256x256 px at 0.1 mm/px; the left wheel spins for 0.12 s.
 SEED_PLAN = (("still", 0.04), ("straight", 0.02, 0.1), ("turn", 0.1, 0.4), ("still", 0.04))
 FORMATS = ("folder", "mcap", "sqlite3", "bag1")
+#: How each seed stores its frames: every encoding a recording may hold is in one of them.
+IMAGE_FORMATS = {"folder": "png", "mcap": "png", "sqlite3": "raw", "bag1": "jpeg"}
 
 # Tolerances of a result against the truth, beyond the unmutated run's own error: a
 # millimetre is 10 px of ground at 0.1 mm/px (a valid frame's shift is good to 0.1 px),
@@ -551,16 +553,17 @@ def make_seeds(root: Path) -> Seeds:
     from calibration.synthetic import synthetic_tape, tape_lines
     from datasets import open_recording, write_marks, write_survey, write_tum
     from datasets.simulator.presets import SimConfig
+    from datasets.simulator.robot import SlipEvent
     from datasets.simulator.run import simulate, survey_lengths
     from datasets.trajectory import Trajectory, write_trajectory_csv
 
     root.mkdir(parents=True, exist_ok=True)
-    cfg = SimConfig("fuzz", _plan(), ground="gravel", seed=11, survey=True)
+    slip = (SlipEvent(0.12, 0.24, "left", "spin", 0.3),)  # (its labels are stored too)
+    cfg = SimConfig("fuzz", _plan(), ground="gravel", seed=11, survey=True, slip=slip)
     recordings = {}
     for fmt in FORMATS:
         out = root / "seeds" / (f"{fmt}.bag" if fmt == "bag1" else fmt)
-        image_format = "png" if fmt == "mcap" else "raw"
-        simulate(out, cfg, format=fmt, image_format=image_format, quiet=True)
+        simulate(out, cfg, format=fmt, image_format=IMAGE_FORMATS[fmt], quiet=True)
         recordings[fmt] = out
     with open_recording(recordings["folder"]) as rec:
         truth_rig = rec.truth_rig
@@ -579,7 +582,15 @@ def make_seeds(root: Path) -> Seeds:
     write_tum(texts / "est.tum", Trajectory(truth.stamps_ns, est_poses))
     rng = np.random.default_rng(5)
     marks = synthetic_tape(truth_rig.cameras, tape_lines(truth_rig.cameras, rng), rng).marks
-    write_marks(texts / "marks.csv", replace(marks, placement=np.char.lstrip(marks.placement, "p")))
+    marks = replace(marks, placement=np.char.lstrip(marks.placement, "p"))
+    write_marks(texts / "marks.csv", marks)
+    # a folder recording may also hold tape marks and notes: the seed's are read with it
+    write_marks(recordings["folder"] / "tape_marks.csv", marks)
+    t0 = int(truth.stamps_ns[0])
+    notes = [f"{i},left,{t0 + 40_000_000 * i},{0.1 + 0.05 * i:.3f}" for i in range(3)]
+    (recordings["folder"] / "tape_notes.csv").write_text(
+        "placement,camera,stamp_ns,reading_m\n" + "\n".join(notes) + "\n", encoding="utf-8"
+    )
     if survey is None:
         survey = survey_lengths(truth_rig, truth.poses[-1], rng)
     write_survey(texts / "survey.csv", survey)
@@ -846,6 +857,10 @@ def recording_files(seeds: Seeds, fmt: str) -> list[tuple[str, str]]:
         ("wheels.csv", "csv"),
         ("wheels.csv", "csv"),
         ("ground_truth.csv", "csv"),
+        ("labels.csv", "csv"),
+        ("survey.csv", "csv"),
+        ("tape_marks.csv", "csv"),
+        ("tape_notes.csv", "csv"),
     ]
     for cam in ("left", "right"):
         files += [(f"cameras/{cam}/frames.csv", "csv")] * 2

@@ -2,7 +2,7 @@
 error of ours or a correct result; never a traceback, a hang, a silent wrong result or a
 changed output (``tests/fuzz/fuzzing.py`` says how each input is judged).
 
-Each target tries a fixed, seeded set of inputs: about 30 s of CPU for all of them here;
+Each target tries a fixed, seeded set of inputs: about 25 s of CPU for all of them here;
 ``VISIODOMETRY_FUZZ_SCALE=N`` gives each N times as many, and ``tests/bench/bench_fuzz.py``
 runs them long. The regression tests below name what each fix of the fuzzers' findings guards.
 """
