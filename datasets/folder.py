@@ -191,6 +191,13 @@ def read_folder_metadata(path: Path) -> RecordingMetadata:
     meta = RecordingMetadata.from_dict(doc, source=str(doc_path))
     if not meta.cameras:
         raise DataError(f"{doc_path}: cameras: expected a list of camera names")
+    for i, name in enumerate(meta.cameras):
+        # each names a folder in cameras/: never a path out of the recording
+        if name in ("", ".", "..") or any(c in name for c in "/\\\0"):
+            raise DataError(
+                f"{doc_path}: cameras[{i}]: expected a camera name (a folder in "
+                f"{path / 'cameras'}), got {name!r}"
+            )
     try:
         if (path / "rig.yaml").exists():
             meta.rig = load_rig(path / "rig.yaml")
@@ -244,7 +251,7 @@ def read_frame_index(path: Path, camera: str) -> tuple[npt.NDArray[np.int64], li
     rows = _csv_rows(csv_path, ("stamp_ns", "file"))
     for lineno, (t, name) in rows:
         stamps.append(csv_int(csv_path, lineno, "stamp_ns", t))
-        if not name or "/" in name or "\\" in name:
+        if not name or "/" in name or "\\" in name or "\0" in name:
             raise DataError(
                 f"{csv_path}: line {lineno}: file must be a file name in the same folder, "
                 f"got {name!r}"

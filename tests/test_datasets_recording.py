@@ -3,6 +3,7 @@ synchronisation, and bad input (each reported with topic and message index or ti
 
 from __future__ import annotations
 
+import json
 import tracemalloc
 from pathlib import Path
 from types import SimpleNamespace
@@ -703,6 +704,15 @@ def test_folder_bad_files(tmp_path: Path) -> None:
         pytest.raises(DataError, match=r"000002\.png is not a readable image"),
     ):
         list(rec.frames("left"))
+    # a camera's name is a folder in cameras/, never a path out of the recording: a
+    # recording.yaml naming ../../elsewhere read the frames of another folder
+    yaml_text = (path / "recording.yaml").read_text()
+    for name in ("../../elsewhere", "..", "a/b", "a\\b", "nul\0"):
+        (path / "recording.yaml").write_text(
+            yaml_text.replace("- left\n", f"- {json.dumps(name)}\n")
+        )
+        with pytest.raises(DataError, match=r"recording.yaml: cameras\[0\]: expected a camera"):
+            open_recording(path)
     (path / "recording.yaml").write_text("format: something-else\n")
     with pytest.raises(DataError, match="format: expected 'visiodometry-folder/1'"):
         open_recording(path)

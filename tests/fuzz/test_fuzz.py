@@ -257,3 +257,10 @@ def test_oracle_sees_tracebacks_library_lines_and_lost_outputs(tmp_path: Path) -
     case.keep()
     (case.work / "notes.txt").unlink()
     assert case.losses(_run(rc=0)).kind == "data_loss"  # type: ignore[union-attr]
+
+
+def test_regression_a_frame_file_name_with_a_nul_byte(seeds: Seeds, tmp_path: Path) -> None:
+    # frames.csv naming "000001\0.png" was "ValueError: embedded null byte" from opening it
+    m = _replace(seeds, "folder", "cameras/right/frames.csv", b"000001.png", b"000001\0.png")
+    verdict = check(seeds, "folder", tmp_path, m)
+    assert verdict == "ok: clean error, then clean error", verdict
