@@ -771,7 +771,8 @@ class SlipDetector:
     def step_table(
         self, intervals: list[SlipInterval] | None = None
     ) -> dict[str, npt.NDArray[Any]]:
-        """Per-step columns for ``slip_steps.csv`` (flags from ``intervals``, default the final ones)."""
+        """Per-step columns for ``slip_steps.csv`` (flags from ``intervals``, default the
+        final ones)."""
         st = self._store
         n = st.n
         ivs = self.intervals() if intervals is None else intervals
