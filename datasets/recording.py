@@ -364,7 +364,6 @@ class _Plan:
     """The synchronisation of the cameras: which frames form which set."""
 
     set_stamps: npt.NDArray[np.int64]
-    members: list[dict[int, int]]  # per camera: stamp -> set position
     member_stamps: npt.NDArray[np.int64]  # (n_sets, n_cameras)
     period_ns: int
     tolerance_ns: int
@@ -816,14 +815,10 @@ class Recording:
             if member_stamps.size
             else np.zeros(0, dtype=np.int64)
         )
-        members = [
-            {int(s): k for k, s in enumerate(member_stamps[:, ci])} for ci in range(len(names))
-        ]
         for ci, (_name, topic) in enumerate(zip(names, topics)):
             unmatched = int(valid[ci].size - member_stamps.shape[0])
             if unmatched:
-                used = set(members[ci])
-                first = next(int(t) for t in valid[ci] if int(t) not in used)
+                first = int(valid[ci][~np.isin(valid[ci], member_stamps[:, ci])][0])
                 self.warnings.add(
                     "unmatched frames",
                     f"{topic}: frame at t={_secs(first)} has no partner within {tol * 1e-6:.1f} ms",
@@ -837,7 +832,7 @@ class Recording:
                     f"{probs.longest_gap_ns * 1e-6:.1f} ms at t={_secs(probs.longest_gap_at_ns)}",
                     probs.missing,
                 )
-        self._plan = _Plan(set_stamps, members, member_stamps, period, tol, member_messages)
+        self._plan = _Plan(set_stamps, member_stamps, period, tol, member_messages)
         return self._plan
 
     def frame_sets(self, *, plan: FramePlan | None = None) -> Iterator[FrameSet]:
@@ -870,7 +865,11 @@ class Recording:
             wheels = self.wheels
         n_sets = sync.set_stamps.size
         buffer: dict[int, dict[int, tuple[int, Any]]] = {}
-        filled = [dict(m) for m in sync.members]
+        # per camera: frame stamp -> set (made here, not kept with the plan: a dict entry
+        # per frame set would make the plan of a long recording ten times its arrays' size)
+        filled = [
+            {int(t): k for k, t in enumerate(sync.member_stamps[:, ci])} for ci in range(len(names))
+        ]
         next_pos = 0
         shapes: dict[int, tuple[tuple[int, ...], str | _Where]] = {}
         prev_stamp: int | None = None
