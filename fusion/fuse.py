@@ -47,6 +47,7 @@ import numpy.typing as npt
 from calibration.columns import Columns
 from calibration.errors import InputError
 from calibration.rig import Wheels
+from calibration.spool import Spool, SpoolColumns
 from datasets.trajectory import Trajectory
 from fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
 from fusion.smoother import Smoother
@@ -76,6 +77,9 @@ class FusionResult:
     (:class:`fusion.steps.InputStretch`); ``start_skipped``: input steps before the first
     usable one, left out (the trajectory starts at the start of input step
     ``start_skipped``).
+
+    With a spool (:class:`Fuser`'s ``spool``) the per-step arrays (the trajectory's, the
+    table's, the motions) are mapped from it: they cost no memory until read.
     """
 
     trajectory: Trajectory
@@ -129,11 +133,19 @@ class _RecentSteps:
 
     def keep_last(self, keep: int, *, longer_than: int) -> None:
         if self.n > longer_than:
-            drop = self.n - keep
-            for buf in self.cols.values():
-                buf[:keep] = buf[drop : self.n].copy()
-            self.first += drop
-            self.n = keep
+            self.keep_from(self.first + self.n - keep)
+
+    def keep_from(self, step: int, *, at_least: int = 0) -> None:
+        """Drop the steps before ``step`` once there are ``at_least`` of them (in bulk)."""
+        drop = step - self.first
+        if drop <= 0 or drop < at_least:
+            return
+        drop = min(drop, self.n)
+        keep = self.n - drop
+        for buf in self.cols.values():
+            buf[:keep] = buf[drop : self.n].copy()
+        self.first += drop
+        self.n = keep
 
 
 class Fuser:
@@ -165,6 +177,12 @@ class Fuser:
         for 1 or 32 steps); every query (:meth:`estimate`, :meth:`marginal_covariance`,
         :meth:`result`) first processes what is pending, so answers are always current.
         :meth:`add_steps` processes its block at once.
+    spool
+        Where the per-step results go as they are made (:class:`calibration.spool.Spool`):
+        the slip detector's rows, the smoother's recorded poses, the per-step motions. Memory
+        then holds only the windows the detector and the smoother work on, however long the
+        run, and the arrays of :meth:`result` are mapped from the spool. Without one they are
+        kept in memory (the same numbers).
     """
 
     def __init__(
@@ -184,6 +202,7 @@ class Fuser:
         start_cov: npt.ArrayLike | None = None,
         progress: bool = False,
         block_steps: int = 32,
+        spool: Spool | None = None,
     ) -> None:
         if not block_steps >= 1:
             raise InputError(f"fuser: block_steps must be >= 1, got {block_steps!r}")
@@ -191,7 +210,7 @@ class Fuser:
         self.block_steps = int(block_steps)
         self._pending: list[tuple[int, int, Array, Array, bool]] = []
         self.odometry = WheelOdometry(wheels, noise=noise)
-        self.detector = SlipDetector(config=slip)
+        self.detector = SlipDetector(config=slip, spool=spool)
         longest = max(self.detector.config.scales_s)
         if mode == "fixed_lag" and lag_s <= 2.0 * longest:
             raise InputError(
@@ -199,7 +218,11 @@ class Fuser:
                 f"({longest} s) so that slipping wheel factors can be replaced"
             )
         self.smoother = Smoother(
-            mode=mode, lag_s=lag_s, factorization=factorization, wheel_kernel=wheel_kernel
+            mode=mode,
+            lag_s=lag_s,
+            factorization=factorization,
+            wheel_kernel=wheel_kernel,
+            spool=spool,
         )
         self.reweight = reweight
         self.slip_variance_scale = float(slip_variance_scale)
@@ -208,7 +231,9 @@ class Fuser:
         self._start_pose = np.asarray(start_pose, dtype=float)
         self._start_cov = None if start_cov is None else np.asarray(start_cov, dtype=float)
         self.problems = InputProblems()
-        self._rows = Columns()
+        self._rows: Columns | SpoolColumns = (
+            Columns() if spool is None else spool.columns("fusion_steps")
+        )
         self._n_input = 0
         self._last_end: int | None = None
         # Recent wheel steps (for re-building down-weighted factors), by step index.
@@ -462,7 +487,11 @@ class Fuser:
             wheel_motion=wheel.motion,
             ext_motion=np.where(block.valid[:, None], block.motion, np.nan),
         )
-        self._recent.keep_last(4096, longer_than=8192)
+        if self.smoother.mode == "fixed_lag":
+            # the wheel factors of steps that have left the window cannot be replaced
+            self._recent.keep_from(self.smoother.oldest_kept, at_least=512)
+        else:
+            self._recent.keep_last(4096, longer_than=8192)
         if self._last_end is not None:
             # readings before the newest stamp are no longer needed: memory stays bounded
             self.odometry.forget_before(self._last_end)

@@ -46,7 +46,9 @@ import numpy as np
 import numpy.typing as npt
 
 from calibration import kinematics, se2
+from calibration.columns import Columns
 from calibration.errors import InputError
+from calibration.spool import Spool, SpoolColumns, row_blocks
 from fusion.stats import chi2_isf, chi2_sf_array
 from fusion.steps import MotionSteps, covariances_ok
 from fusion.wheels import WheelSteps
@@ -309,30 +311,84 @@ class Trigger:
 
 
 class _Store:
-    """Growable per-step arrays (amortised O(1) append, contiguous for vector work)."""
+    """Per-step arrays of the detector (amortised O(1) append, contiguous for vector work).
 
-    def __init__(self) -> None:
-        self.n = 0
+    Without a spool every row stays in memory. With one (``sink``, a table of a
+    :class:`calibration.spool.Spool`), each block's rows go to the spool once the block
+    is walked (:meth:`commit`: nothing changes them after that), memory keeps only the
+    rows that later walks still read (:meth:`keep_from`), and older rows are read back
+    from the spool (:meth:`rows`).
+    """
+
+    def __init__(self, sink: SpoolColumns | None = None) -> None:
+        self.n = 0  # rows so far
+        self.first = 0  # the row held at index 0 of the arrays
         self.cap = 0
         self.arrays: dict[str, npt.NDArray[Any]] = {}
+        self.sink = sink
+        self._committed = 0
 
     def extend(self, **cols: npt.NDArray[Any]) -> None:
         m = next(iter(cols.values())).shape[0]
-        if self.n + m > self.cap:
-            cap = max(1024, 2 * (self.n + m))
+        held = self.n - self.first
+        if held + m > self.cap:
+            cap = max(1024, 2 * (held + m))
             for k, v in cols.items():
                 old = self.arrays.get(k)
                 new = np.empty((cap, *v.shape[1:]), dtype=v.dtype)
                 if old is not None:
-                    new[: self.n] = old[: self.n]
+                    new[:held] = old[:held]
                 self.arrays[k] = new
             self.cap = cap
         for k, v in cols.items():
-            self.arrays[k][self.n : self.n + m] = v
+            self.arrays[k][held : held + m] = v
         self.n += m
 
     def __getitem__(self, key: str) -> npt.NDArray[Any]:
-        return self.arrays[key][: self.n]
+        """Every row of column ``key`` (in memory, or mapped from the spool)."""
+        if self.sink is None:
+            return self.arrays[key][: self.n]
+        self.commit()
+        return self.sink.get(key, self.arrays[key].shape[1:], self.arrays[key].dtype)
+
+    def rows(self, key: str, start: int, stop: int) -> npt.NDArray[Any]:
+        """Rows ``start .. stop - 1`` of column ``key``: a view of the rows held, else read
+        back from the spool."""
+        if start >= self.first:
+            return self.arrays[key][start - self.first : stop - self.first]
+        if self.sink is None:  # pragma: no cover - rows leave memory only for a spool
+            raise RuntimeError(f"slip detector: row {start} is no longer held")
+        self.commit()
+        older = self.sink.read(key, start, min(stop, self.first))
+        if stop <= self.first:
+            return older
+        return np.concatenate([older, self.arrays[key][: stop - self.first]])
+
+    def row(self, key: str, i: int) -> Any:
+        """Row ``i`` of column ``key``."""
+        return self.rows(key, i, i + 1)[0]
+
+    def commit(self) -> None:
+        """Write the rows not yet in the spool to it (nothing without one)."""
+        if self.sink is None or self._committed == self.n:
+            return
+        a, b = self._committed - self.first, self.n - self.first
+        self.sink.add(**{k: v[a:b] for k, v in self.arrays.items()})
+        self._committed = self.n
+
+    def keep_from(self, start: int) -> None:
+        """Rows before ``start`` may leave memory (with a spool, once committed; dropped
+        in bulk, so that the cost stays O(1) per row)."""
+        if self.sink is None:
+            return
+        start = min(start, self._committed)
+        drop = start - self.first
+        if drop < max(512, (self.n - self.first) // 2):
+            return
+        held = self.n - start
+        for v in self.arrays.values():
+            v[:held] = v[drop : drop + held].copy()
+        self.first = start
 
 
 class _RowLists:
@@ -341,30 +397,34 @@ class _RowLists:
 
     def __init__(self, st: _Store, lo: int, hi: int) -> None:
         self.lo = lo
-        sl = slice(lo, hi)
-        self.starts: list[int] = st["start"][sl].tolist()
-        self.ends: list[int] = st["end"][sl].tolist()
-        self.usable: list[bool] = st["usable"][sl].tolist()
-        enc, gnd, slip = st["enc"][sl], st["ground"][sl], st["slip"][sl]
+
+        def col(key: str) -> npt.NDArray[Any]:
+            return st.rows(key, lo, hi)
+
+        self.starts: list[int] = col("start").tolist()
+        self.ends: list[int] = col("end").tolist()
+        self.usable: list[bool] = col("usable").tolist()
+        enc, gnd, slip = col("enc"), col("ground"), col("slip")
         self.enc0, self.enc1 = enc[:, 0].tolist(), enc[:, 1].tolist()
         self.gnd0, self.gnd1 = gnd[:, 0].tolist(), gnd[:, 1].tolist()
         self.slip0, self.slip1 = slip[:, 0].tolist(), slip[:, 1].tolist()
-        self.skid: list[float] = st["skid"][sl].tolist()
-        var, qs, qe = st["var"][sl], st["qs"][sl], st["qe"][sl]
+        self.skid: list[float] = col("skid").tolist()
+        var, qs, qe = col("var"), col("qs"), col("qe")
         self.var0, self.var1, self.var2 = (var[:, c].tolist() for c in range(3))
         self.qs0, self.qs1 = qs[:, 0].tolist(), qs[:, 1].tolist()
         self.qe0, self.qe1 = qe[:, 0].tolist(), qe[:, 1].tolist()
-        zl = st["z2long"][sl]
+        zl = col("z2long")
         self.z2long: list[list[float]] = [zl[:, c].tolist() for c in range(3)]
 
     def store_back(self, st: _Store, base: int, z2: Array) -> None:
         """Write what the walk computed for rows ``base ..`` (slip, z2, z2long) back."""
         i = base - self.lo
-        st.arrays["slip"][base : st.n, 0] = self.slip0[i:]
-        st.arrays["slip"][base : st.n, 1] = self.slip1[i:]
-        st.arrays["z2"][base : st.n] = z2
+        rows = slice(base - st.first, st.n - st.first)
+        st.arrays["slip"][rows, 0] = self.slip0[i:]
+        st.arrays["slip"][rows, 1] = self.slip1[i:]
+        st.arrays["z2"][rows] = z2
         for c in range(3):
-            st.arrays["z2long"][base : st.n, c] = self.z2long[c][i:]
+            st.arrays["z2long"][rows, c] = self.z2long[c][i:]
 
 
 def _window_starts(starts: IntArray, ends: IntArray, scales_ns: list[int]) -> IntArray | None:
@@ -385,13 +445,20 @@ class SlipDetector:
     channels that switched on (:class:`Trigger`), so a smoother can down-weight the affected
     wheel factors at once, and keeps everything needed for the final intervals
     (:meth:`intervals`) and the per-step table (:meth:`step_table`).
+
+    With a ``spool`` (:class:`calibration.spool.Spool`) the per-step rows go to disk as
+    they are walked and memory holds only the few hundred that the windows and the slow
+    adaptations still reach, however long the run; :meth:`step_table` then returns arrays
+    mapped from the spool. Without one, everything stays in memory. Either way the same
+    numbers.
     """
 
-    def __init__(self, *, config: SlipConfig | None = None) -> None:
+    def __init__(self, *, config: SlipConfig | None = None, spool: Spool | None = None) -> None:
         self.config = config if config is not None else SlipConfig()
         self.z2_on = chi2_isf(self.config.alpha_on, 1)
         self.z2_off = chi2_isf(self.config.alpha_off, 1)
-        self._store = _Store()
+        self._spool = spool
+        self._store = _Store(spool.columns("slip_rows") if spool is not None else None)
         # Running sums over the current run of usable steps, one list entry per step.
         self._cum_s: list[tuple[float, float, float]] = []
         self._cum_v: list[tuple[float, float, float]] = []
@@ -447,9 +514,10 @@ class SlipDetector:
             return []
         # The steps are walked one by one (hysteresis and the slow adaptations are
         # sequential) on plain Python lists of the rows they read: the block's own and the
-        # few before it that its windows and the adaptation still reach. Same arithmetic in
-        # the same order as on the arrays, so the same numbers, at a fraction of the cost.
-        lo = max(0, min(base - len(self._cum_s), self._run_start, self._adapt_next))
+        # few before it that its windows and the adaptation still reach (every row a window
+        # reads lies at or after the oldest running sum). Same arithmetic in the same order
+        # as on the arrays, so the same numbers, at a fraction of the cost.
+        lo = max(0, min(base - len(self._cum_s), self._adapt_next))
         st = self._store
         hi = base + m
         rows = _RowLists(st, lo, hi)
@@ -461,9 +529,8 @@ class SlipDetector:
         zl = rows.z2long
         # Window starts of every step and scale: the first step of the run that starts
         # later than ``end - scale - 1`` (one vectorised search; clipped per step below).
-        first = _window_starts(st["start"][lo:hi], st["end"][base:hi], self._scale_ns)
+        first = _window_starts(st.rows("start", lo, hi), st.rows("end", base, hi), self._scale_ns)
         first_rows = None if first is None else (first + lo).tolist()
-        all_starts = st["start"]
         z2_out: list[list[float]] = []
         out: list[tuple[int, list[Trigger], tuple[bool, ...]]] = []
         scales = self._scale_ns
@@ -516,7 +583,7 @@ class SlipDetector:
                         a = min(max(row[si], floor), k)
                     else:
                         a = floor + int(
-                            np.searchsorted(all_starts[floor : k + 1], ends[i] - scale - 1)
+                            np.searchsorted(st.rows("start", floor, k + 1), ends[i] - scale - 1)
                         )
                         a = min(a, k)
                     w = k - a + 1
@@ -584,6 +651,8 @@ class SlipDetector:
             self._adapt_scale(k, rows)
             out.append((k, triggers, (self._on[0], self._on[1], self._on[2])))
         rows.store_back(st, base, np.array(z2_out, dtype=float).reshape(m, 3))
+        st.commit()
+        st.keep_from(min(st.n - len(self._cum_s), self._adapt_next))
         return out
 
     def _adapt_scale(self, k: int, rows: _RowLists) -> None:
@@ -677,23 +746,22 @@ class SlipDetector:
         """Sub-interval maximising ``(sum s)^2 / sum var`` near the raw ends."""
         st = self._store
         c = raw.channel
-        margin = max(
-            8,
-            int(max(self._scale_ns) / max(1, int(st["end"][raw.last] - st["start"][raw.last]))) + 4,
-        )
+        step_ns = int(st.row("end", raw.last) - st.row("start", raw.last))
+        margin = max(8, int(max(self._scale_ns) / max(1, step_ns)) + 4)
         lo = max(lo_limit, raw.first - margin)
         hi = raw.last
-        idx = np.arange(lo, hi + 1)
-        usable = st["usable"][idx]
+        usable = st.rows("usable", lo, hi + 1)
         if c < 2:
-            s = np.where(usable, st["slip"][idx, c], 0.0)
-            v = np.where(usable, st["var"][idx, c] + st["qs"][idx, c] + st["qe"][idx, c], 0.0)
+            var = st.rows("var", lo, hi + 1)[:, c]
+            quant = st.rows("qs", lo, hi + 1)[:, c] + st.rows("qe", lo, hi + 1)[:, c]
+            s = np.where(usable, st.rows("slip", lo, hi + 1)[:, c], 0.0)
+            v = np.where(usable, var + quant, 0.0)
         else:
-            s = np.where(usable, st["skid"][idx], 0.0)
-            v = np.where(usable, st["var"][idx, 2], 0.0)
+            s = np.where(usable, st.rows("skid", lo, hi + 1), 0.0)
+            v = np.where(usable, st.rows("var", lo, hi + 1)[:, 2], 0.0)
         S = np.concatenate([[0.0], np.cumsum(s)])
         V = np.concatenate([[0.0], np.cumsum(v)])
-        L = idx.size
+        L = usable.size
         span = margin + 8
         a_cand = np.arange(0, min(L, (raw.first - lo) + span))
         b_cand = np.arange(max(0, L - span - 1), L)
@@ -712,38 +780,37 @@ class SlipDetector:
         self, channel: int, first: int, last: int, detected: int, peak: float
     ) -> SlipInterval:
         st = self._store
-        sl = slice(first, last + 1)
-        usable = st["usable"][sl]
-        starts, ends = st["start"], st["end"]
+        usable = st.rows("usable", first, last + 1)
+        starts, ends = st.rows("start", first, last + 1), st.rows("end", first, last + 1)
         pw = round(self.config.peak_window_s * 1e9)
         if channel < 2:
-            enc = np.where(usable, st["enc"][sl, channel], 0.0)
-            gnd = np.where(usable, st["ground"][sl, channel], 0.0)
+            enc = np.where(usable, st.rows("enc", first, last + 1)[:, channel], 0.0)
+            gnd = np.where(usable, st.rows("ground", first, last + 1)[:, channel], 0.0)
             total = float(np.sum(enc - gnd))
             mean = float(kinematics.slip_ratio(enc.sum(), gnd.sum()))
             kind = "spin" if mean > 0 else "slide"
-            peak_ratio = _peak(enc, gnd, starts[sl], ends[sl], pw, lateral=False)
+            peak_ratio = _peak(enc, gnd, starts, ends, pw, lateral=False)
             wheels: tuple[str, ...] = (CHANNELS[channel],)
             lost: tuple[float, ...] = (abs(total),)
         else:
-            sk = np.where(usable, st["skid"][sl], 0.0)
-            pa = np.where(usable, st["path"][sl], 0.0)
+            sk = np.where(usable, st.rows("skid", first, last + 1), 0.0)
+            pa = np.where(usable, st.rows("path", first, last + 1), 0.0)
             total = float(sk.sum())
             kind = "lateral"
             mean = total / float(pa.sum()) if pa.sum() > 0 else 0.0
-            peak_ratio = _peak(sk, pa, starts[sl], ends[sl], pw, lateral=True)
+            peak_ratio = _peak(sk, pa, starts, ends, pw, lateral=True)
             wheels = ("left", "right")
             lost = (abs(total), abs(total))
         return SlipInterval(
-            start_ns=int(starts[first]),
-            end_ns=int(ends[last]),
+            start_ns=int(starts[0]),
+            end_ns=int(ends[-1]),
             wheels=wheels,
             kind=kind,
             peak_ratio=peak_ratio,
             mean_ratio=mean,
             displacement_lost_m=float(np.mean(lost)),
             lost_by_wheel_m=lost,
-            detected_ns=int(ends[detected]),
+            detected_ns=int(st.row("end", detected)),
             first_step=first,
             last_step=last,
             peak_z2=peak,
@@ -758,7 +825,8 @@ class SlipDetector:
             a, b = self._refine(raw, lo_limit)
             a = max(a, lo_limit)
             gap = self.config.merge_gap_s * 1e9
-            if prev and self._store["start"][a] - self._store["end"][prev[-1][1]] <= gap:
+            st = self._store
+            if prev and st.row("start", a) - st.row("end", prev[-1][1]) <= gap:
                 pa, _, pd, pp = prev[-1]
                 prev[-1] = (pa, max(b, prev[-1][1]), pd, max(pp, raw.peak))
             else:
@@ -771,44 +839,89 @@ class SlipDetector:
     def step_table(
         self, intervals: list[SlipInterval] | None = None
     ) -> dict[str, npt.NDArray[Any]]:
-        """Per-step columns for ``steps.csv`` (flags from ``intervals``, default the final ones)."""
+        """Per-step columns for ``steps.csv`` (flags from ``intervals``, default the final ones).
+
+        Made a block of steps at a time; with a spool its columns are written to it and the
+        arrays returned are mapped from it.
+        """
         st = self._store
-        n = st.n
         ivs = self.intervals() if intervals is None else intervals
-        flags = {name: np.zeros(n, dtype=np.int8) for name in ("slip_left", "slip_right", "skid")}
-        for iv in ivs:
-            sl = slice(iv.first_step, iv.last_step + 1)
-            if iv.kind == "lateral":
-                flags["skid"][sl] = 1
-            else:
-                for wname in iv.wheels:
-                    flags[f"slip_{wname}"][sl] = 1
-        enc, gnd = st["enc"], st["ground"]
-        ratio = kinematics.slip_ratio(np.nan_to_num(enc), np.nan_to_num(gnd))
-        ratio = np.where(st["usable"][:, None], ratio, np.nan)
-        z2 = st["z2"]
-        return {
-            "stamp_ns_start": st["start"].copy(),
-            "stamp_ns_end": st["end"].copy(),
-            "d2": st["d2"].copy(),
-            "p_value": st["p"].copy(),
-            "slip_left_m": st["slip"][:, 0].copy(),
-            "slip_right_m": st["slip"][:, 1].copy(),
-            "skid_m": st["skid"].copy(),
-            "encoder_left_m": enc[:, 0].copy(),
-            "encoder_right_m": enc[:, 1].copy(),
-            "ground_left_m": gnd[:, 0].copy(),
-            "ground_right_m": gnd[:, 1].copy(),
-            "path_m": st["path"].copy(),
-            "ratio_left": ratio[:, 0],
-            "ratio_right": ratio[:, 1],
-            "z2_left": z2[:, 0].copy(),
-            "z2_right": z2[:, 1].copy(),
-            "z2_lateral": z2[:, 2].copy(),
-            "disagree": (np.nan_to_num(st["p"], nan=1.0) < self.config.alpha_step).astype(np.int8),
-            **flags,
-            "usable": st["usable"].astype(np.int8),
-        }
+        out: Columns | SpoolColumns = (
+            Columns() if self._spool is None else self._spool.columns("slip_table")
+        )
+        for a, b in row_blocks(st.n):
+            flags = {
+                name: np.zeros(b - a, dtype=np.int8) for name in ("slip_left", "slip_right", "skid")
+            }
+            for iv in ivs:
+                lo, hi = max(iv.first_step, a), min(iv.last_step + 1, b)
+                if lo >= hi:
+                    continue
+                if iv.kind == "lateral":
+                    flags["skid"][lo - a : hi - a] = 1
+                else:
+                    for wname in iv.wheels:
+                        flags[f"slip_{wname}"][lo - a : hi - a] = 1
+            enc, gnd = st.rows("enc", a, b), st.rows("ground", a, b)
+            usable = st.rows("usable", a, b)
+            ratio = kinematics.slip_ratio(np.nan_to_num(enc), np.nan_to_num(gnd))
+            ratio = np.where(usable[:, None], ratio, np.nan)
+            z2, slip, p = st.rows("z2", a, b), st.rows("slip", a, b), st.rows("p", a, b)
+            cols = dict(
+                stamp_ns_start=st.rows("start", a, b),
+                stamp_ns_end=st.rows("end", a, b),
+                d2=st.rows("d2", a, b),
+                p_value=p,
+                slip_left_m=slip[:, 0],
+                slip_right_m=slip[:, 1],
+                skid_m=st.rows("skid", a, b),
+                encoder_left_m=enc[:, 0],
+                encoder_right_m=enc[:, 1],
+                ground_left_m=gnd[:, 0],
+                ground_right_m=gnd[:, 1],
+                path_m=st.rows("path", a, b),
+                ratio_left=ratio[:, 0],
+                ratio_right=ratio[:, 1],
+                z2_left=z2[:, 0],
+                z2_right=z2[:, 1],
+                z2_lateral=z2[:, 2],
+                disagree=(np.nan_to_num(p, nan=1.0) < self.config.alpha_step).astype(np.int8),
+                **flags,
+                usable=usable,
+            )
+            out.add(**{k: np.asarray(v, dtype=STEP_TABLE[k]) for k, v in cols.items()})
+        table = {name: out.get(name, (), dtype) for name, dtype in STEP_TABLE.items()}
+        if isinstance(out, SpoolColumns):
+            out.close()
+        return table
+
+
+#: The columns of :meth:`SlipDetector.step_table`, with their types.
+STEP_TABLE: dict[str, Any] = {
+    "stamp_ns_start": np.int64,
+    "stamp_ns_end": np.int64,
+    **{
+        name: np.float64
+        for name in (
+            "d2",
+            "p_value",
+            "slip_left_m",
+            "slip_right_m",
+            "skid_m",
+            "encoder_left_m",
+            "encoder_right_m",
+            "ground_left_m",
+            "ground_right_m",
+            "path_m",
+            "ratio_left",
+            "ratio_right",
+            "z2_left",
+            "z2_right",
+            "z2_lateral",
+        )
+    },
+    **{name: np.int8 for name in ("disagree", "slip_left", "slip_right", "skid", "usable")},
+}
 
 
 def assert_raw(raw: _Raw | None) -> _Raw:

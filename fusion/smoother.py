@@ -16,9 +16,11 @@ Two modes:
 
 ``fixed_lag`` (default)
     ``gtsam.IncrementalFixedLagSmoother`` keeps the poses of the last ``lag_s`` seconds and
-    marginalises older ones into a prior, so memory and per-step cost stay flat however long
-    the run. Each pose's estimate and marginal covariance are recorded when it is added (and
-    re-read if a factor touching it is later replaced): on a chain of relative factors,
+    marginalises older ones into a prior, so its memory and per-step cost stay flat however
+    long the run. Each pose's estimate and marginal covariance are recorded when it is added
+    (and re-read if a factor touching it is later replaced; with a spool, those of poses
+    that have left the window go to disk, so the record does not grow in memory either):
+    on a chain of relative factors,
     later relative measurements each bring a new unknown and carry no information about
     earlier poses, so this filtering marginal *is* the smoothed one. The covariances of a
     stretch are propagated from the marginal of the pose before it through the steps'
@@ -57,6 +59,7 @@ from gtsam.symbol_shorthand import X
 
 from calibration import se2
 from calibration.errors import InputError, VisiodometryError
+from calibration.spool import Spool, SpoolColumns, release, row_blocks
 from datasets.trajectory import Trajectory
 from fusion.steps import covariance_problem, covariances_ok
 
@@ -72,31 +75,49 @@ class SmootherError(VisiodometryError):
 
 
 class _Growable:
-    """Amortised append/overwrite of per-pose rows."""
+    """Amortised append/overwrite of per-pose rows ``first .. n - 1`` (the rows before
+    ``first`` were taken away with :meth:`take_before`)."""
 
     def __init__(self, shape: tuple[int, ...], dtype: Any = float) -> None:
         self.data = np.empty((1024, *shape), dtype=dtype)
+        self.first = 0
         self.n = 0
 
-    def set(self, i: int, value: Any) -> None:
-        if i >= self.data.shape[0]:
-            new = np.empty((2 * (i + 1), *self.data.shape[1:]), dtype=self.data.dtype)
-            new[: self.n] = self.data[: self.n]
+    def _fit(self, end: int) -> None:
+        if end - self.first > self.data.shape[0]:
+            new = np.empty((2 * (end - self.first), *self.data.shape[1:]), dtype=self.data.dtype)
+            held = self.n - self.first
+            new[:held] = self.data[:held]
             self.data = new
-        self.data[i] = value
+
+    def set(self, i: int, value: Any) -> None:
+        self._fit(i + 1)
+        self.data[i - self.first] = value
         self.n = max(self.n, i + 1)
 
     def set_rows(self, i: int, rows: npt.NDArray[Any]) -> None:
         end = i + rows.shape[0]
-        if end > self.data.shape[0]:
-            new = np.empty((2 * end, *self.data.shape[1:]), dtype=self.data.dtype)
-            new[: self.n] = self.data[: self.n]
-            self.data = new
-        self.data[i:end] = rows
+        self._fit(end)
+        self.data[i - self.first : end - self.first] = rows
         self.n = max(self.n, end)
 
+    def row(self, i: int) -> Any:
+        return self.data[i - self.first]
+
+    def rows(self, i0: int, i1: int) -> npt.NDArray[Any]:
+        return self.data[i0 - self.first : i1 - self.first]
+
     def view(self) -> npt.NDArray[Any]:
-        return self.data[: self.n]
+        """The rows held (all of them unless some were taken)."""
+        return self.data[: self.n - self.first]
+
+    def take_before(self, i: int) -> npt.NDArray[Any]:
+        """Remove rows ``first .. i - 1`` and return them."""
+        taken: npt.NDArray[Any] = self.data[: i - self.first].copy()
+        held = self.n - i
+        self.data[:held] = self.data[i - self.first : self.n - self.first].copy()
+        self.first = i
+        return taken
 
 
 class _Recent:
@@ -282,6 +303,11 @@ class Smoother:
         in whitened units.
     relinearize_threshold
         iSAM2's relinearisation threshold (tangent-space units).
+    spool
+        ``fixed_lag``: where the recorded poses go once they have left the window
+        (:class:`calibration.spool.Spool`), so that memory stays flat however long the run;
+        :meth:`trajectory` then returns arrays mapped from it. Without one, every pose is
+        kept in memory.
     """
 
     def __init__(
@@ -292,6 +318,7 @@ class Smoother:
         factorization: str = "QR",
         wheel_kernel: tuple[str, float] | None = None,
         relinearize_threshold: float = 1e-4,
+        spool: Spool | None = None,
     ) -> None:
         if mode not in MODES:
             raise InputError(f"smoother: mode must be one of {MODES}, got {mode!r}")
@@ -328,6 +355,11 @@ class Smoother:
         self._stamps = _Growable((), np.int64)
         self._poses = _Growable((3,))
         self._covs = _Growable((3, 3))
+        self._spool = spool if mode == "fixed_lag" else None
+        # fixed_lag with a spool: the recorded poses that have left the window
+        self._done: SpoolColumns | None = (
+            self._spool.columns("smoother_poses") if self._spool is not None else None
+        )
         self._t0_ns: int | None = None
         self._n_poses = 0
         self._last_pose = gtsam.Pose2()
@@ -348,9 +380,14 @@ class Smoother:
         return self._n_poses
 
     @property
+    def oldest_kept(self) -> int:
+        """``fixed_lag``: the oldest pose whose factors can still be replaced (0 in ``full``)."""
+        return self._oldest_kept
+
+    @property
     def last_stamp_ns(self) -> int | None:
         """Stamp of the newest pose."""
-        return int(self._stamps.data[self._n_poses - 1]) if self._n_poses else None
+        return int(self._stamps.row(self._n_poses - 1)) if self._n_poses else None
 
     def start(
         self,
@@ -373,7 +410,7 @@ class Smoother:
         self._stamps.set(0, int(stamp_ns))
         self._poses.set(0, self.estimate(0))
         self._covs.set(0, self.marginal_covariance(0) if self._lag is not None else np.nan)
-        self._last_pose = gtsam.Pose2(*self._poses.data[0])
+        self._last_pose = gtsam.Pose2(*self._poses.row(0))
 
     def _kernel(self, model: Any) -> Any:
         if self.wheel_kernel is None:
@@ -408,7 +445,7 @@ class Smoother:
         if not self._n_poses:
             raise InputError("smoother: call start() before add_step()")
         k = self._n_poses - 1  # step index, from pose k to pose k + 1
-        last = int(self._stamps.data[k])
+        last = int(self._stamps.row(k))
         if stamp_ns_end <= last:
             raise InputError(
                 f"smoother: step {k} ends at {stamp_ns_end} ns, not after the previous pose "
@@ -507,7 +544,7 @@ class Smoother:
         k0 = self._n_poses - 1  # step index of the first new step, from pose k0 to k0 + 1
         if n == 0:
             return k0
-        prev = np.concatenate([self._stamps.data[k0 : k0 + 1], t[:-1]])
+        prev = np.concatenate([self._stamps.rows(k0, k0 + 1), t[:-1]])
         if not bool(np.all(t > prev)):
             j = int(np.flatnonzero(t <= prev)[0])
             raise InputError(
@@ -537,7 +574,7 @@ class Smoother:
             if self._lag is not None:
                 # a stretch shorter than the lag: its first pose is not marginalised by its
                 # own update (that pose and the one before it are needed to record it)
-                newest = (int(self._stamps.data[self._n_poses - 1]) - t0) * 1e-9
+                newest = (int(self._stamps.row(self._n_poses - 1)) - t0) * 1e-9
                 j = int(np.searchsorted(t_s, newest + 0.95 * self.lag_s, side="right"))
                 j = min(n, max(j, i + 1))
             self._add_stretch(
@@ -708,17 +745,17 @@ class Smoother:
         # Steps whose poses have left the window cannot have their factors replaced.
         newest = self._n_poses - 1
         t0 = int(self._t0_ns or 0)
-        stamps = self._stamps.data
-        t_new = (int(stamps[newest]) - t0) * 1e-9
+        stamps = self._stamps
+        t_new = (int(stamps.row(newest)) - t0) * 1e-9
         oldest = self._oldest_kept
         # one by one for the few of a single step, at once for the many of a stretch
         while oldest < newest and oldest < self._oldest_kept + 4:
-            if t_new - (int(stamps[oldest]) - t0) * 1e-9 < self.lag_s * 0.9:
+            if t_new - (int(stamps.row(oldest)) - t0) * 1e-9 < self.lag_s * 0.9:
                 break
             oldest += 1
         else:
             if oldest < newest:
-                t_old = (stamps[oldest:newest] - t0) * 1e-9
+                t_old = (stamps.rows(oldest, newest) - t0) * 1e-9
                 kept = np.flatnonzero(t_new - t_old < self.lag_s * 0.9)
                 oldest += int(kept[0]) if kept.size else t_old.size
         for step in range(self._oldest_kept, oldest):
@@ -726,6 +763,15 @@ class Smoother:
         self._oldest_kept = oldest
         for store in (self._ext_z, self._ext_info, self._wheel_z, self._wheel_info):
             store.drop_before(self._oldest_kept)
+        if self._done is not None and self._oldest_kept - self._stamps.first >= 512:
+            # poses before the window are final (only those in it are ever recorded
+            # again): to the spool, in bulk
+            keep = self._oldest_kept
+            self._done.add(
+                stamps=self._stamps.take_before(keep),
+                poses=self._poses.take_before(keep),
+                covs=self._covs.take_before(keep),
+            )
 
     def _record_from(self, anchor: int) -> None:
         """Record the estimates and marginal covariances of poses ``anchor + 1 ..`` (newest).
@@ -756,7 +802,7 @@ class Smoother:
                 )
             else:
                 covs = chain_covariances(
-                    self._covs.data[anchor],
+                    self._covs.row(anchor),
                     _window_poses(self._lag.getLinearizationPoint(), anchor, last + 1),
                     [
                         (self._ext_z.get(anchor, last), self._ext_info.get(anchor, last)),
@@ -774,7 +820,7 @@ class Smoother:
         i = self._n_poses - 1 if index is None else int(index)
         if self._lag is not None:
             if i < self._oldest_kept and i < self._poses.n:
-                return np.array(self._poses.data[i])
+                return self._recorded("poses", self._poses, i)
             p = self._lag.calculateEstimatePose2(X(i))
         else:
             p = self._isam.calculateEstimatePose2(X(i))
@@ -785,7 +831,7 @@ class Smoother:
         i = self._n_poses - 1 if index is None else int(index)
         if self._lag is not None:
             if i < self._oldest_kept and i < self._covs.n:
-                return np.array(self._covs.data[i])
+                return self._recorded("covs", self._covs, i)
             return np.asarray(self._lag.marginalCovariance(X(i)))
         return np.asarray(self._isam.marginalCovariance(X(i)))
 
@@ -797,6 +843,8 @@ class Smoother:
         estimate, the same linear system), so absolute factors added late reach all poses.
         """
         n = self._n_poses
+        if self._spool is not None and self._done is not None:
+            return self._spooled_trajectory(self._spool, self._done)
         if self._lag is not None or n == 0:
             return Trajectory(
                 self._stamps.view().copy(), self._poses.view().copy(), self._covs.view().copy()
@@ -807,6 +855,29 @@ class Smoother:
         poses = np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(X(i)) for i in range(n))])
         covs = np.array([marg.marginalCovariance(X(i)) for i in range(n)])
         return Trajectory(self._stamps.view().copy(), poses, covs)
+
+    def _recorded(self, key: str, rows: _Growable, i: int) -> Array:
+        """The recorded row ``i`` of ``rows`` (from the spool once it has gone there)."""
+        if i < rows.first and self._done is not None:
+            return np.array(self._done.read(key, i, i + 1)[0])
+        return np.array(rows.row(i))
+
+    def _spooled_trajectory(self, spool: Spool, done: SpoolColumns) -> Trajectory:
+        """All recorded poses (``done``'s, then the window's) as one trajectory mapped from
+        a new table of ``spool``."""
+        out = spool.columns("trajectory")
+        for a, b in row_blocks(done.rows("stamps")):
+            out.add(**{k: done.read(k, a, b) for k in ("stamps", "poses", "covs")})
+        out.add(stamps=self._stamps.view(), poses=self._poses.view(), covs=self._covs.view())
+        traj = Trajectory(
+            out.get("stamps", (), np.int64), out.get("poses", (3,)), out.get("covs", (3, 3))
+        )
+        out.close()
+        # the trajectory's checks read its stamps and poses through the maps: let go of
+        # those pages again
+        release(traj.stamps_ns)
+        release(traj.poses)
+        return traj
 
     # ------------------------------------------------------------------ absolute factors
 
@@ -871,7 +942,7 @@ class Smoother:
         if self.mode == "full":
             for i in range(self._n_poses):
                 self._poses.set(i, self.estimate(i))
-            self._last_pose = gtsam.Pose2(*self._poses.data[self._n_poses - 1])
+            self._last_pose = gtsam.Pose2(*self._poses.row(self._n_poses - 1))
 
     # ------------------------------------------------------------------ batch
 

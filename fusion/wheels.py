@@ -360,9 +360,12 @@ class WheelOdometry:
         """Drop readings no longer needed for stamps at or after ``stamp_ns``."""
         i = int(np.searchsorted(self._t, stamp_ns, side="right")) - 1
         if i > 0:
-            self._t = self._t[i:]
-            self._left = self._left[i:]
-            self._right = self._right[i:]
+            # a copy once most of the arrays is dropped (a view would keep them whole): the
+            # readings of a long run given at once shrink as the run goes on
+            keep = np.array if 2 * i > self._t.size else np.asarray
+            self._t = keep(self._t[i:])
+            self._left = keep(self._left[i:])
+            self._right = keep(self._right[i:])
 
     def angles_at(self, stamps_ns: npt.ArrayLike) -> tuple[Array, Array, BoolArray]:
         """Interpolated angles ``(n, 2)``, quantisation variances ``(n, 2)`` (m^2), coverage.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from calibration import se2
 from calibration.errors import InputError
+from calibration.spool import Spool, is_mapped
 from fusion.fuse import Fuser, FusionResult, fuse_run
 from fusion.metrics import ate_rmse, nees
 from fusion.steps import MotionSteps
@@ -141,6 +143,31 @@ def test_blocks_equal_steps_one_at_a_time(block: int) -> None:
     np.testing.assert_allclose(b.trajectory.poses, a.trajectory.poses, atol=1e-8)
     scale = np.abs(a.trajectory.cov).max(axis=(1, 2))[:, None, None]
     assert np.all(np.abs(b.trajectory.cov - a.trajectory.cov) <= 1e-5 * scale)
+
+
+def test_a_spooled_fuser_gives_the_same_numbers_mapped_from_disk(tmp_path: Path) -> None:
+    # issue 12 section 5: with a spool the slip detector's rows, the smoother's recorded
+    # poses and the per-step motions go to disk as they are made, and memory keeps only the
+    # windows still worked on (150 s of steps leave it many times over); the results are
+    # arrays mapped from the spool, with the very numbers of a fuser that keeps everything
+    run = generate_run(duration_s=150, seed=3, events_per_minute=8)
+    a, b = _fuse(run), _fuse(run, spool=Spool(tmp_path))
+    assert a.intervals == b.intervals and len(a.intervals) >= 5
+    assert (a.replaced_factors, a.downweighted_steps) == (b.replaced_factors, b.downweighted_steps)
+    assert a.downweighted_steps > 0
+    pairs = [
+        (a.trajectory.stamps_ns, b.trajectory.stamps_ns),
+        (a.trajectory.poses, b.trajectory.poses),
+        (a.trajectory.cov, b.trajectory.cov),
+        (a.wheel_motion, b.wheel_motion),
+        (a.ext_motion, b.ext_motion),
+        *((a.steps[k], b.steps[k]) for k in a.steps),
+    ]
+    assert list(a.steps) == list(b.steps)
+    for x, y in pairs:
+        assert not is_mapped(x) and is_mapped(y)
+        assert x.dtype == y.dtype
+        np.testing.assert_array_equal(x, y)
 
 
 @lru_cache(maxsize=1)
