@@ -6,7 +6,12 @@ step) are collected in blocks, solved for the V-frame motion in a vectorised bat
 (:func:`visiodometry.motion.solve_vis_motion_batch`, the midpoint model), carried to the
 robot frame through ``T_robot_vis`` (paper eq. 5) and handed to the fusion layer
 (:class:`fusion.fuse.Fuser`: wheel odometry, slip detection, iSAM2). Memory stays flat
-however long the run: no frame outlives its step.
+however long the run: no frame outlives its step, and the per-step results go to disk as
+they are made, a block at a time (a :class:`calibration.spool.Spool`, in a temporary
+folder or the one :func:`run_pipeline` is given). What a run returns are arrays mapped
+from those files, which cost no memory until read; the trajectories, their covariances
+and the metrics are computed from them a block at a time (the same numbers as in one
+piece).
 
 Three trajectories come out, all starting at the same pose (the ground truth's first pose
 when the recording has one, else the origin):
@@ -28,8 +33,8 @@ import threading
 import time
 import traceback
 from collections import Counter
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -37,7 +42,6 @@ import numpy.typing as npt
 
 from calibration import se2
 from calibration.atomic import signals_held
-from calibration.columns import Columns
 from calibration.errors import (
     ConfigError,
     InputError,
@@ -46,10 +50,12 @@ from calibration.errors import (
     option_name,
 )
 from calibration.rig import Rig, perturbed
+from calibration.spool import Spool, SpoolColumns, SpoolStrings, read_rows, row_blocks
 from datasets.errors import DataError
 from datasets.model import Frame, PoseSeries
 from datasets.recording import FramePlan, Recording, RecordingSummary
-from fusion.metrics import TrajectoryMetrics, trajectory_metrics
+from fusion.metrics import TrajectoryMetrics, nees, trajectory_metrics
+from fusion.stats import chi2_isf
 from fusion.steps import MotionSteps
 from visiodometry.motion import (
     robot_motion_batch,
@@ -164,8 +170,11 @@ class Steps:
     Step ``k`` goes from ``stamps_ns[k]`` to ``stamps_ns[k + 1]``. Shift arrays have a camera
     axis in the rig's camera order. ``robot_motion``/``robot_cov`` are NaN where
     ``valid`` is False; ``reason`` says why (``camera frozen: <cameras> ...`` where a
-    camera repeated its image). ``one_camera`` marks invalid steps the fusion got a
-    one-camera step for (:attr:`PipelineOptions.one_camera_steps`).
+    camera repeated its image; empty for valid steps). ``one_camera`` marks invalid steps
+    the fusion got a one-camera step for (:attr:`PipelineOptions.one_camera_steps`).
+
+    From :func:`run_pipeline`, the arrays are mapped from its spool (``numpy.memmap``) and
+    ``reason`` is a :class:`calibration.spool.Strings`: nothing is resident until read.
     """
 
     stamps_ns: IntArray
@@ -181,7 +190,7 @@ class Steps:
     rigidity_residual_m: Array  # (n,)
     rigidity_std_m: Array  # (n,)
     valid: BoolArray  # (n,)
-    reason: list[str]
+    reason: Sequence[str]
     skipped_frames: IntArray  # (n,) camera periods missing inside the step
     one_camera: BoolArray  # (n,)
 
@@ -198,7 +207,12 @@ class Steps:
 
 @dataclass
 class PipelineResult:
-    """Everything one run of :func:`run_pipeline` produced."""
+    """Everything one run of :func:`run_pipeline` produced.
+
+    The per-step arrays (``steps``, ``poses``, ``covariances``, ``truth``, the fusion's) are
+    mapped from ``spool``, which holds their files (removed with it, when the result is
+    garbage-collected).
+    """
 
     rig: Rig
     steps: Steps
@@ -209,19 +223,54 @@ class PipelineResult:
     counts: dict[str, int]
     timings_s: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    spool: Spool | None = field(default=None, repr=False)
 
     @property
     def stamps_ns(self) -> IntArray:
         return self.steps.stamps_ns
 
     def metrics(self) -> dict[str, TrajectoryMetrics]:
-        """Metrics of each trajectory against the ground truth (empty without it)."""
+        """Metrics of each trajectory against the ground truth (empty without it), one
+        trajectory in memory at a time (:func:`streamed_metrics`)."""
         if self.truth is None:
             return {}
+        gt = read_rows(self.truth)
         return {
-            name: trajectory_metrics(poses, self.truth, covariances=self.covariances.get(name))
+            name: streamed_metrics(poses, gt, covariances=self.covariances.get(name))
             for name, poses in self.poses.items()
         }
+
+
+def streamed_metrics(
+    est: Array, gt: Array, *, covariances: Array | None = None
+) -> TrajectoryMetrics:
+    """:func:`fusion.metrics.trajectory_metrics`, the same numbers, for arrays that may be
+    mapped from a spool: the poses are read into memory (not through their maps), the
+    covariances a block at a time for the NEES (:func:`streamed_nees`)."""
+    e, g = read_rows(est), read_rows(gt)
+    m = trajectory_metrics(e, g)
+    if covariances is None:
+        return m
+    mean_nees, within = streamed_nees(e, g, covariances)
+    return replace(m, mean_nees=mean_nees, nees_within_95=within)
+
+
+def streamed_nees(
+    est: Array, gt: Array, covariances: Array, *, skip_first: int = 1
+) -> tuple[float, float]:
+    """``(mean_nees, nees_within_95)`` of :func:`fusion.metrics.trajectory_metrics` (its
+    ``skip_first_nees``), from :func:`fusion.metrics.nees` a block of poses at a time."""
+    n = len(est)
+    bounds = list(row_blocks(n))
+    if len(bounds) > 1 and bounds[-1][1] - bounds[-1][0] < 2:
+        # nees() takes two poses or more: the last lone pose joins the block before it
+        bounds[-2:] = [(bounds[-2][0], n)]
+    parts = [
+        nees(read_rows(est, a, b), read_rows(gt, a, b), read_rows(covariances, a, b))
+        for a, b in bounds
+    ]
+    v = np.concatenate(parts)[skip_first:] if parts else np.zeros(0)
+    return float(np.mean(v)), float(np.mean(v <= chi2_isf(0.05, 3)))
 
 
 def max_shift_px(rig: Rig, frame_period_s: float, max_speed_m_s: float) -> float:
@@ -234,28 +283,70 @@ def max_shift_px(rig: Rig, frame_period_s: float, max_speed_m_s: float) -> float
 
 
 class _Estimates:
-    """Per-set shift estimates of every camera (a few numbers per set, never frames)."""
+    """Shift estimates of every camera (a few numbers per set, never frames) for the frame
+    sets not yet solved: rows from set ``first`` on, grown as estimates arrive and dropped
+    once their steps are solved (:meth:`drop_before`). So it holds the sets between the
+    slowest camera and the fastest (at most :data:`_AHEAD_SETS`, see :class:`_Workers`)
+    and the block being solved, however long the run."""
 
-    def __init__(self, n_sets: int, n_cameras: int) -> None:
-        self.shift = np.full((n_sets, n_cameras, 2), np.nan)
-        self.cov = np.tile(np.eye(2), (n_sets, n_cameras, 1, 1))
-        self.valid = np.zeros((n_sets, n_cameras), dtype=bool)
-        self.quality = np.full((n_sets, n_cameras), np.nan)
-        self.point = np.zeros((n_sets, n_cameras, 2))
+    def __init__(self, n_cameras: int) -> None:
+        self.n_cameras = n_cameras
+        self.first = 0
         self.reason: dict[tuple[int, int], str] = {}
         self.filled = np.zeros(n_cameras, dtype=np.int64)  # sets done, per camera
+        self._fresh(256)
+
+    def _fresh(self, rows: int) -> None:
+        nc = self.n_cameras
+        self.shift = np.full((rows, nc, 2), np.nan)
+        self.cov = np.tile(np.eye(2), (rows, nc, 1, 1))
+        self.valid = np.zeros((rows, nc), dtype=bool)
+        self.quality = np.full((rows, nc), np.nan)
+        self.point = np.zeros((rows, nc, 2))
+
+    def _arrays(self) -> tuple[npt.NDArray[Any], ...]:
+        return self.shift, self.cov, self.valid, self.quality, self.point
+
+    def _move(self, first: int, rows: int) -> None:
+        """Hold rows from set ``first`` on in arrays of ``rows`` rows."""
+        old, held = self._arrays(), int(self.filled.max()) - first
+        self._fresh(rows)
+        if held > 0:
+            for new, a in zip(self._arrays(), old):
+                new[:held] = a[first - self.first : first - self.first + held]
+        self.first = first
+
+    def rows(self, k0: int, k1: int) -> slice:
+        """Where sets ``k0 .. k1 - 1`` are held."""
+        return slice(k0 - self.first, k1 - self.first)
 
     def put(self, c: int, batch: dict[str, Any]) -> None:
         k = batch["index"]
-        self.shift[k, c] = batch["shift"]
-        self.cov[k, c] = batch["cov"]
-        self.valid[k, c] = batch["valid"]
-        self.quality[k, c] = batch["quality"]
-        self.point[k, c] = batch["point"]
-        for i, r in batch["reason"].items():
-            self.reason[(i, c)] = r
-        if len(k):
-            self.filled[c] = max(int(self.filled[c]), int(k[-1]) + 1)
+        if not len(k):
+            return
+        end = int(k[-1]) + 1
+        if end - self.first > self.shift.shape[0]:
+            self._move(self.first, 2 * (end - self.first))
+        i = k - self.first
+        self.shift[i, c] = batch["shift"]
+        self.cov[i, c] = batch["cov"]
+        self.valid[i, c] = batch["valid"]
+        self.quality[i, c] = batch["quality"]
+        self.point[i, c] = batch["point"]
+        for j, r in batch["reason"].items():
+            self.reason[(j, c)] = r
+        self.filled[c] = max(int(self.filled[c]), end)
+
+    def drop_before(self, k: int) -> None:
+        """Sets before ``k`` are no longer needed (moved out in bulk: O(1) per set)."""
+        if k - self.first >= self.shift.shape[0] // 2:
+            self._move(k, self.shift.shape[0])
+            self.reason = {key: r for key, r in self.reason.items() if key[0] >= k}
+
+
+#: How many sets a camera's tracker may run ahead of the slowest one before its estimates
+#: are left in its pipe (it then waits): the bound of :class:`_Estimates`.
+_AHEAD_SETS = 1024
 
 
 class _Batch:
@@ -386,7 +477,10 @@ class _Workers:
     The trackers die with this process, however it ends (:func:`_die_with_parent`), and
     :meth:`close` ends those still running when the run stops early. A tracker that ends
     before sending all its estimates (killed, out of memory) is a
-    :class:`calibration.errors.WorkerError` naming its camera.
+    :class:`calibration.errors.WorkerError` naming its camera. The estimates of a tracker
+    more than :data:`_AHEAD_SETS` sets ahead of the slowest camera are left in its pipe
+    until that one catches up (the tracker waits once the pipe is full), so that the sets
+    waiting for the other cameras stay few.
     """
 
     def __init__(
@@ -428,17 +522,24 @@ class _Workers:
     def cameras(self) -> set[int]:
         return {c for _, _, c, _ in self.procs}
 
-    def poll(self, est: _Estimates, *, wait: bool, block_once: bool = False) -> None:
-        """Take what the workers sent: with ``wait`` until all are done, with
-        ``block_once`` at least one message (waiting for it), else what is there."""
+    def _behind(self, est: _Estimates) -> list[int]:
+        """The open trackers not too far ahead of the slowest camera (all open ones if
+        none is: a camera that ended early)."""
+        slowest = int(est.filled.min())
+        near = [i for i in self.open if est.filled[self.procs[i][2]] - slowest < _AHEAD_SETS]
+        return near or sorted(self.open)
+
+    def poll(self, est: _Estimates, *, block_once: bool = False) -> None:
+        """Take what the trackers sent (those not too far ahead): with ``block_once`` at
+        least one message (waiting for it), else what is there."""
         if block_once and self.open:
             from multiprocessing.connection import wait as wait_any
 
-            conns = {self.procs[i][1]: i for i in self.open}
+            conns = {self.procs[i][1]: i for i in self._behind(est)}
             for conn in wait_any(list(conns)):
                 self._take(conns[conn], est)  # type: ignore[index]
-        for i in sorted(self.open):
-            while i in self.open and (wait or self.procs[i][1].poll()):
+        for i in sorted(self._behind(est)):
+            while i in self.open and i in self._behind(est) and self.procs[i][1].poll():
                 self._take(i, est)
 
     def _take(self, i: int, est: _Estimates) -> None:
@@ -508,13 +609,13 @@ def _track(
     between the tracker's transforms and compiled kernels holds the interpreter lock
     (measured here: two threads ran at the speed of one).
     """
-    est = _Estimates(len(plan), len(names))
+    est = _Estimates(len(names))
     remote = workers.cameras() if workers else set()
     local = [c for c in range(len(names)) if c not in remote]
     if not local:
         assert workers is not None
         while workers.open:
-            workers.poll(est, wait=False, block_once=True)
+            workers.poll(est, block_once=True)
             yield est
         return
     trackers = {c: ShiftTracker(**tracker) for c in local}
@@ -532,13 +633,23 @@ def _track(
             for c in local:
                 est.put(c, bufs[c].take())
             if workers:
-                workers.poll(est, wait=False)
+                workers.poll(est)
             yield est
+            # this process's trackers wait for the others rather than hold ever more sets
+            while workers and workers.open and _ahead(est, local) >= _AHEAD_SETS:
+                workers.poll(est, block_once=True)
+                yield est
     for c in local:
         est.put(c, bufs[c].take())
-    if workers:
-        workers.poll(est, wait=True)
     yield est
+    while workers and workers.open:
+        workers.poll(est, block_once=True)
+        yield est
+
+
+def _ahead(est: _Estimates, cameras: list[int]) -> int:
+    """How many sets the slowest of ``cameras`` is ahead of the slowest camera."""
+    return int(est.filled[cameras].min() - est.filled.min())
 
 
 def _sets_in_rig_order(
@@ -557,6 +668,7 @@ def run_pipeline(
     options: PipelineOptions | None = None,
     absolute: Callable[[Fuser], None] | None = None,
     rig_source: str | None = None,
+    spool_dir: str | os.PathLike[str] | None = None,
 ) -> PipelineResult:
     """Process a recording end to end (module docstring).
 
@@ -576,6 +688,10 @@ def run_pipeline(
         the recording"``): each camera's first frame must have the size the rig gives it
         (``width_px``, ``height_px``), else a :class:`datasets.errors.DataError` names the
         camera, the topic, both sizes and this.
+    spool_dir
+        Where the per-step results go: a :class:`calibration.spool.Spool` of its own is
+        made in this folder (removed with the result); by default in the system's
+        temporary folder. A command gives its output's temporary folder.
     """
     opts = options or PipelineOptions()
     t_start = time.perf_counter()
@@ -599,8 +715,9 @@ def run_pipeline(
     period_s = _frame_period_s(summary, recording.camera_topics[names[0]])
     bound = max_shift_px(rig, period_s, opts.max_speed_m_s)
 
-    cols = Columns()
-    reasons: list[str] = []
+    spool = Spool(spool_dir)
+    cols = spool.columns("steps")
+    reasons = spool.strings("steps_reason")
     counts: Counter[str] = Counter()
     plan = recording.frame_plan().expecting(
         {c.name: (c.width_px, c.height_px) for c in rig.cameras},
@@ -626,7 +743,7 @@ def run_pipeline(
     workers = _Workers(recording, plan, names, tracker, count, opts.block_steps) if count else None
     bar = None
     try:
-        fuser = _fuser(recording, rig, opts)
+        fuser = _fuser(recording, rig, opts, spool)
         bar = _progress(opts.progress, len(plan))
         solved = 0  # steps solved so far; step k ends at set k + 1
         last = len(plan) - 1
@@ -640,6 +757,7 @@ def run_pipeline(
                     rig, est, solved, k1, stamps, skipped, opts, cols, reasons, fuser, counts
                 )
                 solved = k1
+                est.drop_before(solved + 1)
     finally:
         if workers is not None:
             workers.close()
@@ -647,8 +765,9 @@ def run_pipeline(
             bar.close()
     t_tracked = time.perf_counter()
     nc = len(names)
+    cols.add(stamps_ns=np.asarray(stamps, dtype=np.int64))
     steps = Steps(
-        stamps_ns=np.asarray(stamps, dtype=np.int64),
+        stamps_ns=cols.get("stamps_ns", (), np.int64),
         shift_px=cols.get("shift_px", (nc, 2)),
         shift_cov_px2=cols.get("shift_cov_px2", (nc, 2, 2)),
         shift_valid=cols.get("shift_valid", (nc,), bool),
@@ -661,10 +780,12 @@ def run_pipeline(
         rigidity_residual_m=cols.get("rigidity_residual_m", ()),
         rigidity_std_m=cols.get("rigidity_std_m", ()),
         valid=cols.get("valid", (), bool),
-        reason=reasons,
+        reason=reasons.get(),
         skipped_frames=cols.get("skipped", (), np.int64),
         one_camera=cols.get("one_camera", (), bool),
     )
+    cols.close()
+    reasons.close()
     if len(steps) != last:
         raise RuntimeError(f"pipeline: {len(steps)} steps for {len(plan)} frame sets")
 
@@ -681,27 +802,29 @@ def run_pipeline(
             counts["steps before the first or after the last wheel reading"] = fused.edge_steps
         for stretch in fused.input_stretches:
             counts[f"steps with input problem: {stretch.problem}"] += stretch.steps
-    truth = _truth_at(recording.ground_truth, steps.stamps_ns)
-    start = truth[0] if truth is not None else np.zeros(3)
-    poses: dict[str, Array] = {"vis": _integrate_vis(start, steps, counts)}
+    # the trajectories and their covariances, a block of steps at a time into the spool
+    out = spool.columns("trajectories")
+    truth = _truth_at(recording.ground_truth, steps.stamps_ns, out)
+    start = read_rows(truth, 0, 1)[0] if truth is not None else np.zeros(3)
+    poses: dict[str, Array] = {"vis": _integrate_vis(start, steps, counts, out)}
     covs: dict[str, Array] = {}
     if fused is not None:
-        poses["wheels"] = _integrate_wheels(start, fused.wheel_motion)
-        poses["fused"] = _rebase(start, fused.trajectory.poses)
+        poses["wheels"] = _integrate_wheels(start, fused.wheel_motion, out)
+        poses["fused"] = _rebase(start, fused.trajectory.poses, out)
         if fused.trajectory.cov is not None:
-            covs["fused"] = fused.trajectory.cov
             # Absolute factors (a surveyed end pose, a return to the start) pin the drift a
             # calibration error causes, which the propagation cannot know: left out then.
             propagate = opts.calibration_uncertainty and absolute is None
-            calib = calibration_covariance(rig, steps, start) if propagate else None
+            calib = _calibration_covariance_blocks(rig, steps, start) if propagate else None
+            covs["fused"] = _fused_covariances(fused.trajectory.cov, calib, poses["fused"], out)
             if calib is not None:
-                covs["fused"] = covs["fused"] + _to_local(calib, poses["fused"])
                 counts["calibration parameters propagated"] = len(_propagated_keys(rig))
         if len(poses["fused"]) != len(steps.stamps_ns):
             raise InputError(
                 "fusion produced a different number of poses than steps; "
                 f"{len(poses['fused'])} vs {len(steps.stamps_ns)}"
             )
+    out.close()
     t_end = time.perf_counter()
     return PipelineResult(
         rig=rig,
@@ -713,6 +836,7 @@ def run_pipeline(
         counts=dict(counts),
         timings_s={"tracking": t_tracked - t_start, "total": t_end - t_start},
         warnings=warnings,
+        spool=spool,
     )
 
 
@@ -735,14 +859,14 @@ def _coverage_warnings(
     return [f"{summary.path}: {w}" for w in found]
 
 
-def _fuser(recording: Recording, rig: Rig, opts: PipelineOptions) -> Fuser | None:
+def _fuser(recording: Recording, rig: Rig, opts: PipelineOptions, spool: Spool) -> Fuser | None:
     """The fusion layer with the recording's wheel samples (None for visiodometry alone)."""
     wheels = recording.wheels if opts.fuse else None
     if wheels is not None and len(wheels) > 0:
         from fusion.fuse import Fuser
 
         left, right = wheels.angles(rig.wheels)
-        fuser = Fuser(rig.wheels, mode=opts.mode, progress=False)
+        fuser = Fuser(rig.wheels, mode=opts.mode, progress=False, spool=spool)
         fuser.add_wheel_samples(wheels.stamps_ns, left, right)
         return fuser
     if opts.fuse:
@@ -761,13 +885,14 @@ def _solve_steps(
     stamps: IntArray,
     skipped: IntArray,
     opts: PipelineOptions,
-    cols: Columns,
-    reasons: list[str],
+    cols: SpoolColumns,
+    reasons: SpoolStrings,
     fuser: Fuser | None,
     counts: Counter[str],
 ) -> None:
-    """Steps ``k0 .. k1 - 1`` (step k: from set k to set k + 1), vectorised."""
-    sl = slice(k0 + 1, k1 + 1)  # the estimate of step k is stored with its end set k + 1
+    """Steps ``k0 .. k1 - 1`` (step k: from set k to set k + 1), vectorised; their rows go
+    to ``cols`` and ``reasons``."""
+    sl = est.rows(k0 + 1, k1 + 1)  # the estimate of step k is stored with its end set k + 1
     shift, cov, valid, point = est.shift[sl], est.cov[sl], est.valid[sl], est.point[sl]
     batch = solve_vis_motion_batch(rig, shift, cov, valid=valid, points_px=point)
     motion, mcov = robot_motion_batch(rig, batch)
@@ -852,10 +977,10 @@ def _solve_steps(
         rigidity_residual_m=rig_res,
         rigidity_std_m=rig_std,
         valid=ok,
-        skipped=skipped[sl],
+        skipped=np.asarray(skipped[k0 + 1 : k1 + 1], dtype=np.int64),
         one_camera=one_camera,
     )
-    reasons.extend(why)
+    reasons.add(why)
     if fuser is not None:
         problem = tuple(
             f"{FROZEN}: " + ", ".join(names[c] for c in np.flatnonzero(frozen[j]))
@@ -894,38 +1019,134 @@ def calibration_covariance(
     the outer products of the trajectory differences (parameters taken as independent:
     the rig file holds no correlations, so effects that would cancel, such as equal scale
     errors of two cameras on the heading, are counted in full). Wheel parameters are left
-    out: the fused trajectory follows the cameras.
+    out: the fused trajectory follows the cameras. (Computed a block of steps at a time,
+    :func:`_calibration_covariance_blocks`; the run keeps the blocks on disk.)
     """
+    blocks = _calibration_covariance_blocks(rig, steps, start)
+    return None if blocks is None else np.concatenate(list(blocks))
+
+
+def _calibration_covariance_blocks(
+    rig: Rig, steps: Steps, start: npt.ArrayLike
+) -> Iterator[Array] | None:
+    """:func:`calibration_covariance` a block of poses at a time (the first block starts
+    with the start pose's zero), the same numbers; ``None`` where it gives ``None``."""
     keys = _propagated_keys(rig)
     if not keys or len(steps) == 0:
         return None
-    ok = steps.valid & np.all(np.isfinite(steps.robot_motion), axis=1)
-    use = steps.shift_valid & ok[:, None]
-    # a step left invalid repeats the previous valid motion, as in the trajectory itself
-    last_valid = np.maximum.accumulate(np.where(ok, np.arange(len(ok)), -1))
+    rigs = [rig, *(perturbed(rig, key, float(rig.uncertainty[key])) for key in keys)]
 
-    def trajectory(r: Rig) -> Array:
-        # The closed-form solve is enough for differences (the same NEES on the demo's
-        # runs as with the Gauss-Newton refinements, at half the cost).
-        batch = solve_vis_motion_batch(
-            r,
-            steps.shift_px,
-            steps.shift_cov_px2,
-            valid=use,
-            points_px=steps.shift_point_px,
-            iterations=0,
-        )
-        motion = r.vis_to_robot_motion(batch.motion)
-        motion = np.where(last_valid[:, None] >= 0, motion[np.maximum(last_valid, 0)], 0.0)
-        return se2.accumulate(start, np.where(np.isfinite(motion), motion, 0.0))
+    def blocks() -> Iterator[Array]:
+        paths = [_Path(start) for _ in rigs]
+        for a, b in row_blocks(len(steps)):
+            valid = read_rows(steps.valid, a, b)
+            ok = valid & np.all(np.isfinite(read_rows(steps.robot_motion, a, b)), axis=1)
+            use = read_rows(steps.shift_valid, a, b) & ok[:, None]
+            shift = read_rows(steps.shift_px, a, b)
+            cov_px2 = read_rows(steps.shift_cov_px2, a, b)
+            point = read_rows(steps.shift_point_px, a, b)
+            trajectories = []
+            for r, path in zip(rigs, paths):
+                # The closed-form solve is enough for differences (the same NEES on the
+                # demo's runs as with the Gauss-Newton refinements, at half the cost).
+                batch = solve_vis_motion_batch(
+                    r, shift, cov_px2, valid=use, points_px=point, iterations=0
+                )
+                # a step left invalid repeats the previous valid motion, as in the
+                # trajectory itself
+                motion = path.repeat_valid(r.vis_to_robot_motion(batch.motion), ok)
+                trajectories.append(path.add(np.where(np.isfinite(motion), motion, 0.0)))
+            base = trajectories[0]
+            cov = np.zeros((len(base), 3, 3))
+            for traj in trajectories[1:]:
+                d = traj - base
+                d[:, 2] = se2.wrap_angle(d[:, 2])
+                cov += d[:, :, None] * d[:, None, :]
+            yield cov
 
-    base = trajectory(rig)
-    cov = np.zeros((len(base), 3, 3))
-    for key in keys:
-        d = trajectory(perturbed(rig, key, float(rig.uncertainty[key]))) - base
-        d[:, 2] = se2.wrap_angle(d[:, 2])
-        cov += d[:, :, None] * d[:, None, :]
-    return cov
+    return blocks()
+
+
+class _Path:
+    """:func:`calibration.se2.accumulate` a block of steps at a time: the same poses, digit
+    for digit, as one call over all the steps (the same running sums, in the same order).
+
+    :meth:`add` returns the poses after the block's steps (the first block's begin with
+    the start pose); :meth:`repeat_valid` fills the motions of invalid steps with the
+    previous valid one (zero before any), across blocks.
+    """
+
+    def __init__(self, start: npt.ArrayLike) -> None:
+        self.start = np.asarray(start, dtype=float).reshape(3)
+        self.sums = np.zeros(3)  # running sums of the heading steps and of the x, y moves
+        self.first = True
+        self.last_valid: Array | None = None
+
+    def repeat_valid(self, motion: Array, valid: BoolArray) -> Array:
+        last = np.maximum.accumulate(np.where(valid, np.arange(len(valid)), -1))
+        before = self.last_valid if self.last_valid is not None else np.zeros(3)
+        out = np.where(last[:, None] >= 0, motion[np.maximum(last, 0)], before)
+        if valid.any():
+            self.last_valid = motion[int(last[-1])].copy()
+        return out
+
+    def add(self, steps: Array) -> Array:
+        # se2.accumulate's arithmetic, its cumulative sums continued from the last block's
+        x0, y0, th0 = self.start
+        if self.first:
+            heading = np.cumsum(steps[:, 2])
+            theta = th0 + np.concatenate([[0.0], heading])
+            before, after = theta[:-1], theta
+        else:
+            heading = np.cumsum(np.concatenate([self.sums[2:], steps[:, 2]]))
+            theta = th0 + heading
+            before, after = theta[:-1], theta[1:]
+            heading = heading[1:]
+        c, s = np.cos(before), np.sin(before)
+        dx = c * steps[:, 0] - s * steps[:, 1]
+        dy = s * steps[:, 0] + c * steps[:, 1]
+        if self.first:
+            x, y = np.cumsum(dx), np.cumsum(dy)
+        else:
+            x = np.cumsum(np.concatenate([self.sums[:1], dx]))[1:]
+            y = np.cumsum(np.concatenate([self.sums[1:2], dy]))[1:]
+        out = np.empty((len(after), 3))
+        rows = out[1:] if self.first else out
+        if self.first:
+            out[0, :2] = x0, y0
+        rows[:, 0], rows[:, 1] = x0 + x, y0 + y
+        out[:, 2] = se2.wrap_angle(after)
+        if len(steps):
+            self.sums = np.array([x[-1], y[-1], heading[-1]])
+        self.first = False
+        return out
+
+
+def _fused_covariances(
+    cov: Array, calib: Iterator[Array] | None, fused: Array, out: SpoolColumns
+) -> Array:
+    """The fused covariances (local coordinates) plus the calibration part (world frame,
+    carried into each pose's coordinates), a block at a time into ``out``."""
+    world = None if calib is None else _reblocked(calib, len(cov))
+    for a, b in row_blocks(len(cov)):
+        c = read_rows(cov, a, b)
+        if world is not None:
+            c = c + _to_local(next(world), read_rows(fused, a, b))
+        out.add(cov_fused=c)
+    return out.get("cov_fused", (3, 3))
+
+
+def _reblocked(blocks: Iterator[Array], n: int) -> Iterator[Array]:
+    """The ``n`` rows of ``blocks`` again, in the blocks of :func:`row_blocks` ``(n)``."""
+    held: list[Array] = []
+    count = 0
+    for a, b in row_blocks(n):
+        while count < b - a:
+            held.append(next(blocks))
+            count += len(held[-1])
+        rows = np.concatenate(held)
+        yield rows[: b - a]
+        held, count = [rows[b - a :]], len(rows) - (b - a)
 
 
 def _to_local(cov_world: Array, poses: Array) -> Array:
@@ -936,36 +1157,47 @@ def _to_local(cov_world: Array, poses: Array) -> Array:
     return np.asarray(R @ cov_world @ np.transpose(R, (0, 2, 1)))
 
 
-def _integrate_vis(start: Array, steps: Steps, counts: Counter[str]) -> Array:
+def _integrate_vis(start: Array, steps: Steps, counts: Counter[str], out: SpoolColumns) -> Array:
     """Visiodometry alone: integrate robot motions; an invalid step repeats the previous
     valid motion (constant velocity), counted as bridged."""
-    motion = steps.robot_motion.copy()
-    last = np.zeros(3)
-    for k in range(len(motion)):
-        if steps.valid[k]:
-            last = motion[k]
-        else:
-            motion[k] = last
-            counts["vis steps bridged"] += 1
-    return se2.accumulate(start, motion)
+    path = _Path(start)
+    for a, b in row_blocks(len(steps)):
+        valid = read_rows(steps.valid, a, b)
+        motion = path.repeat_valid(read_rows(steps.robot_motion, a, b), valid)
+        if not valid.all():
+            counts["vis steps bridged"] += int(np.count_nonzero(~valid))
+        out.add(poses_vis=path.add(motion))
+    if len(steps) == 0:
+        out.add(poses_vis=path.add(np.zeros((0, 3))))
+    return out.get("poses_vis", (3,))
 
 
-def _integrate_wheels(start: Array, wheel_motion: Array) -> Array:
-    m = np.where(np.isfinite(wheel_motion), wheel_motion, 0.0)
-    return se2.accumulate(start, m)
+def _integrate_wheels(start: Array, wheel_motion: Array, out: SpoolColumns) -> Array:
+    path = _Path(start)
+    for a, b in row_blocks(len(wheel_motion)):
+        m = read_rows(wheel_motion, a, b)
+        out.add(poses_wheels=path.add(np.where(np.isfinite(m), m, 0.0)))
+    if len(wheel_motion) == 0:
+        out.add(poses_wheels=path.add(np.zeros((0, 3))))
+    return out.get("poses_wheels", (3,))
 
 
-def _rebase(start: Array, poses: Array) -> Array:
+def _rebase(start: Array, poses: Array, out: SpoolColumns) -> Array:
     """Poses that start at the origin, carried to start at ``start``."""
-    rel = se2.between(poses[:1], poses)
-    return se2.compose(np.broadcast_to(start, rel.shape), rel)
+    first = read_rows(poses, 0, 1)
+    for a, b in row_blocks(len(poses)):
+        rel = se2.between(first, read_rows(poses, a, b))
+        out.add(poses_fused=se2.compose(np.broadcast_to(start, rel.shape), rel))
+    return out.get("poses_fused", (3,))
 
 
-def _truth_at(gt: PoseSeries | None, stamps_ns: IntArray) -> Array | None:
+def _truth_at(gt: PoseSeries | None, stamps_ns: IntArray, out: SpoolColumns) -> Array | None:
     if gt is None or len(gt) < 2:
         return None
-    t = np.clip(stamps_ns, gt.stamps_ns[0], gt.stamps_ns[-1])
-    return gt.at(t)
+    for a, b in row_blocks(len(stamps_ns)):
+        t = np.clip(read_rows(stamps_ns, a, b), gt.stamps_ns[0], gt.stamps_ns[-1])
+        out.add(truth=gt.at(t))
+    return out.get("truth", (3,))
 
 
 def _frame_period_s(summary: RecordingSummary, topic: str) -> float:

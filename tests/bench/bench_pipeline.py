@@ -1,20 +1,27 @@
-"""End-to-end benchmark of ``visiodometry smooth`` on the paper's two runs.
+"""End-to-end benchmark of ``visiodometry smooth`` on the paper's two runs, and of its
+memory over the length of a recording.
 
 Untimed set-up: simulate tape images and a calibration drive and calibrate the rig from
 them (``visiodometry calibrate tape`` then ``calibrate joint``, as a user would), and
-simulate ``paper-run1`` and ``paper-run2`` as mcap rosbag2 recordings. Timed: ``visiodometry
-smooth`` on each, end to end in a fresh process (start-up, reading, tracking, fusion,
-writing the outputs). Prints a table and ends with exactly one line::
+simulate ``paper-run1`` and ``paper-run2`` as mcap rosbag2 recordings, and a short and a
+long drive of the ``random`` preset (``--short-s``, ``--long-s``: 60 s and 600 s of robot
+time by default; the long one is 2 GB and takes two minutes to simulate). Timed:
+``visiodometry smooth`` on each, end to end in a fresh process (start-up, reading,
+tracking, fusion, writing the outputs). Prints a table and ends with exactly one line::
 
     pipeline: run1_vis_heading_pct=<f> run2_vis_heading_pct=<f> run1_fused_heading_pct=<f>
-    run2_fused_heading_pct=<f> realtime_factor=<f> peak_rss_mb=<f>
+    run2_fused_heading_pct=<f> realtime_factor=<f> peak_rss_mb=<f> rss_growth_mb_per_hour=<f>
 
 (one line). ``realtime_factor`` is paper-run2's duration over the wall time of its
 ``smooth``, the best of ``--repeats`` runs (each in a fresh process; other load on the
 machine only ever slows a run down, so the fastest is the least disturbed; all are
 printed); ``peak_rss_mb`` the largest resident set of any process of the two ``smooth``
-runs (each run's own, from ``wait4``). Targets (issue 6): both visiodometry heading
-errors <= 0.25 %, realtime_factor >= 30, peak_rss_mb <= 1000.
+runs (each run's own, from ``wait4``). ``rss_growth_mb_per_hour`` is how much that peak
+grows with the length of the recording: ``(peak_long - peak_short) / (duration_long -
+duration_short) * 3600 s``, from the ``smooth`` runs of the short and the long random drive
+(the same kind of drive, the same rig; durations as their ``summary.json`` states them).
+Targets: both visiodometry heading errors <= 0.25 %, realtime_factor >= 30, peak_rss_mb
+<= 1000 (issue 6); rss_growth_mb_per_hour <= 20 (issue 12, section 5).
 
 Run from the repository root: ``python tests/bench/bench_pipeline.py [--keep DIR]``.
 """
@@ -58,6 +65,24 @@ def cli(*args: str, quiet: bool = True) -> tuple[float, float]:
     return wall, usage.ru_maxrss / 1024.0
 
 
+_SIMULATE = """
+import sys
+sys.path.insert(0, {root!r})
+from datasets.simulator.presets import preset
+from datasets.simulator.run import simulate
+simulate({out!r}, preset("random", seed={seed}, duration_s={duration}), format="mcap", quiet=True)
+"""
+
+
+def simulate_random(out: Path, duration_s: float, seed: int) -> None:
+    """A ``random`` drive of about ``duration_s`` seconds (the command line's ``simulate``
+    has no duration option), in a fresh process."""
+    code = _SIMULATE.format(root=str(ROOT), out=str(out), seed=seed, duration=float(duration_s))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        sys.exit(f"bench_pipeline: simulating {out.name} failed:\n{proc.stderr}")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--keep", metavar="DIR", help="work in DIR and keep it")
@@ -65,7 +90,15 @@ def main() -> int:
     parser.add_argument(
         "--repeats", type=int, default=3, help="timed runs of smooth on paper-run2 (best kept)"
     )
+    parser.add_argument(
+        "--short-s", type=float, default=60.0, help="robot time of the short random drive"
+    )
+    parser.add_argument(
+        "--long-s", type=float, default=600.0, help="robot time of the long random drive"
+    )
     args = parser.parse_args()
+    if not 0 < args.short_s < args.long_s:
+        parser.error("--short-s and --long-s: expected 0 < short < long")
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_pipeline."))
     work.mkdir(parents=True, exist_ok=True)
     seed = str(args.seed)
@@ -75,6 +108,11 @@ def main() -> int:
         target = work / preset
         if not target.exists():
             cli("simulate", str(target), "--preset", preset, "--seed", seed, "-q")
+    drives = {"short": args.short_s, "long": args.long_s}
+    for duration in drives.values():
+        target = work / f"random-{duration:g}s"
+        if not target.exists():
+            simulate_random(target, duration, args.seed)
     cli("calibrate", "tape", str(work / "tape"), "-o", str(work / "camera.yaml"))
     cli(
         "calibrate",
@@ -124,6 +162,26 @@ def main() -> int:
         + ", ".join(f"{w:.2f} s ({d2 / w:.1f}x)" for w in run2_walls)
         + "; the best is kept"
     )
+
+    # memory over the length of a recording: the same kind of drive, short and long
+    growth: dict[str, tuple[float, float]] = {}  # drive -> (duration_s, peak_mb)
+    for name, duration in drives.items():
+        rec = work / f"random-{duration:g}s"
+        out = work / f"{rec.name}.smooth"
+        shutil.rmtree(out, ignore_errors=True)
+        _, rss = cli("smooth", str(rec), "--rig", str(work / "rig.yaml"), "-o", str(out), "-q")
+        summary = json.loads((out / "summary.json").read_text())
+        growth[name] = (float(summary["duration_s"]), rss)
+        print(
+            f"random drive, {name}: {summary['duration_s']:.1f} s recording, "
+            f"{summary['steps']} steps, peak resident set {rss:.1f} MB"
+        )
+    (d_short, p_short), (d_long, p_long) = growth["short"], growth["long"]
+    growth_mb_h = (p_long - p_short) / (d_long - d_short) * 3600.0
+    print(
+        f"peak resident set growth: {p_long - p_short:+.1f} MB over "
+        f"{d_long - d_short:.1f} s more recording = {growth_mb_h:.1f} MB per hour"
+    )
     m1, m2 = results["paper-run1"][0], results["paper-run2"][0]
     duration2, wall2 = results["paper-run2"][1], results["paper-run2"][2]
     print(
@@ -131,7 +189,8 @@ def main() -> int:
         f"run2_vis_heading_pct={m2['vis']['heading_error_pct']:.4f} "
         f"run1_fused_heading_pct={m1['fused']['heading_error_pct']:.4f} "
         f"run2_fused_heading_pct={m2['fused']['heading_error_pct']:.4f} "
-        f"realtime_factor={duration2 / wall2:.2f} peak_rss_mb={peak:.1f}"
+        f"realtime_factor={duration2 / wall2:.2f} peak_rss_mb={peak:.1f} "
+        f"rss_growth_mb_per_hour={growth_mb_h:.1f}"
     )
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)

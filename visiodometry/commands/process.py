@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from typing import Any
 
 from visiodometry.commands.common import (
@@ -130,12 +129,22 @@ def _process(args: argparse.Namespace, verb: str, out: Any) -> int:
                 f"'{verb}' needs wheel encoders (give --wheel-topic, or use 'track')"
             )
         source = f"--rig {args.rig}" if args.rig else f"stored in {rec.path}"
-        result = run_pipeline(rec, rig, options=options, absolute=absolute, rig_source=source)
+        # the per-step results go to disk beside the output being made, and go with it
+        result = run_pipeline(
+            rec,
+            rig,
+            options=options,
+            absolute=absolute,
+            rig_source=source,
+            spool_dir=out.staging.parent,
+        )
         labels = rec.labels
     methods = ("vis",) if verb == "track" else METHODS
     report = None
     if verb == "slip":
         report = _slip_report(result, labels, args)
+    # what is printed is read from the spool before it goes with the output's temporary
+    outcome = _outcome(result, verb)
     path = write_run_folder(
         out,
         result,
@@ -145,7 +154,7 @@ def _process(args: argparse.Namespace, verb: str, out: Any) -> int:
         config_yaml=config_text(args),
         slip_report=report,
     )
-    _print_outcome(result, verb, path)
+    print("\n".join([*outcome, f"wrote {path}"]))
     return 0
 
 
@@ -181,34 +190,39 @@ def _slip_report(result: Any, labels: Any, args: argparse.Namespace) -> Any:
     )
 
 
-def _print_outcome(result: Any, verb: str, path: Any) -> None:
+def _outcome(result: Any, verb: str) -> list[str]:
+    """The lines printed after a run: steps, invalid ones and why, input problems, metrics."""
+    from calibration.spool import count_nonzero, read_rows
+
     s = result.steps
-    n_bad = int((~s.valid).sum())
-    print(
-        f"{verb}: {len(s)} steps over {(s.stamps_ns[-1] - s.stamps_ns[0]) * 1e-9:.1f} s, "
+    n_bad = len(s) - count_nonzero(s.valid)
+    n = len(s.stamps_ns)
+    duration_s = (read_rows(s.stamps_ns, n - 1, n)[0] - read_rows(s.stamps_ns, 0, 1)[0]) * 1e-9
+    lines = [
+        f"{verb}: {len(s)} steps over {duration_s:.1f} s, "
         f"{n_bad} without a visiodometry estimate"
         + (f"; {len(result.fusion.intervals)} slip interval(s)" if result.fusion else "")
-    )
+    ]
     invalid = {
         k[len("invalid: ") :]: v for k, v in result.counts.items() if k.startswith("invalid: ")
     }
     if invalid:
-        print("  without an estimate: " + ", ".join(f"{k} {v}" for k, v in invalid.items()))
+        lines.append("  without an estimate: " + ", ".join(f"{k} {v}" for k, v in invalid.items()))
     if result.fusion is not None:
         for x in result.fusion.input_stretches:
-            print(
+            lines.append(
                 f"  input problem: {x.problem} for {x.steps} step(s), {x.duration_s:.2f} s "
                 f"from t={x.start_ns * 1e-9:.3f} s (no slip inferred there)"
             )
     if result.counts.get("steps before the start (no usable motion)"):
-        print(
+        lines.append(
             f"  the run starts after {result.counts['steps before the start (no usable motion)']}"
             " step(s) with neither a visiodometry estimate nor wheel data"
         )
     for name, m in result.metrics().items():
-        print(
+        lines.append(
             f"  {name:<7} heading error {m.heading_error_pct:6.3f} % of "
             f"{math.degrees(m.total_turned_rad):.1f} deg turned, end pose "
             f"{m.end_translation_m * 1e3:.1f} mm, ATE {m.ate_rmse_m_align_none * 1e3:.1f} mm"
         )
-    print(f"wrote {path}", file=sys.stdout)
+    return lines
