@@ -1,26 +1,26 @@
-"""The rig model and the least-squares calibration solvers (bottom layer).
+"""Calibration: the least-squares solvers that estimate the rig (layer 1, above
+:mod:`visiodometry.core`, which holds the rig model itself).
 
-``calibration.rig`` holds the camera and wheel model and the geometry every other layer
-shares; ``calibration.kinematics`` and ``calibration.se2`` the differential-drive and SE(2)
-maths. The solvers take arrays and return rig parameters with uncertainties:
-``calibration.tape`` (cameras from tape marks, paper §3.1), ``calibration.tape_detect``
-(the marks found in tape images), ``calibration.manoeuvres``
-and ``calibration.mounting`` (``T_robot_vis`` from spot rotations and straight drives,
-paper §3.2),
-``calibration.joint`` (wheel radii, wheelbase and ``T_robot_vis`` jointly), and
-``calibration.export`` (the calibrated rig, ROS diff_drive_controller values);
-``calibration.synthetic`` generates calibration data with known truth. This package
-imports no other package of the toolkit.
+The solvers take arrays and return rig parameters with uncertainties:
+:mod:`~visiodometry.calibration.tape` (cameras from tape marks, paper §3.1),
+:mod:`~visiodometry.calibration.tape_detect` (the marks found in tape images),
+:mod:`~visiodometry.calibration.manoeuvres` and :mod:`~visiodometry.calibration.mounting`
+(``T_robot_vis`` from spot rotations and straight drives, paper §3.2),
+:mod:`~visiodometry.calibration.joint` (wheel radii, wheelbase and ``T_robot_vis`` jointly,
+after Censi et al. 2013) and :mod:`~visiodometry.calibration.export` (the calibrated rig, ROS
+diff_drive_controller values); :mod:`~visiodometry.calibration.synthetic` generates
+calibration data with known truth. Imports only :mod:`visiodometry.core`; the rig model and
+the errors are re-exported here for convenience.
 """
 
-from calibration.errors import (
+from visiodometry.core.errors import (
     CalibrationError,
     CalibrationWarning,
     ConfigError,
     InputError,
     VisiodometryError,
 )
-from calibration.rig import PAL_ASPECT, Camera, Rig, Wheels, default_rig, load_rig, save_rig
+from visiodometry.core.rig import PAL_ASPECT, Camera, Rig, Wheels, default_rig, load_rig, save_rig
 
 __all__ = [
     "PAL_ASPECT",

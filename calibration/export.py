@@ -4,7 +4,7 @@
 from the mounting or the joint calibration, wheels from the joint calibration) into the
 nominal rig, with the 1-sigma values in ``Rig.uncertainty`` under dotted names
 (``wheels.wheelbase_m``, ``T_robot_vis.x_m``, ``cameras[1].origin_m[0]``, ...) and the
-residual statistics in ``Rig.residuals``; ``calibration.rig.save_rig`` writes it.
+residual statistics in ``Rig.residuals``; ``visiodometry.core.rig.save_rig`` writes it.
 
 ROS's ``diff_drive_controller`` (ROS 1 and ROS 2 alike) describes the wheels by
 ``wheel_separation``, ``wheel_radius`` and per-wheel multipliers of that radius
@@ -19,12 +19,12 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from calibration.atomic import write_text_atomic
-from calibration.errors import InputError
-from calibration.joint import JointCalibration
-from calibration.mounting import MountingCalibration
-from calibration.rig import Rig, Wheels
-from calibration.tape import TapeCalibration
+from visiodometry.calibration.joint import JointCalibration
+from visiodometry.calibration.mounting import MountingCalibration
+from visiodometry.calibration.tape import TapeCalibration
+from visiodometry.core.atomic import write_text_atomic
+from visiodometry.core.errors import InputError
+from visiodometry.core.rig import Rig, Wheels
 
 
 def calibrated_rig(

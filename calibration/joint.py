@@ -2,7 +2,7 @@
 
 From any drive that excites them: per interval the wheel angle increments and the motion of
 the exteroceptive frame V (pose of V at the interval's end in V at its start). The robot
-motion the wheels predict is the exact arc ``W_k`` of ``calibration.kinematics``; the one V
+motion the wheels predict is the exact arc ``W_k`` of ``visiodometry.core.kinematics``; the one V
 implies is ``T V_k T^-1`` with ``T = T_robot_vis`` (paper eq. 5). The residual of interval
 (or group of consecutive intervals) ``k`` is::
 
@@ -73,10 +73,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from calibration import kinematics, se2
-from calibration.checks import finite_array
-from calibration.errors import CalibrationError, CalibrationWarning, InputError
-from calibration.rig import Wheels
+from visiodometry.core import kinematics, se2
+from visiodometry.core.checks import finite_array
+from visiodometry.core.errors import CalibrationError, CalibrationWarning, InputError
+from visiodometry.core.rig import Wheels
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

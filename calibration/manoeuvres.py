@@ -11,7 +11,7 @@ transitions drop out by themselves.
 
 The test is on wheel *angles*: with radii differing by a few per cent, "equal angles" is
 what the robot's controller commands, not exactly equal distances on the ground. The joint
-calibration (``calibration.joint``) has no such approximation.
+calibration (``visiodometry.calibration.joint``) has no such approximation.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from calibration.checks import finite_array
-from calibration.errors import InputError
+from visiodometry.core.checks import finite_array
+from visiodometry.core.errors import InputError
 
 Array = npt.NDArray[np.float64]
 

@@ -2,7 +2,7 @@
 
 The paper adjusts ``T_robot_vis`` by hand until spot rotations show no translation and
 straight drives run along x. Here both become least squares, with the manoeuvres found in
-the wheel increments (``calibration.manoeuvres``):
+the wheel increments (``visiodometry.calibration.manoeuvres``):
 
 - During a spot rotation the robot's kinematic origin stays put. Its position ``c`` in V is
   the fixed point of every V-frame step ``(R_k, t_k)`` of the rotation:
@@ -15,7 +15,8 @@ the wheel increments (``calibration.manoeuvres``):
 Then ``T_robot_vis = (-R(yaw) c, yaw)``. Only V motions and the wheels' *signs* enter: no
 radii, no wheelbase. The centre of a commanded spot rotation is the kinematic origin only
 if both wheels roll equal distances; with radii differing by ``d`` (relative) it lies about
-``b d / 4`` off to the side. The joint calibration (``calibration.joint``) has no such bias.
+``b d / 4`` off to the side. The joint calibration (``visiodometry.calibration.joint``) has no such
+bias.
 """
 
 from __future__ import annotations
@@ -28,10 +29,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from calibration import se2
-from calibration.checks import finite_array
-from calibration.errors import CalibrationError, CalibrationWarning, InputError
-from calibration.manoeuvres import SPOT, STRAIGHT, Manoeuvre, find_manoeuvres
+from visiodometry.calibration.manoeuvres import SPOT, STRAIGHT, Manoeuvre, find_manoeuvres
+from visiodometry.core import se2
+from visiodometry.core.checks import finite_array
+from visiodometry.core.errors import CalibrationError, CalibrationWarning, InputError
 
 Array = npt.NDArray[np.float64]
 
@@ -106,7 +107,7 @@ def calibrate_mounting(
         Rows with NaN are skipped.
     manoeuvres
         The spot rotations and straight drives; by default found with
-        :func:`calibration.manoeuvres.find_manoeuvres` (``window``, ``tolerance``).
+        :func:`visiodometry.calibration.manoeuvres.find_manoeuvres` (``window``, ``tolerance``).
 
     Raises
     ------

@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from calibration.errors import InputError
-from calibration.rig import Camera, Rig, Wheels
-from calibration.tape import TapeMarks
+from visiodometry.calibration.tape import TapeMarks
+from visiodometry.core.errors import InputError
+from visiodometry.core.rig import Camera, Rig, Wheels
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -5,7 +5,7 @@ object with metric marks: its straight edge is a line, its graduations are point
 line at known readings. For every placement of the tape and every camera we have the pixel
 positions ``(u, v)`` of graduation marks on the edge and their readings ``r`` (metres).
 
-Model (the affine camera of ``calibration.rig``): camera ``i`` maps a pixel to the V frame
+Model (the affine camera of ``visiodometry.core.rig``): camera ``i`` maps a pixel to the V frame
 as ``p = O_i + A_i ((u, v) - centre_i)`` with::
 
     A_i = R(yaw_i) @ diag(1, -1 if mirrored) @ s_i * [[1, shear_i], [0, aspect_i]]
@@ -44,10 +44,10 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from calibration import se2
-from calibration.checks import finite_array
-from calibration.errors import CalibrationError, CalibrationWarning, InputError
-from calibration.rig import Camera
+from visiodometry.core import se2
+from visiodometry.core.checks import finite_array
+from visiodometry.core.errors import CalibrationError, CalibrationWarning, InputError
+from visiodometry.core.rig import Camera
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -614,7 +614,8 @@ def calibrate_tape(
     ----------
     marks
         The graduation marks (one row per mark): :class:`TapeMarks` or any object with its
-        five columns (``datasets.marks.read_marks`` gives one); ``marks.camera`` must name
+        five columns (``visiodometry.datasets.marks.read_marks`` gives one); ``marks.camera`` must
+        name
         cameras of ``cameras``.
     cameras
         The nominal cameras, the first defining V. Their names, image sizes, mirror and
@@ -623,7 +624,7 @@ def calibrate_tape(
     estimate_aspect
         Also estimate each camera's pixel aspect (PAL resampling). Observable only from
         placements at different angles to the image axes; where it is not, the nominal
-        aspect is kept and a :class:`~calibration.errors.CalibrationWarning` says so.
+        aspect is kept and a :class:`~visiodometry.core.errors.CalibrationWarning` says so.
     mark_sigma_px
         1-sigma mark localisation noise in pixels for the covariance and the outlier test;
         by default it is estimated from the residuals.

@@ -1,6 +1,6 @@
 """Tape marks found in tape images: the straight edge, its graduations, their readings.
 
-The input of the tape calibration (``calibration.tape``, paper §3.1) is where each
+The input of the tape calibration (``visiodometry.calibration.tape``, paper §3.1) is where each
 graduation's centre line meets the tape's straight edge, and its reading. A person can click
 those; this module finds them, given the graduation pitch and one known reading per image
 (the graduation nearest the image centre, which whoever takes the photographs notes).
@@ -29,7 +29,7 @@ Method, per image:
    it and correct it by one graduation where the note is ambiguous.
 
 When there is no tape, no straight edge, or no graduated edge in view, a
-:class:`~calibration.errors.CalibrationError` says which and what was expected.
+:class:`~visiodometry.core.errors.CalibrationError` says which and what was expected.
 """
 
 from __future__ import annotations
@@ -41,10 +41,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from calibration.checks import finite_array
-from calibration.errors import CalibrationError, InputError
-from calibration.rig import Camera
-from calibration.tape import TapeMarks
+from visiodometry.calibration.tape import TapeMarks
+from visiodometry.core.checks import finite_array
+from visiodometry.core.errors import CalibrationError, InputError
+from visiodometry.core.rig import Camera
 
 Array = npt.NDArray[np.float64]
 
@@ -869,7 +869,7 @@ def detect_marks(
     pitch_m: float = PITCH_M,
     skip_empty: bool = True,
 ) -> tuple[TapeMarks, tuple[str, ...]]:
-    """Marks of many images, ready for :func:`calibration.tape.calibrate_tape`.
+    """Marks of many images, ready for :func:`visiodometry.calibration.tape.calibrate_tape`.
 
     ``images[i]`` was taken by ``cameras[i]`` of placement ``placements[i]``, and
     ``known_readings_m[i]`` is the reading noted for it (NaN: no tape in that image). With

@@ -8,19 +8,27 @@ The interfaces the rest of the toolkit builds on:
 - :class:`RecordingWriter` (the same three formats, streaming).
 - :class:`FrameSet`, :class:`WheelSamples`, :class:`PoseSeries`, :class:`SlipLabel`,
   :class:`TapeNote`, :class:`RecordingSummary`: what a recording yields.
-- :mod:`datasets.trajectory` (TUM and CSV with covariance), :mod:`datasets.marks` (tape
-  marks CSV), :mod:`datasets.survey` (the end-pose survey, paper §4.1).
-- :mod:`datasets.simulator`: simulated recordings with exact ground truth.
+- :mod:`visiodometry.datasets.trajectory` (TUM and CSV with covariance),
+  :mod:`visiodometry.datasets.marks` (tape
+  marks CSV), :mod:`visiodometry.datasets.survey` (the end-pose survey, paper §4.1).
+- :mod:`visiodometry.datasets.simulator`: simulated recordings with exact ground truth.
 """
 
 from __future__ import annotations
 
-from calibration.tape import TapeMarks
-from datasets.errors import DataError
-from datasets.marks import read_marks, write_marks
-from datasets.metadata import RecordingMetadata
-from datasets.model import FrameSet, PoseSeries, SlipLabel, TapeNote, WarningCounter, WheelSamples
-from datasets.recording import (
+from visiodometry.calibration.tape import TapeMarks
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.marks import read_marks, write_marks
+from visiodometry.datasets.metadata import RecordingMetadata
+from visiodometry.datasets.model import (
+    FrameSet,
+    PoseSeries,
+    SlipLabel,
+    TapeNote,
+    WarningCounter,
+    WheelSamples,
+)
+from visiodometry.datasets.recording import (
     FramePlan,
     Recording,
     RecordingSummary,
@@ -28,8 +36,14 @@ from datasets.recording import (
     detect_format,
     open_recording,
 )
-from datasets.survey import SurveyLengths, SurveyResult, read_survey, survey_end_pose, write_survey
-from datasets.trajectory import (
+from visiodometry.datasets.survey import (
+    SurveyLengths,
+    SurveyResult,
+    read_survey,
+    survey_end_pose,
+    write_survey,
+)
+from visiodometry.datasets.trajectory import (
     Trajectory,
     read_trajectory,
     read_trajectory_csv,
@@ -37,7 +51,7 @@ from datasets.trajectory import (
     write_trajectory_csv,
     write_tum,
 )
-from datasets.writers import FORMATS, RecordingWriter, camera_topic
+from visiodometry.datasets.writers import FORMATS, RecordingWriter, camera_topic
 
 __all__ = [
     "FORMATS",

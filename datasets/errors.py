@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from calibration.errors import VisiodometryError
+from visiodometry.core.errors import VisiodometryError
 
 
 class DataError(VisiodometryError):

@@ -4,7 +4,7 @@ Layout::
 
     run/
       recording.yaml            format: visiodometry-folder/1, cameras, wheel units, extra
-      rig.yaml                  the rig to process with (optional; calibration.rig YAML)
+      rig.yaml                  the rig to process with (optional; visiodometry.core.rig YAML)
       truth_rig.yaml            the simulator's true rig (optional)
       cameras/<name>/frames.csv stamp_ns,file          one row per frame, in time order
       cameras/<name>/000000.png ...                    8- or 16-bit grey (colour allowed)
@@ -35,23 +35,24 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from calibration.errors import VisiodometryError
-from calibration.fileio import load_yaml
-from calibration.rig import dump_rig, load_rig
-from datasets.errors import DataError
-from datasets.imagefile import decode_image_file
-from datasets.marks import marks_to_csv, read_marks
-from datasets.metadata import METADATA_FORMAT, RecordingMetadata
-from datasets.model import PoseSeries, SlipLabel, TapeNote, WheelSamples
-from datasets.survey import read_survey, survey_to_csv
-from datasets.textio import csv_float, csv_int, read_text
+from visiodometry.core.errors import VisiodometryError
+from visiodometry.core.fileio import load_yaml
+from visiodometry.core.rig import dump_rig, load_rig
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.imagefile import decode_image_file
+from visiodometry.datasets.marks import marks_to_csv, read_marks
+from visiodometry.datasets.metadata import METADATA_FORMAT, RecordingMetadata
+from visiodometry.datasets.model import PoseSeries, SlipLabel, TapeNote, WheelSamples
+from visiodometry.datasets.survey import read_survey, survey_to_csv
+from visiodometry.datasets.textio import csv_float, csv_int, read_text
 
 FOLDER_FORMAT = "visiodometry-folder/1"
 RECORDING_FILE = "recording.yaml"
 
 
 class FolderWriter:
-    """Writes the folder format (used through :class:`datasets.writers.RecordingWriter`)."""
+    """Writes the folder format (used through
+    :class:`visiodometry.datasets.writers.RecordingWriter`)."""
 
     def __init__(self, path: Path, metadata: RecordingMetadata) -> None:
         self.path = path
@@ -326,7 +327,8 @@ def read_png(path: Path, where: str) -> npt.NDArray[np.generic]:
     """A PNG frame as a 2-D grey array (colour converted).
 
     The file is read here and checked before it is decoded
-    (:func:`datasets.imagefile.decode_image_file`), so that a missing or damaged frame is
+    (:func:`visiodometry.datasets.imagefile.decode_image_file`), so that a missing or damaged frame
+    is
     one line naming it, with no decoder's own message before it.
     """
     try:

@@ -2,7 +2,7 @@
 
 A mark is one graduation of a tape measure seen in one camera image: the pixel ``(u_px,
 v_px)`` where the graduation's centre line meets the tape's straight edge (u right, v down,
-pixel centres at integers, as in :class:`calibration.rig.Camera`), and the graduation's
+pixel centres at integers, as in :class:`visiodometry.core.rig.Camera`), and the graduation's
 reading in metres. Marks are grouped by *placement*: one laying of the tape on the ground,
 seen by one or more cameras at once.
 
@@ -18,7 +18,8 @@ the tape reading in metres (a 1 mm graduation reading 41.2 cm is ``0.412``). Rea
 increase along the tape; seen from above, the tape body lies to the right when facing the
 direction of increasing readings (the graduations run from the straight edge into the body).
 
-In memory the marks are a :class:`calibration.tape.TapeMarks` (what the tape calibration
+In memory the marks are a :class:`visiodometry.calibration.tape.TapeMarks` (what the tape
+calibration
 takes), whose placement labels are text: the file's numbers read as ``"0"``, ``"1"``, ...;
 writing needs labels that are such numbers.
 """
@@ -32,11 +33,11 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from calibration.atomic import write_text_atomic
-from calibration.errors import InputError
-from calibration.tape import TapeMarks
-from datasets.errors import DataError
-from datasets.textio import csv_float, read_text
+from visiodometry.calibration.tape import TapeMarks
+from visiodometry.core.atomic import write_text_atomic
+from visiodometry.core.errors import InputError
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.textio import csv_float, read_text
 
 Array = npt.NDArray[np.float64]
 

@@ -28,9 +28,9 @@ import numpy.typing as npt
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
-from datasets.errors import DataError
-from datasets.imagefile import decode_image_file
-from datasets.trajectory import quaternion_from_yaw, yaw_from_quaternion
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.imagefile import decode_image_file
+from visiodometry.datasets.trajectory import quaternion_from_yaw, yaw_from_quaternion
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"

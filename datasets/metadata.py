@@ -2,7 +2,7 @@
 
 In a bag it is one JSON document in a ``std_msgs/String`` message on
 ``/visiodometry/metadata``; in the folder format it is ``recording.yaml`` plus CSV and rig
-files (see :mod:`datasets.folder`). Both hold the same :class:`RecordingMetadata`.
+files (see :mod:`visiodometry.datasets.folder`). Both hold the same :class:`RecordingMetadata`.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from calibration.errors import VisiodometryError
-from calibration.plain import plain
-from calibration.rig import Rig, rig_from_dict, rig_to_dict
-from calibration.tape import TapeMarks
-from datasets.errors import DataError
-from datasets.model import SlipLabel, TapeNote
-from datasets.survey import PAIRS, SurveyLengths
+from visiodometry.calibration.tape import TapeMarks
+from visiodometry.core.errors import VisiodometryError
+from visiodometry.core.plain import plain
+from visiodometry.core.rig import Rig, rig_from_dict, rig_to_dict
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.model import SlipLabel, TapeNote
+from visiodometry.datasets.survey import PAIRS, SurveyLengths
 
 METADATA_FORMAT = "visiodometry-metadata/1"
 

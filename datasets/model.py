@@ -1,7 +1,7 @@
 """The recording data model: what a recording holds, as plain arrays and small records.
 
 Time is int64 nanoseconds (``stamp_ns``) throughout; poses are ``(x_m, y_m, theta_rad)``
-(``calibration.se2`` conventions, the same as ``gtsam.Pose2``).
+(``visiodometry.core.se2`` conventions, the same as ``gtsam.Pose2``).
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from calibration import kinematics, se2
-from calibration.errors import InputError
-from calibration.rig import Wheels
+from visiodometry.core import kinematics, se2
+from visiodometry.core.errors import InputError
+from visiodometry.core.rig import Wheels
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -41,7 +41,7 @@ class WheelSamples:
     ``units`` is ``"ticks"`` (raw encoder counters, which wrap around every
     ``2**counter_bits`` counts; int64 arrays) or ``"rad"`` (wheel angles, e.g.
     ``sensor_msgs/JointState`` positions; float64 arrays). :meth:`angles` turns either into
-    wheel angles in radians given the rig's :class:`calibration.rig.Wheels`.
+    wheel angles in radians given the rig's :class:`visiodometry.core.rig.Wheels`.
     """
 
     stamps_ns: IntArray
@@ -96,7 +96,7 @@ class WheelSamples:
         """Wheel angles (rad) of the left and right wheel, relative to the first sample.
 
         Ticks are unwrapped (counter width ``wheels.counter_bits``) and scaled by
-        ``2 pi / wheels.ticks_per_rev`` with :func:`calibration.kinematics.ticks_to_angle`;
+        ``2 pi / wheels.ticks_per_rev`` with :func:`visiodometry.core.kinematics.ticks_to_angle`;
         angles are returned as given, minus the first one.
         """
         if self.units == "ticks":
@@ -164,7 +164,7 @@ class SlipLabel:
     more than the ground moved, ``slip_ratio > 0``), ``slide`` (less, ``slip_ratio < 0``) or
     ``lateral`` (sideways skid of the whole robot; ``wheel`` is ``both`` and ``slip_ratio``
     is the lateral displacement per metre of forward travel). The ratio of spin and slide
-    is ``calibration.kinematics.slip_ratio(ds_encoder, ds_ground)`` over the interval.
+    is ``visiodometry.core.kinematics.slip_ratio(ds_encoder, ds_ground)`` over the interval.
     """
 
     start_ns: int

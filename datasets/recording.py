@@ -36,15 +36,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from calibration.errors import option_name
-from calibration.rig import Rig
-from calibration.tape import TapeMarks
-from datasets import folder as fmt_folder
-from datasets import messages as msgs
-from datasets import wire
-from datasets.errors import DataError
-from datasets.metadata import RecordingMetadata
-from datasets.model import (
+from visiodometry.calibration.tape import TapeMarks
+from visiodometry.core.errors import option_name
+from visiodometry.core.rig import Rig
+from visiodometry.datasets import folder as fmt_folder
+from visiodometry.datasets import messages as msgs
+from visiodometry.datasets import wire
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.metadata import RecordingMetadata
+from visiodometry.datasets.model import (
     Frame,
     FrameSet,
     PoseSeries,
@@ -55,7 +55,7 @@ from datasets.model import (
     WheelSamples,
     stamp_problems,
 )
-from datasets.storage import (
+from visiodometry.datasets.storage import (
     MessageTable,
     Storage,
     StorageError,
@@ -63,9 +63,9 @@ from datasets.storage import (
     open_storage,
     read_rosbag2_metadata,
 )
-from datasets.survey import SurveyLengths
-from datasets.trajectory import format_stamp, yaw_from_quaternion
-from datasets.writers import METADATA_TOPIC
+from visiodometry.datasets.survey import SurveyLengths
+from visiodometry.datasets.trajectory import format_stamp, yaw_from_quaternion
+from visiodometry.datasets.writers import METADATA_TOPIC
 
 # Stream types of the folder format, so that role detection treats all formats alike.
 FOLDER_IMAGES = "folder/png"
@@ -1210,7 +1210,8 @@ class BagRecording(Recording):
                 self._direct = None
 
     def _storage(self) -> Storage | None:
-        """Direct access to the storage (:mod:`datasets.storage`), or ``None`` where it is
+        """Direct access to the storage (:mod:`visiodometry.datasets.storage`), or ``None`` where
+        it is
         read through ``rosbags`` (compressed or unindexed storage)."""
         if self._direct_state == "unopened":
             conns = [(int(c.id), str(c.topic), str(c.msgtype)) for c in self._reader.connections]
@@ -1343,7 +1344,8 @@ class BagRecording(Recording):
 
     def _build_index_direct(self, direct: Storage) -> _Index:
         """:meth:`_build_index` from the storage's indexes: stamps from each message's first
-        bytes, wheel and pose messages decoded a stream at a time (:mod:`datasets.wire`).
+        bytes, wheel and pose messages decoded a stream at a time
+        (:mod:`visiodometry.datasets.wire`).
         The same index and the same first error as the message-by-message pass."""
         index = _Index()
         store = self._reader.typestore
@@ -1417,7 +1419,8 @@ class BagRecording(Recording):
         fields: Sequence[str],
     ) -> _Stream:
         """The messages of one topic decoded a layout at a time: ``fields`` of the messages
-        that share a layout (:func:`datasets.wire.layout`), the others deserialised on their
+        that share a layout (:func:`visiodometry.datasets.wire.layout`), the others deserialised on
+        their
         own (the first that cannot be goes to ``errors``, at its storage row)."""
         msgtype = self._conns[topic][0].msgtype
         store = self._reader.typestore
@@ -1568,7 +1571,8 @@ class BagRecording(Recording):
         self, direct: Storage, topic: str, at: _At, where: str | _Where
     ) -> Frame:
         """A ``sensor_msgs/Image`` read straight into its frame: one copy of the payload
-        out of the storage, fields parsed in place (:func:`datasets.wire.image_fields`)."""
+        out of the storage, fields parsed in place
+        (:func:`visiodometry.datasets.wire.image_fields`)."""
         buf = np.empty(at.size, dtype=np.uint8)
         self._read_at(direct, at, buf)
         return self._image(topic, buf, where, owned=True)
@@ -1610,7 +1614,8 @@ _DIRECT = True  # read uncompressed storage directly (tests compare with the ros
 
 @dataclass(frozen=True, slots=True)
 class _Located:
-    """A camera message in a :class:`datasets.storage.MessageTable`, read when decoded."""
+    """A camera message in a :class:`visiodometry.datasets.storage.MessageTable`, read when
+    decoded."""
 
     table: MessageTable
     row: int
@@ -1832,7 +1837,7 @@ class _WheelDecoder:
 
 
 class FolderRecording(Recording):
-    """A recording in the plain folder format (:mod:`datasets.folder`)."""
+    """A recording in the plain folder format (:mod:`visiodometry.datasets.folder`)."""
 
     def __init__(self, path: Path, **kw: Any) -> None:
         super().__init__(path, "folder", **kw)

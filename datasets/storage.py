@@ -1,6 +1,7 @@
 """Direct reading of rosbag1 and rosbag2 (mcap, sqlite3) storage through its own indexes.
 
-What :mod:`datasets.recording` reads for its index pass and its frames, without a pass over
+What :mod:`visiodometry.datasets.recording` reads for its index pass and its frames, without a pass
+over
 the data: where each message of some topics is, with its log time and its first
 :data:`HEAD` bytes (where a header stamp is), as a :class:`MessageTable` of small arrays in
 the order the ``rosbags`` reader yields the messages; and single payloads read straight
@@ -30,7 +31,7 @@ from typing import Any, cast
 import numpy as np
 import numpy.typing as npt
 
-from calibration.fileio import load_yaml
+from visiodometry.core.fileio import load_yaml
 
 HEAD = 12  # payload bytes kept per message: a ROS 1 or CDR header stamp ends at byte 12
 INLINE = 512  # payloads of ``whole`` topics up to this size are read with the table
@@ -191,12 +192,12 @@ def read_rosbag2_metadata(path: Path) -> Rosbag2Metadata:
 
     Raises
     ------
-    datasets.errors.DataError
+    visiodometry.datasets.errors.DataError
         One line naming the file and the key (as written in it) that is missing or
         malformed: an empty file, no ``rosbag2_bagfile_information``, a storage other than
         mcap or sqlite3, storage files that are not listed or not in the folder.
     """
-    from datasets.errors import DataError
+    from visiodometry.datasets.errors import DataError
 
     meta = path / "metadata.yaml"
     doc = load_yaml(meta, "rosbag2 metadata", error=DataError)
@@ -239,7 +240,7 @@ def read_rosbag2_metadata(path: Path) -> Rosbag2Metadata:
 def _check_counts(meta: Path, info: dict[str, Any]) -> None:
     """The numbers and topics of ``rosbag2_bagfile_information`` that the readers use:
     counts and nanoseconds are integers, each topic has a name and a type."""
-    from datasets.errors import DataError
+    from visiodometry.datasets.errors import DataError
 
     def integer(value: Any, key: str, what: str) -> None:
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:

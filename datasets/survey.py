@@ -12,7 +12,7 @@ quadrilateral, and the residuals show how well the measurements agree.
 Frames: the start robot frame has its origin midway between ``SL`` and ``SR`` (the robot
 origin lies midway between the markers, as the paper assumes), its y axis toward ``SL``
 (left) and x forward. The end pose is the same construction on ``EL``, ``ER``, expressed in
-the start frame: ``(x_m, y_m, theta_rad)``, ``calibration.se2`` conventions.
+the start frame: ``(x_m, y_m, theta_rad)``, ``visiodometry.core.se2`` conventions.
 
 Lengths alone cannot tell whether the end markers lie ahead of or behind the start axle
 (mirroring them across the start axle keeps every length). ``prior_end_pose`` (for example
@@ -41,11 +41,11 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from calibration import se2
-from calibration.atomic import write_text_atomic
-from calibration.errors import InputError
-from datasets.errors import DataError
-from datasets.textio import csv_float, read_text
+from visiodometry.core import se2
+from visiodometry.core.atomic import write_text_atomic
+from visiodometry.core.errors import InputError
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.textio import csv_float, read_text
 
 Array = npt.NDArray[np.float64]
 

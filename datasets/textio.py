@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 import os
 
-from calibration import fileio
-from datasets.errors import DataError
+from visiodometry.core import fileio
+from visiodometry.datasets.errors import DataError
 
 
 def read_text(path: str | os.PathLike[str], what: str) -> str:

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from calibration.atomic import write_text_atomic
-from calibration.errors import InputError
-from datasets.errors import DataError
-from datasets.textio import csv_float, csv_int, read_text
+from visiodometry.core.atomic import write_text_atomic
+from visiodometry.core.errors import InputError
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.textio import csv_float, csv_int, read_text
 
 Array = npt.NDArray[np.float64]
 

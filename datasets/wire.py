@@ -1,6 +1,7 @@
 """Serialised ROS messages read in place: field offsets, whole streams at once, image fields.
 
-The recording reader (:mod:`datasets.recording`) decodes wheel and pose messages a stream at
+The recording reader (:mod:`visiodometry.datasets.recording`) decodes wheel and pose messages a
+stream at
 a time instead of one by one: the messages of a stream almost always share one layout (the
 same frame id, joint names and array lengths), so once one message is laid out
 (:func:`layout`), the numbers of every message that agrees with it byte for byte outside

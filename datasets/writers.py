@@ -3,7 +3,7 @@
 Messages go to disk as they are written (nothing but the current chunk is held in memory),
 under a temporary name next to the target; :meth:`RecordingWriter.close` moves the result
 into place, so an interrupted run never leaves a half-written recording where a good one was.
-The target is claimed when the writer opens (:func:`calibration.atomic.claim_output`, whose
+The target is claimed when the writer opens (:func:`visiodometry.core.atomic.claim_output`, whose
 rules say what may never be replaced): an existing path is replaced only with
 ``overwrite``, even an earlier recording of this writer (recordings are the inputs of other
 runs and slow to make again). A recording folder carries the marker
@@ -39,14 +39,14 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
-from calibration.atomic import OutputKind, claim_output
-from calibration.errors import OutputError
-from calibration.fileio import full_disk_error, output_error
-from calibration.rig import Rig
-from datasets import messages as msgs
-from datasets.errors import DataError
-from datasets.metadata import RecordingMetadata
-from datasets.model import WheelUnits
+from visiodometry.core.atomic import OutputKind, claim_output
+from visiodometry.core.errors import OutputError
+from visiodometry.core.fileio import full_disk_error, output_error
+from visiodometry.core.rig import Rig
+from visiodometry.datasets import messages as msgs
+from visiodometry.datasets.errors import DataError
+from visiodometry.datasets.metadata import RecordingMetadata
+from visiodometry.datasets.model import WheelUnits
 
 FORMATS = ("mcap", "sqlite3", "bag1", "folder")
 IMAGE_FORMATS = ("raw", "png", "jpeg")
@@ -109,7 +109,7 @@ class RecordingWriter:
         Stored with the recording (the rig to process it with; the simulator's true rig).
     overwrite
         Replace an existing target (atomically, at :meth:`close`) as far as
-        :func:`calibration.atomic.claim_output` allows: never a folder with a rosbag1 file, a
+        :func:`visiodometry.core.atomic.claim_output` allows: never a folder with a rosbag1 file, a
         file with a folder, the working directory or a folder holding it.
 
     Use as a context manager: on an exception the partial output is removed.
@@ -172,7 +172,7 @@ class RecordingWriter:
         self.counts: dict[str, int] = {}
         try:
             if format == "folder":
-                from datasets.folder import FolderWriter
+                from visiodometry.datasets.folder import FolderWriter
 
                 self._backend: _Backend = FolderWriter(self._stage.staging, self.metadata)
             else:
@@ -301,7 +301,7 @@ def _write_error(
     """The one-line error of a write to ``target`` that failed with ``err``, or ``None``
     where ``err`` is to be raised as it is.
 
-    A full disk, quota or file-size limit as :func:`calibration.fileio.full_disk_error`
+    A full disk, quota or file-size limit as :func:`visiodometry.core.fileio.full_disk_error`
     says; sqlite3 reports the first as "database or disk is full" and the last as "disk I/O
     error", without errno (a file of ``staged``, the partial recording, at the size limit
     tells which); any other sqlite3 failure to write is one line naming the output too."""
@@ -330,7 +330,7 @@ def _at_size_limit(path: Path) -> bool:
 
 class _Backend(Protocol):
     """What :class:`RecordingWriter` needs of a format (bags here, folders in
-    :mod:`datasets.folder`)."""
+    :mod:`visiodometry.datasets.folder`)."""
 
     def write_frame(
         self, camera: str, stamp_ns: int, image: npt.NDArray[np.generic], log_ns: int

@@ -1,8 +1,10 @@
 """Streaming fusion: wheel odometry, slip detection and the smoother, wired together.
 
 Per block of exteroceptive steps (vectorised): the wheel odometry between their stamps
-(:mod:`fusion.wheels`), the slip measurements and detector (:mod:`fusion.slip`), then the
-smoother (:mod:`fusion.smoother`) gets each step's exteroceptive factor (when valid) and
+(:mod:`visiodometry.fusion.wheels`), the slip measurements and detector
+(:mod:`visiodometry.fusion.slip`), then the
+smoother (:mod:`visiodometry.fusion.smoother`) gets each step's exteroceptive factor (when valid)
+and
 wheel factor, in one update per stretch of poses. A wheel factor whose wheel the detector
 finds slipping is down-weighted: the slipping wheel's distance variance (or the skid
 allowance, for lateral skid) is multiplied by ``slip_variance_scale``, so the factor keeps
@@ -12,7 +14,7 @@ block enter the graph already down-weighted, as do the steps after it while the 
 on; the wheel factors of covered steps of earlier blocks are replaced at once.
 
 Bad input (skipped and counted in ``problems``, or with ``strict=True`` an
-:class:`calibration.errors.InputError` naming the step):
+:class:`visiodometry.core.errors.InputError` naming the step):
 
 * a step that does not end after it starts, or that starts before the previous one ended
   (non-monotonic stamps): skipped;
@@ -44,15 +46,26 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from calibration.columns import Columns
-from calibration.errors import InputError
-from calibration.rig import Wheels
-from calibration.spool import Spool, SpoolColumns
-from datasets.trajectory import Trajectory
-from fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
-from fusion.smoother import Smoother
-from fusion.steps import InputProblems, InputStretch, MotionSteps, covariances_ok, motion_problem
-from fusion.wheels import WheelNoise, WheelOdometry, WheelSteps, scaled_wheel_covariance
+from visiodometry.core.columns import Columns
+from visiodometry.core.errors import InputError
+from visiodometry.core.rig import Wheels
+from visiodometry.core.spool import Spool, SpoolColumns
+from visiodometry.datasets.trajectory import Trajectory
+from visiodometry.fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
+from visiodometry.fusion.smoother import Smoother
+from visiodometry.fusion.steps import (
+    InputProblems,
+    InputStretch,
+    MotionSteps,
+    covariances_ok,
+    motion_problem,
+)
+from visiodometry.fusion.wheels import (
+    WheelNoise,
+    WheelOdometry,
+    WheelSteps,
+    scaled_wheel_covariance,
+)
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -64,7 +77,8 @@ class FusionResult:
 
     ``trajectory``: fused poses with covariances (pose ``k`` at ``stamps_ns[k]``);
     ``intervals``: slip intervals; ``steps``: the per-step slip table (columns of
-    :meth:`fusion.slip.SlipDetector.step_table` plus ``input_index``, the index of the input
+    :meth:`visiodometry.fusion.slip.SlipDetector.step_table` plus ``input_index``, the index of the
+    input
     step, -1 for bridging steps); ``wheel_motion`` and ``ext_motion`` ``(n, 3)`` per-step
     motions (NaN where missing) for wheel-only and exteroceptive-only comparisons;
     ``problems``: skipped or degraded input; ``replaced_factors``: wheel factors replaced in
@@ -74,7 +88,8 @@ class FusionResult:
     run just outside the wheel readings (the sensors started or stopped a moment apart),
     with the exteroceptive factor only: expected, so not in ``problems``;
     ``input_stretches``: stretches of steps the source marked with an input problem
-    (:class:`fusion.steps.InputStretch`); ``start_skipped``: input steps before the first
+    (:class:`visiodometry.fusion.steps.InputStretch`); ``start_skipped``: input steps before the
+    first
     usable one, left out (the trajectory starts at the start of input step
     ``start_skipped``).
 
@@ -156,11 +171,11 @@ class Fuser:
     wheels
         Wheel radii, wheelbase, encoder resolution.
     noise
-        Wheel noise model (:class:`fusion.wheels.WheelNoise`).
+        Wheel noise model (:class:`visiodometry.fusion.wheels.WheelNoise`).
     slip
-        Slip detector options (:class:`fusion.slip.SlipConfig`).
+        Slip detector options (:class:`visiodometry.fusion.slip.SlipConfig`).
     mode, lag_s, factorization, wheel_kernel
-        Smoother options (:class:`fusion.smoother.Smoother`).
+        Smoother options (:class:`visiodometry.fusion.smoother.Smoother`).
     reweight
         Down-weight wheel factors of slipping wheels (default True).
     slip_variance_scale
@@ -178,7 +193,7 @@ class Fuser:
         :meth:`result`) first processes what is pending, so answers are always current.
         :meth:`add_steps` processes its block at once.
     spool
-        Where the per-step results go as they are made (:class:`calibration.spool.Spool`):
+        Where the per-step results go as they are made (:class:`visiodometry.core.spool.Spool`):
         the slip detector's rows, the smoother's recorded poses, the per-step motions. Memory
         then holds only the windows the detector and the smoother work on, however long the
         run, and the arrays of :meth:`result` are mapped from the spool. Without one they are
@@ -278,7 +293,7 @@ class Fuser:
         cov: npt.ArrayLike,
         valid: bool = True,
     ) -> None:
-        """One exteroceptive step (conventions in :mod:`fusion.steps`)."""
+        """One exteroceptive step (conventions in :mod:`visiodometry.fusion.steps`)."""
         m = np.asarray(motion, dtype=float)
         c = np.asarray(cov, dtype=float)
         if m.shape != (3,) or c.shape != (3, 3):

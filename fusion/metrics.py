@@ -20,7 +20,7 @@ poses ``(x, y, theta)``, row ``k`` of both at the same time):
 
 ATE and RPE follow evo 1.38 (``evo/core/metrics.py``, ``filters.py``, ``geometry.py``,
 ``main_ape.py``, ``main_rpe.py``) and agree with it to 1e-6 relative or better
-(``tests/test_metrics_evo.py`` runs evo itself), with evo's defaults:
+(``tests/fusion/test_metrics_evo.py`` runs evo itself), with evo's defaults:
 
 * **no alignment** by default (evo's default; this module's default was ``origin`` before).
   ``origin`` is ``--align_origin`` (the estimate's first pose moved onto the truth's),
@@ -62,10 +62,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from calibration import se2
-from calibration.errors import InputError
-from fusion.slip import SlipInterval
-from fusion.stats import chi2_isf
+from visiodometry.core import se2
+from visiodometry.core.errors import InputError
+from visiodometry.fusion.slip import SlipInterval
+from visiodometry.fusion.stats import chi2_isf
 
 Array = npt.NDArray[np.float64]
 
@@ -515,7 +515,7 @@ def slip_scores(
 ) -> SlipScores:
     """Score detections against labelled events (objects with ``start_ns``, ``end_ns``,
     ``wheels``, ``kind``, ``slip_ratio``, ``duration_s``, like
-    :class:`datasets.model.SlipLabel`)."""
+    :class:`visiodometry.datasets.model.SlipLabel`)."""
     tol = int(tolerance_s * 1e9)
     taken: set[int] = set()
     matched = good = duplicates = false_alarms = 0

@@ -4,7 +4,7 @@ Definitions (per step, DESIGN.md "Wheels, slip, fusion"):
 
 * The exteroceptive motion ``M`` implies the arc length travelled by each wheel's contact
   point and a sideways skid, ``(g_left, g_right, skid) = contact_distances(M)``
-  (:func:`calibration.kinematics.contact_distances`, the exact inverse of the arc model).
+  (:func:`visiodometry.core.kinematics.contact_distances`, the exact inverse of the arc model).
 * Slip of wheel ``w`` is ``s_w = ds_w - g_w``: encoder distance minus ground distance,
   positive when the wheel spins, negative when it slides or is dragged. Wheels cannot
   measure sideways motion, so ``skid`` itself is the lateral slip (the contact points lie on
@@ -13,7 +13,7 @@ Definitions (per step, DESIGN.md "Wheels, slip, fusion"):
   ``e = (s_left, s_right, -skid)`` under ``C = C_wheels + J C_ext J^T`` (``J`` the Jacobian of
   the contact distances in the step's local coordinates, by central differences of the
   foundation's own function), against a chi-square bound with 3 degrees of freedom
-  (:func:`fusion.stats.chi2_sf`).
+  (:func:`visiodometry.fusion.stats.chi2_sf`).
 
 Encoder quantisation makes single steps noisy (one tick, about 1.2 mm, is 10% of a 40 ms
 step at 0.3 m/s), but the error of a *sum* of steps is only that of the window's two
@@ -45,13 +45,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from calibration import kinematics, se2
-from calibration.columns import Columns
-from calibration.errors import InputError
-from calibration.spool import Spool, SpoolColumns, row_blocks
-from fusion.stats import chi2_isf, chi2_sf_array
-from fusion.steps import MotionSteps, covariances_ok
-from fusion.wheels import WheelSteps
+from visiodometry.core import kinematics, se2
+from visiodometry.core.columns import Columns
+from visiodometry.core.errors import InputError
+from visiodometry.core.spool import Spool, SpoolColumns, row_blocks
+from visiodometry.fusion.stats import chi2_isf, chi2_sf_array
+from visiodometry.fusion.steps import MotionSteps, covariances_ok
+from visiodometry.fusion.wheels import WheelSteps
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -85,7 +85,7 @@ class SlipConfig:
         Steps over which each channel's noise level is re-estimated: the mean of the
         longest window's ``z^2`` over slip-free stretches, which is 1 when the noise model
         is right. Test statistics are divided by it where it exceeds 1, so a robot noisier
-        than its :class:`fusion.wheels.WheelNoise` does not raise false alarms; ``0``
+        than its :class:`visiodometry.fusion.wheels.WheelNoise` does not raise false alarms; ``0``
         disables it.
     """
 
@@ -143,7 +143,7 @@ class SlipMeasurements:
 def contact_jacobian(motion: Array, wheelbase_m: float, *, h: float = 1e-6) -> Array:
     """``(n, 3, 3)`` Jacobian of ``(g_left, g_right, skid)`` in local coordinates of ``motion``.
 
-    Central differences of :func:`calibration.kinematics.contact_distances` along
+    Central differences of :func:`visiodometry.core.kinematics.contact_distances` along
     ``motion * Exp(+-h e_i)``: the foundation's definition, differentiated, not re-derived
     (the six evaluations in one vectorised pass).
     """
@@ -238,7 +238,7 @@ class SlipInterval:
     kind
         ``spin`` (wheel rolled more than the ground moved), ``slide`` (less) or ``lateral``.
     peak_ratio, mean_ratio
-        Slip ratio (:func:`calibration.kinematics.slip_ratio`) at its largest over
+        Slip ratio (:func:`visiodometry.core.kinematics.slip_ratio`) at its largest over
         ``peak_window_s`` and over the whole interval (averaged over the wheels); for
         ``lateral``, skid per metre travelled.
     displacement_lost_m
@@ -314,7 +314,7 @@ class _Store:
     """Per-step arrays of the detector (amortised O(1) append, contiguous for vector work).
 
     Without a spool every row stays in memory. With one (``sink``, a table of a
-    :class:`calibration.spool.Spool`), each block's rows go to the spool once the block
+    :class:`visiodometry.core.spool.Spool`), each block's rows go to the spool once the block
     is walked (:meth:`commit`: nothing changes them after that), memory keeps only the
     rows that later walks still read (:meth:`keep_from`), and older rows are read back
     from the spool (:meth:`rows`).
@@ -446,7 +446,7 @@ class SlipDetector:
     wheel factors at once, and keeps everything needed for the final intervals
     (:meth:`intervals`) and the per-step table (:meth:`step_table`).
 
-    With a ``spool`` (:class:`calibration.spool.Spool`) the per-step rows go to disk as
+    With a ``spool`` (:class:`visiodometry.core.spool.Spool`) the per-step rows go to disk as
     they are walked and memory holds only the few hundred that the windows and the slow
     adaptations still reach, however long the run; :meth:`step_table` then returns arrays
     mapped from the spool. Without one, everything stays in memory. Either way the same

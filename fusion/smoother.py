@@ -57,11 +57,11 @@ import numpy as np
 import numpy.typing as npt
 from gtsam.symbol_shorthand import X
 
-from calibration import se2
-from calibration.errors import InputError, VisiodometryError
-from calibration.spool import Spool, SpoolColumns, release, row_blocks
-from datasets.trajectory import Trajectory
-from fusion.steps import covariance_problem, covariances_ok
+from visiodometry.core import se2
+from visiodometry.core.errors import InputError, VisiodometryError
+from visiodometry.core.spool import Spool, SpoolColumns, release, row_blocks
+from visiodometry.datasets.trajectory import Trajectory
+from visiodometry.fusion.steps import covariance_problem, covariances_ok
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -169,7 +169,7 @@ def covariance_model(cov: Array) -> Any:
     of 1e-13 to 1e-11) would lose their correlations there. And made from the information
     (NumPy's inverse, symmetrised), not with ``Gaussian.Covariance``: for a covariance of
     condition number 1e12 (a one-camera step, whose rotation variance is a million times
-    its translation variances, :func:`visiodometry.motion.solve_one_camera_batch`) GTSAM's
+    its translation variances, :func:`visiodometry.vision.motion.solve_one_camera_batch`) GTSAM's
     own inversion gives 4,000 times the information along its loose direction (measured),
     NumPy's within 1e-6 of it.
     """
@@ -228,7 +228,7 @@ def local_jacobian(error_pose: Array) -> Array:
 
     The Jacobian of ``BetweenFactorPose2``'s error ``e = Log(z^-1 x_i^-1 x_j)`` in the local
     coordinates of ``x_j`` (GTSAM includes it; it is the identity only at zero error).
-    Central differences of :mod:`calibration.se2`'s exact maps (accurate to about 1e-10),
+    Central differences of :mod:`visiodometry.core.se2`'s exact maps (accurate to about 1e-10),
     all six evaluations in one vectorised pass.
     """
     n = error_pose.shape[0]
@@ -305,7 +305,7 @@ class Smoother:
         iSAM2's relinearisation threshold (tangent-space units).
     spool
         ``fixed_lag``: where the recorded poses go once they have left the window
-        (:class:`calibration.spool.Spool`), so that memory stays flat however long the run;
+        (:class:`visiodometry.core.spool.Spool`), so that memory stays flat however long the run;
         :meth:`trajectory` then returns arrays mapped from it. Without one, every pose is
         kept in memory.
     """

@@ -17,7 +17,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from calibration.errors import InputError
+from visiodometry.core.errors import InputError
 
 Array = npt.NDArray[np.float64]
 

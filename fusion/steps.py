@@ -6,7 +6,7 @@ wheels (visiodometry, a scan matcher, ...):
 * ``stamp_ns_start``, ``stamp_ns_end``: int64 nanoseconds, ``end > start``;
 * ``motion``: ``(dx, dy, dtheta)``, the pose of the robot at ``end`` in the robot frame at
   ``start`` (x forward, y left, counter-clockwise), as ``gtsam.Pose2`` and
-  :mod:`calibration.se2`;
+  :mod:`visiodometry.core.se2`;
 * ``cov``: 3x3 covariance of the motion in GTSAM's local coordinates of ``motion`` (the
   true motion is ``motion * Exp(delta)`` with ``delta ~ N(0, cov)``), which is the noise model
   a ``BetweenFactorPose2`` expects;
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from calibration.errors import InputError
+from visiodometry.core.errors import InputError
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -193,7 +193,8 @@ class InputStretch:
     (``MotionSteps.problem``): an input problem of the stretch, not slip.
 
     ``first_step`` and ``last_step`` are step indices of the fused run (as those of
-    :class:`fusion.slip.SlipInterval`), ``start_ns`` the first step's start and ``end_ns``
+    :class:`visiodometry.fusion.slip.SlipInterval`), ``start_ns`` the first step's start and
+    ``end_ns``
     the last's end; ``valid_steps`` how many of them still had a valid exteroceptive
     motion (a one-camera step, say).
     """

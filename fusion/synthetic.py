@@ -9,7 +9,8 @@ consumes). What it models, and why:
   (30-180 degrees at 0.5-1 rad/s) and pauses, integrated exactly at ``internal_hz``.
 * Wheels: each wheel's encoder rolls the ground distance under its contact point, times the
   slip factor during an event, plus rolling noise of variance ``k_dist * |ds|`` (the
-  :class:`fusion.wheels.WheelNoise` model); true radii differ from the nominal ones by a
+  :class:`visiodometry.fusion.wheels.WheelNoise` model); true radii differ from the nominal ones by
+  a
   small calibration error; readings are taken at ``encoder_hz`` with jitter on the
   encoder's own clock, floored to whole ticks and stored in a wrapping counter.
 * Exteroceptive steps: at ``step_hz`` on the camera clock, the true motion between frames
@@ -35,12 +36,12 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from calibration import se2
-from calibration.errors import InputError
-from calibration.rig import Wheels, default_rig
-from datasets.model import SlipLabel
-from fusion.steps import MotionSteps
-from fusion.wheels import WheelNoise, WheelSamples
+from visiodometry.core import se2
+from visiodometry.core.errors import InputError
+from visiodometry.core.rig import Wheels, default_rig
+from visiodometry.datasets.model import SlipLabel
+from visiodometry.fusion.steps import MotionSteps
+from visiodometry.fusion.wheels import WheelNoise, WheelSamples
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

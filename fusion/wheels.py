@@ -4,7 +4,7 @@ Encoders and the exteroceptive source sample at different instants and rates, so
 (already unwrapped) wheel angles are interpolated linearly to each step's start and end
 stamp. Per wheel ``w`` and step, the rolled distance is ``ds_w = r_w * dphi_w``. The wheels
 are integrated at their own rate: each encoder interval inside a step is its own exact arc
-(:func:`calibration.kinematics.arc_motion`), and the step's motion is their composition. A
+(:func:`visiodometry.core.kinematics.arc_motion`), and the step's motion is their composition. A
 step usually holds one or two encoder intervals and the composition differs from one arc
 over the step by far less than a tick; but across a gap in the exteroceptive source (a
 camera drop-out of seconds), one arc over the whole gap would replace the path driven by a
@@ -24,7 +24,7 @@ Noise model (per wheel, per step from stamp ``a`` to stamp ``b``)::
 Wheels measure no sideways motion, so the factor also carries a skid allowance on the
 sideways component: ``var_lat = k_lat * (|ds_left| + |ds_right|) / 2 + var_lat_floor``.
 The motion covariance of one arc is ``J diag(var_left, var_right) J^T``
-(:func:`calibration.kinematics.arc_motion_jacobian`), expressed in GTSAM's local coordinates
+(:func:`visiodometry.core.kinematics.arc_motion_jacobian`), expressed in GTSAM's local coordinates
 of the measured motion (rotate the translation rows by ``R(dtheta)^T``), plus ``var_lat`` on
 the local sideways axis. For a step of several encoder intervals, each interval ``p`` has
 its own distance variance ``k_dist * |ds_w,p|`` (the step's first and last also carry the
@@ -37,11 +37,11 @@ the next: it cancels in each wheel's distance and in the heading, and is left ou
 Adjacent steps share an endpoint, so their quantisation errors are anti-correlated: summed
 over many steps the true error stays within a tick, while independent factors let it grow.
 The factor graph therefore over-states the long-run quantisation drift of the wheels (a
-conservative choice); slip detection over a window (:mod:`fusion.slip`) uses the exact
+conservative choice); slip detection over a window (:mod:`visiodometry.fusion.slip`) uses the exact
 variance of the window's endpoints instead.
 
 Defaults are for a Pioneer-like robot (195 mm wheels, 500 ticks per revolution: about
-1.2 mm per tick; :func:`calibration.rig.default_rig`).
+1.2 mm per tick; :func:`visiodometry.core.rig.default_rig`).
 """
 
 from __future__ import annotations
@@ -52,10 +52,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from calibration import kinematics, se2
-from calibration.errors import InputError
-from calibration.rig import Wheels
-from fusion.steps import InputProblems
+from visiodometry.core import kinematics, se2
+from visiodometry.core.errors import InputError
+from visiodometry.core.rig import Wheels
+from visiodometry.fusion.steps import InputProblems
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -79,7 +79,7 @@ class WheelNoise:
         Sideways variance per step even at rest. Default ``(20 um)^2``.
     tick_m
         Metres per encoder tick ``(left, right)``; ``None`` takes
-        :attr:`calibration.rig.Wheels.metres_per_tick`; ``(0, 0)`` for angle sources
+        :attr:`visiodometry.core.rig.Wheels.metres_per_tick`; ``(0, 0)`` for angle sources
         without quantisation.
     max_gap_s
         A step whose stamps fall between two encoder readings further apart than this (or
@@ -126,7 +126,7 @@ class WheelSamples:
     ) -> WheelSamples:
         """Wheel angles from raw (possibly wrapping) counter readings.
 
-        Uses :func:`calibration.kinematics.ticks_to_angle` with the rig's ticks per
+        Uses :func:`visiodometry.core.kinematics.ticks_to_angle` with the rig's ticks per
         revolution and counter width; angles start at 0.
         """
         return cls(
@@ -286,7 +286,7 @@ class WheelOdometry:
     Parameters
     ----------
     wheels
-        Radii, wheelbase and encoder resolution (:class:`calibration.rig.Wheels`).
+        Radii, wheelbase and encoder resolution (:class:`visiodometry.core.rig.Wheels`).
     noise
         The noise model's parameters.
     """
@@ -330,7 +330,7 @@ class WheelOdometry:
     ) -> None:
         """Append raw counter readings; wrap-around is undone across chunks.
 
-        Angles continue from the previous chunk (:func:`calibration.kinematics.unwrap_counter`
+        Angles continue from the previous chunk (:func:`visiodometry.core.kinematics.unwrap_counter`
         on the previous reading followed by the new ones).
         """
         lt = np.asarray(left_ticks, dtype=np.int64).reshape(-1)

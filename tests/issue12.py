@@ -26,9 +26,9 @@ class Case:
     test: str
 
 
-_COMMANDS = "test_visiodometry_commands.py"
-_BAD = "test_visiodometry_bad_input.py"
-_ATOMIC = "test_atomic.py"
+_COMMANDS = "app/test_commands.py"
+_BAD = "app/test_bad_input.py"
+_ATOMIC = "core/test_atomic.py"
 _OUTPUT = f"{_COMMANDS}::test_output_never_replaces_what_is_not_its_own"
 _KILLED = f"{_COMMANDS}::test_killed_runs_leave_no_process_and_lose_no_output"
 
@@ -123,13 +123,13 @@ CASES: tuple[Case, ...] = (
         3,
         "killed-tracker-in-the-library",
         "the pipeline's error named neither camera nor signal",
-        "test_visiodometry_pipeline.py::test_a_killed_tracker_is_an_error_naming_its_camera",
+        "app/test_pipeline.py::test_a_killed_tracker_is_an_error_naming_its_camera",
     ),
     Case(
         3,
         "signals-end-the-run",
         "SIGTERM was a traceback; a swallowed signal still wrote outputs",
-        "test_cli.py::test_sigterm_and_ctrl_c_end_the_run_and_write_nothing",
+        "app/test_cli.py::test_sigterm_and_ctrl_c_end_the_run_and_write_nothing",
     ),
     Case(
         3,
@@ -168,7 +168,7 @@ CASES: tuple[Case, ...] = (
         5,
         "frames-stream",
         "frames read in constant memory",
-        "test_datasets_recording.py::test_frames_stream_in_constant_memory",
+        "datasets/test_recording.py::test_frames_stream_in_constant_memory",
     ),
     # 6. the fuzzing suite
     Case(6, "fuzzing", "every format and text input, mutated", "fuzz/test_fuzz.py"),

@@ -1,7 +1,7 @@
 """Issue 12, section 4: every expected problem is one line naming the file, field or frame.
 
 The catalogue lists each case of the section with its input and the fragment its one-line
-message must hold, run through :func:`visiodometry.cli.main` as a user runs it. Output is
+message must hold, run through :func:`visiodometry.app.cli.main` as a user runs it. Output is
 captured at the file-descriptor level, so a line printed by a library (libpng, OpenCV)
 straight to the terminal fails the case as a Python traceback would.
 
@@ -26,13 +26,13 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.rig import dump_rig, save_rig
-from calibration.synthetic import synthetic_tape, tape_lines
-from datasets import open_recording, write_marks
-from datasets.simulator.presets import SimConfig
-from datasets.simulator.robot import still, straight, turn
-from datasets.simulator.run import simulate
-from visiodometry import cli
+from visiodometry.app import cli
+from visiodometry.calibration.synthetic import synthetic_tape, tape_lines
+from visiodometry.core.rig import dump_rig, save_rig
+from visiodometry.datasets import open_recording, write_marks
+from visiodometry.datasets.simulator.presets import SimConfig
+from visiodometry.datasets.simulator.robot import still, straight, turn
+from visiodometry.datasets.simulator.run import simulate
 
 PLAN = (still(0.1), straight(0.05, 0.1), turn(0.2, 0.4), still(0.1))  # 45 frames, 1.8 s
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -426,7 +426,7 @@ def test_plain_exponent_numbers_are_numbers(
     assert cli.main(argv) == 0, capfd.readouterr().err
     settings = (out / "config.yaml").read_text()
     assert "max_speed: 0.6" in settings
-    from calibration.rig import load_rig
+    from visiodometry.core.rig import load_rig
 
     assert load_rig(rig).wheels.wheelbase_m == 0.33
 
@@ -438,10 +438,11 @@ import json, os, resource, sys
 from pathlib import Path
 
 # imported before the disk is full or a limit set (numba writes its cache on import)
-import datasets.simulator.run, fusion.fuse, visiodometry._kernels, visiodometry.calibrate
-import visiodometry.commands.calibrate, visiodometry.commands.process
-import visiodometry.commands.simulate, visiodometry.outputs
-from visiodometry import cli
+import visiodometry.datasets.simulator.run, visiodometry.fusion.fuse
+import visiodometry.vision._kernels, visiodometry.app.calibrate
+import visiodometry.app.commands.calibrate, visiodometry.app.commands.process
+import visiodometry.app.commands.simulate, visiodometry.app.outputs
+from visiodometry.app import cli
 
 spec = json.loads(sys.argv[1])
 disk, log = Path(spec["disk"]), Path(spec["log"])

@@ -31,7 +31,12 @@ def test_ruff_clean() -> None:
 
 
 def test_mypy_clean() -> None:
+    # through .ci/typecheck: mypy sees the checkout laid out as the installed namespace
+    _tool("mypy")
     out = subprocess.run(
-        [*_tool("mypy"), "--cache-dir", os.devnull], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, str(ROOT / ".ci" / "typecheck"), "--cache-dir", os.devnull],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
     assert out.returncode == 0, out.stdout + out.stderr

@@ -11,7 +11,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = {"calibration", "datasets", "fusion", "visiodometry"}
+#: where the installed namespace's files are in the checkout (pyproject.toml's package-dir)
+MAPPED = {"visiodometry": "visiodometry", "calibration": "visiodometry/calibration"}
+MAPPED |= {"datasets": "visiodometry/datasets", "fusion": "visiodometry/fusion"}
 
 
 def _source_copy(dest: Path) -> Path:
@@ -44,11 +46,25 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> zipfile.ZipFile:
     return zipfile.ZipFile(path)
 
 
-def test_wheel_installs_only_the_projects_packages(wheel: zipfile.ZipFile) -> None:
+def test_wheel_installs_one_namespace_visiodometry(wheel: zipfile.ZipFile) -> None:
     (top_level,) = (n for n in wheel.namelist() if n.endswith(".dist-info/top_level.txt"))
-    assert set(wheel.read(top_level).decode().split()) == PACKAGES
+    assert wheel.read(top_level).decode().split() == ["visiodometry"]
     roots = {n.split("/", 1)[0] for n in wheel.namelist() if ".dist-info/" not in n}
-    assert roots == PACKAGES
+    assert roots == {"visiodometry"}
+
+
+def test_wheel_holds_every_module_of_the_checkout_and_nothing_else(
+    wheel: zipfile.ZipFile,
+) -> None:
+    expected = set()
+    for folder, installed in MAPPED.items():
+        for path in (ROOT / folder).rglob("*"):
+            if path.suffix in {".py", ".typed"} and "__pycache__" not in path.parts:
+                rel = path.relative_to(ROOT / folder).as_posix()
+                # the mapped folders are not also installed inside visiodometry/ itself
+                expected.add(f"{installed}/{rel}")
+    found = {n for n in wheel.namelist() if ".dist-info/" not in n}
+    assert found == expected
 
 
 def test_wheel_carries_the_licence_its_metadata_names(wheel: zipfile.ZipFile) -> None:
@@ -60,6 +76,6 @@ def test_wheel_carries_the_licence_its_metadata_names(wheel: zipfile.ZipFile) ->
     assert wheel.read(lic) == (ROOT / "LICENSE").read_bytes()
 
 
-def test_wheel_ships_the_type_markers(wheel: zipfile.ZipFile) -> None:
-    names = set(wheel.namelist())
-    assert {f"{p}/py.typed" for p in PACKAGES} <= names
+def test_wheel_ships_the_type_marker_of_the_namespace(wheel: zipfile.ZipFile) -> None:
+    # PEP 561: the top-level package's marker covers its subpackages
+    assert "visiodometry/py.typed" in set(wheel.namelist())

@@ -1,7 +1,7 @@
 """visiodometry: dual ground-camera odometry fused with wheel encoders (top layer).
 
-Images to shift vectors (:mod:`visiodometry.shifts`), shift pairs to motion steps
-(:mod:`visiodometry.motion`), and the application: the pipeline and the command line.
+Images to shift vectors (:mod:`visiodometry.vision.shifts`), shift pairs to motion steps
+(:mod:`visiodometry.vision.motion`), and the application: the pipeline and the command line.
 """
 
 from visiodometry._version import __version__

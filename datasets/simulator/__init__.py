@@ -1,26 +1,36 @@
 """The simulator: recordings with exact ground truth.
 
-- :func:`simulate` (:mod:`datasets.simulator.run`): a preset or configuration to a recording
+- :func:`simulate` (:mod:`visiodometry.datasets.simulator.run`): a preset or configuration to a
+  recording
   in any format, streamed to disk, with the nominal and the true rig stored.
-- :mod:`datasets.simulator.presets`: ``paper-run1``, ``paper-run2``, ``slip``,
+- :mod:`visiodometry.datasets.simulator.presets`: ``paper-run1``, ``paper-run2``, ``slip``,
   ``calibration``, ``tape``, ``random``.
-- :mod:`datasets.simulator.robot`: the differential drive with imperfect wheels, encoders and
+- :mod:`visiodometry.datasets.simulator.robot`: the differential drive with imperfect wheels,
+  encoders and
   injected slip; the true rig (:func:`true_rig`, :class:`RigErrors`).
-- :mod:`datasets.simulator.ground`: the infinite, seeded ground texture (photographs and
+- :mod:`visiodometry.datasets.simulator.ground`: the infinite, seeded ground texture (photographs
+  and
   procedural carpet), generated tile by tile.
-- :mod:`datasets.simulator.camera`: rendering the ground through the rig's camera model,
+- :mod:`visiodometry.datasets.simulator.camera`: rendering the ground through the rig's camera
+  model,
   with motion blur, sensor noise, lighting change and optional tilt.
-- :mod:`datasets.simulator.tape`: tape-measure calibration images with their true marks.
+- :mod:`visiodometry.datasets.simulator.tape`: tape-measure calibration images with their true
+  marks.
 """
 
 from __future__ import annotations
 
-from datasets.simulator.camera import CameraRenderer, Sensor, SensorModel, image_motion_px
-from datasets.simulator.ground import GROUND_KINDS, GroundTexture
-from datasets.simulator.presets import PRESETS, SimConfig, preset
-from datasets.simulator.robot import NO_ERRORS, RigErrors, Segment, SlipEvent, true_rig
-from datasets.simulator.run import SimResult, prepare, simulate
-from datasets.simulator.tape import (
+from visiodometry.datasets.simulator.camera import (
+    CameraRenderer,
+    Sensor,
+    SensorModel,
+    image_motion_px,
+)
+from visiodometry.datasets.simulator.ground import GROUND_KINDS, GroundTexture
+from visiodometry.datasets.simulator.presets import PRESETS, SimConfig, preset
+from visiodometry.datasets.simulator.robot import NO_ERRORS, RigErrors, Segment, SlipEvent, true_rig
+from visiodometry.datasets.simulator.run import SimResult, prepare, simulate
+from visiodometry.datasets.simulator.tape import (
     TapePlacement,
     TapeStyle,
     TapeViews,

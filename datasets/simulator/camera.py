@@ -9,10 +9,11 @@ OpenCV warp, so the geometry is exactly the rig's.
 Band-limited sampling (what keeps sub-pixel shifts unbiased): the texture is stored at half
 the camera's pixel size and holds no content above the camera's Nyquist frequency, and it
 already includes the pixel's aperture (a blur of the variance of a one-pixel box, see
-:mod:`datasets.simulator.ground`); bilinear interpolation of such a texture is accurate, so
+:mod:`visiodometry.datasets.simulator.ground`); bilinear interpolation of such a texture is
+accurate, so
 each pixel samples it once, at its centre. ``supersample=k`` averages ``k x k`` samples
 spread over the pixel's footprint instead (exact box integration, ``k**2`` times the
-work). ``tests/test_datasets_render.py`` measures the remaining bias.
+work). ``tests/datasets/test_render.py`` measures the remaining bias.
 
 Motion blur: the exposure of ``exposure_s`` is centred on the frame's stamp; the image is
 blurred along the straight path that the scene origin's ground point travels in the image
@@ -36,10 +37,10 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from calibration import se2
-from calibration.errors import ConfigError
-from calibration.rig import Camera
-from datasets.simulator.ground import FloatImage, GroundTexture, hash_u64
+from visiodometry.core import se2
+from visiodometry.core.errors import ConfigError
+from visiodometry.core.rig import Camera
+from visiodometry.datasets.simulator.ground import FloatImage, GroundTexture, hash_u64
 
 Array = npt.NDArray[np.float64]
 U8Image = npt.NDArray[np.uint8]

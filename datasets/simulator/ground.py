@@ -24,7 +24,7 @@ content lies well below the texel Nyquist frequency. Sources are therefore store
 ``texel_m`` = half the camera's pixel size (0.05 mm for the default rig) with content only
 up to the *camera's* Nyquist frequency: the photographs (about 0.1 mm per photo pixel) are
 upsampled 2x with a Lanczos kernel, the procedural images are generated band-limited. The
-renderer's check of the resulting shift bias is in ``tests/test_datasets_render.py``.
+renderer's check of the resulting shift bias is in ``tests/datasets/test_render.py``.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from calibration.errors import ConfigError
+from visiodometry.core.errors import ConfigError
 
 FloatImage = npt.NDArray[np.float32]
 

@@ -18,9 +18,9 @@ and random drives.
 ``random``      a seeded random drive of straights, turns, arcs and stops (about 60 s)
 =============  =================================================================================
 
-Every preset uses the same robot: the nominal rig is :func:`calibration.rig.default_rig`,
-the true rig :func:`datasets.simulator.robot.true_rig` with the default
-:class:`~datasets.simulator.robot.RigErrors`, so a calibration from ``tape`` and
+Every preset uses the same robot: the nominal rig is :func:`visiodometry.core.rig.default_rig`,
+the true rig :func:`visiodometry.datasets.simulator.robot.true_rig` with the default
+:class:`~visiodometry.datasets.simulator.robot.RigErrors`, so a calibration from ``tape`` and
 ``calibration`` applies to the other runs.
 """
 
@@ -33,10 +33,10 @@ from typing import Any
 
 import numpy as np
 
-from calibration.errors import ConfigError
-from datasets.simulator.camera import SensorModel
-from datasets.simulator.ground import hash_u64
-from datasets.simulator.robot import (
+from visiodometry.core.errors import ConfigError
+from visiodometry.datasets.simulator.camera import SensorModel
+from visiodometry.datasets.simulator.ground import hash_u64
+from visiodometry.datasets.simulator.robot import (
     DT_NS,
     RigErrors,
     Segment,

@@ -2,10 +2,10 @@
 
 Motion: a plan of segments (still, straight, spot turn, arc) becomes a body twist
 ``(v, v_lateral, omega)`` sampled every millisecond with trapezoidal speed profiles; poses
-are the exact integral (constant twist per millisecond, ``calibration.se2``).
+are the exact integral (constant twist per millisecond, ``visiodometry.core.se2``).
 
 Wheels: each wheel's contact point travels the rolling part of that motion,
-``calibration.kinematics.contact_distances`` with the *true* wheelbase; the encoder turns by
+``visiodometry.core.kinematics.contact_distances`` with the *true* wheelbase; the encoder turns by
 that distance over the *true* radius, so a rig with nominal values sees systematic errors.
 
 Slip (the injected truth that fusion must find), per wheel over an interval:
@@ -13,10 +13,11 @@ Slip (the injected truth that fusion must find), per wheel over an interval:
 - ``spin`` with ratio ``s > 0``: the encoder rolls ``1 / (1 - s)`` times the ground distance,
 - ``slide`` with ratio ``s < 0``: it rolls ``1 + s`` times it (``s = -1``: a locked wheel),
 
-so that ``calibration.kinematics.slip_ratio(encoder, ground) == s`` for a wheel rolling
+so that ``visiodometry.core.kinematics.slip_ratio(encoder, ground) == s`` for a wheel rolling
 forward. The robot's true motion follows the plan; only what the encoders report changes.
 ``lateral`` skid with ratio ``q`` adds a sideways velocity ``q * |v|`` to the true motion,
-which no encoder sees. Every event becomes a :class:`datasets.model.SlipLabel`, its ratio
+which no encoder sees. Every event becomes a :class:`visiodometry.datasets.model.SlipLabel`, its
+ratio
 measured back with ``kinematics.slip_ratio`` over the interval.
 
 Encoders count ``ticks_per_rev`` per revolution into a counter of ``counter_bits`` bits
@@ -33,10 +34,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from calibration import kinematics, se2
-from calibration.errors import ConfigError
-from calibration.rig import Camera, Rig, Wheels
-from datasets.model import SlipLabel
+from visiodometry.core import kinematics, se2
+from visiodometry.core.errors import ConfigError
+from visiodometry.core.rig import Camera, Rig, Wheels
+from visiodometry.datasets.model import SlipLabel
 
 Array = npt.NDArray[np.float64]
 

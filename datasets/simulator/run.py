@@ -28,13 +28,13 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from calibration import se2
-from calibration.rig import Rig, default_rig
-from datasets.model import SlipLabel, TapeNote
-from datasets.simulator.camera import CameraRenderer, Sensor, image_motion_px
-from datasets.simulator.ground import GroundTexture, hash_u64
-from datasets.simulator.presets import SimConfig, duration_ns, preset
-from datasets.simulator.robot import (
+from visiodometry.core import se2
+from visiodometry.core.rig import Rig, default_rig
+from visiodometry.datasets.model import SlipLabel, TapeNote
+from visiodometry.datasets.simulator.camera import CameraRenderer, Sensor, image_motion_px
+from visiodometry.datasets.simulator.ground import GroundTexture, hash_u64
+from visiodometry.datasets.simulator.presets import SimConfig, duration_ns, preset
+from visiodometry.datasets.simulator.robot import (
     DT_NS,
     Motion,
     WheelTruth,
@@ -46,8 +46,8 @@ from datasets.simulator.robot import (
     true_rig,
     wheel_truth,
 )
-from datasets.survey import SurveyLengths
-from datasets.writers import RecordingWriter
+from visiodometry.datasets.survey import SurveyLengths
+from visiodometry.datasets.writers import RecordingWriter
 
 #: Start time of simulated runs: 2023-11-14 22:13:20 UTC, a plausible ROS epoch stamp.
 T0_NS = 1_700_000_000_000_000_000
@@ -164,14 +164,15 @@ def simulate(
     out
         Target path (a ``.bag`` file for ``bag1``, a folder otherwise).
     config
-        A preset name (:data:`datasets.simulator.presets.PRESETS`) or a :class:`SimConfig`.
+        A preset name (:data:`visiodometry.datasets.simulator.presets.PRESETS`) or a
+        :class:`SimConfig`.
     format
         ``mcap``, ``sqlite3``, ``bag1`` or ``folder``.
     seed
         Overrides the configuration's seed (ground, noise, encoders, drops).
     nominal_rig
         The rig the simulated robot was built to; default :func:`default_rig`. The true rig
-        is it with the configuration's :class:`~datasets.simulator.robot.RigErrors`.
+        is it with the configuration's :class:`~visiodometry.datasets.simulator.robot.RigErrors`.
     image_format
         ``raw`` (fastest), ``png`` or ``jpeg`` images in bags.
     overwrite, quiet
@@ -369,7 +370,7 @@ def _simulate_tape(
     started: float,
 ) -> SimResult:
     """The ``tape`` preset: one frame per camera per placement, the robot standing still."""
-    from datasets.simulator.tape import render_tape_views
+    from visiodometry.datasets.simulator.tape import render_tape_views
 
     views = render_tape_views(truth, seed=cfg.seed, ground=cfg.ground, sensor=cfg.sensor)
     period = round(1e9 / cfg.fps)

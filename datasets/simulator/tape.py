@@ -27,12 +27,12 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from calibration import se2
-from calibration.errors import ConfigError
-from calibration.rig import Camera, Rig
-from calibration.tape import TapeMarks
-from datasets.simulator.camera import CameraRenderer, Sensor, SensorModel
-from datasets.simulator.ground import GroundTexture, hash_u64
+from visiodometry.calibration.tape import TapeMarks
+from visiodometry.core import se2
+from visiodometry.core.errors import ConfigError
+from visiodometry.core.rig import Camera, Rig
+from visiodometry.datasets.simulator.camera import CameraRenderer, Sensor, SensorModel
+from visiodometry.datasets.simulator.ground import GroundTexture, hash_u64
 
 Array = npt.NDArray[np.float64]
 

@@ -6,12 +6,16 @@ For each seed a "true" robot is drawn around the paper's (``default_rig``): whee
 wheelbase off nominal by up to 2 %, ``T_robot_vis`` off by up to 20 mm and 3 degrees, the
 second camera's scale, yaw and origin off by up to 1 %, 1 degree and 5 mm. Then:
 
-1. tape, end to end: the simulator's tape images of the true rig (``datasets.simulator.tape``:
+1. tape, end to end: the simulator's tape images of the true rig
+   (``visiodometry.datasets.simulator.tape``:
    6 placements across both views, 2 per camera at 45 and -30 degrees to them), marks found
-   by ``calibration.tape_detect`` from the noted readings, ``calibrate_tape`` with the pixel
-   aspect; for comparison also hand-clicked-quality marks (``calibration.synthetic``, 0.15 px
+   by ``visiodometry.calibration.tape_detect`` from the noted readings, ``calibrate_tape`` with the
+   pixel
+   aspect; for comparison also hand-clicked-quality marks (``visiodometry.calibration.synthetic``,
+   0.15 px
    localisation noise, 2 misread graduations);
-2. drive: the calibration drive of ``calibration.synthetic`` at 25 fps (full spot rotations
+2. drive: the calibration drive of ``visiodometry.calibration.synthetic`` at 25 fps (full spot
+   rotations
    both ways, 1 m straight runs forward and back, four arcs): 500-tick encoders (1.2 mm per
    tick), 0.03 px shift noise at 0.1 mm/px with cameras 0.48 m apart, V motions solved with
    the *tape-calibrated* cameras, 4 failed shifts and 2 slipping intervals;
@@ -20,7 +24,7 @@ second camera's scale, yaw and origin off by up to 1 %, 1 degree and 5 mm. Then:
 3. end to end through the toolkit's own front end, once: the simulator's ``calibration``
    preset (78 s of spot half-turns, straight drives and arcs, rendered images, encoders on
    their own clock), the tape calibrated from its rendered tape images, the recording run
-   through ``visiodometry.pipeline`` with the tape-calibrated cameras, wheel angles
+   through ``visiodometry.app.pipeline`` with the tape-calibrated cameras, wheel angles
    interpolated to the frame stamps, then ``calibrate_joint`` (shown in the table, not in
    the last line, which the issue defines on the generated data);
 4. the real-data check: Censi et al.'s Khepera III ``l90`` tuples against the authors'
@@ -32,28 +36,43 @@ The last line reports the worst seed.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import sys
 import time
 import warnings
 from pathlib import Path
+from types import ModuleType
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+import numpy as np
 
-import numpy as np  # noqa: E402
+from visiodometry.calibration import synthetic
+from visiodometry.calibration.joint import calibrate_joint
+from visiodometry.calibration.mounting import calibrate_mounting
+from visiodometry.calibration.tape import TapeCalibration, calibrate_tape
+from visiodometry.calibration.tape_detect import detect_marks
+from visiodometry.core import se2
+from visiodometry.core.errors import CalibrationWarning
+from visiodometry.core.rig import Rig, default_rig
+from visiodometry.datasets.simulator.tape import render_tape_views
 
-from calibration import se2, synthetic  # noqa: E402
-from calibration.errors import CalibrationWarning  # noqa: E402
-from calibration.joint import calibrate_joint  # noqa: E402
-from calibration.mounting import calibrate_mounting  # noqa: E402
-from calibration.rig import Rig, default_rig  # noqa: E402
-from calibration.tape import TapeCalibration, calibrate_tape  # noqa: E402
-from calibration.tape_detect import detect_marks  # noqa: E402
-from datasets.simulator.tape import render_tape_views  # noqa: E402
-from tests._censi import read_tuples  # noqa: E402
-from tests.conftest import shared_data_dir  # noqa: E402
+TESTS = Path(__file__).resolve().parents[1]
+
+
+def _helper(name: str) -> ModuleType:
+    """A module of the test suite's own (``tests/<name>.py``), by path."""
+    spec = importlib.util.spec_from_file_location(
+        f"visiodometry_bench_{name}", TESTS / f"{name}.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+read_tuples = _helper("_censi").read_tuples
+shared_data_dir = _helper("conftest").shared_data_dir
 
 MARK_SIGMA_PX = 0.15
 
@@ -110,9 +129,9 @@ def end_to_end(seed: int) -> None:
     """The simulator's calibration drive through the visiodometry pipeline (docstring, 3)."""
     import tempfile
 
-    from datasets import open_recording
-    from datasets.simulator.run import simulate
-    from visiodometry.pipeline import PipelineOptions, run_pipeline
+    from visiodometry.app.pipeline import PipelineOptions, run_pipeline
+    from visiodometry.datasets import open_recording
+    from visiodometry.datasets.simulator.run import simulate
 
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)

@@ -6,7 +6,7 @@ Run from the repository root::
     python tests/bench/bench_fusion.py [--steps N] [--quiet]
 
 A labelled run is generated first (untimed). Then its encoder readings and exteroceptive
-steps are streamed into :class:`fusion.fuse.Fuser` (fixed-lag iSAM2 with QR, slip
+steps are streamed into :class:`visiodometry.fusion.fuse.Fuser` (fixed-lag iSAM2 with QR, slip
 detection, down-weighting), readings one second ahead of the steps, steps one at a time
 through ``add_step``; the CPU time of this process (``time.process_time``) is recorded for
 every 10,000 steps, so that other load on a shared machine does not distort the comparison
@@ -29,15 +29,13 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
 import numpy as np
 
-from calibration import se2
-from fusion.fuse import Fuser
-from fusion.metrics import nees, slip_scores, trajectory_metrics
-from fusion.smoother import Smoother, SmootherError
-from fusion.synthetic import generate_run
+from visiodometry.core import se2
+from visiodometry.fusion.fuse import Fuser
+from visiodometry.fusion.metrics import nees, slip_scores, trajectory_metrics
+from visiodometry.fusion.smoother import Smoother, SmootherError
+from visiodometry.fusion.synthetic import generate_run
 
 
 def rss_mb() -> float:

@@ -38,17 +38,14 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-
 
 def cli(*args: str, quiet: bool = True) -> tuple[float, float]:
     """Run ``visiodometry`` in a fresh process; wall seconds and the peak resident set (MB)
     of that process and its workers."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ)
     # as on a user's machine, modules are compiled once (by the untimed set-up runs)
     env.pop("PYTHONDONTWRITEBYTECODE", None)
-    cmd = [sys.executable, "-m", "visiodometry.cli", *args]
+    cmd = [sys.executable, "-m", "visiodometry", *args]
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         t = time.perf_counter()
         proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=err, text=True)
@@ -67,9 +64,8 @@ def cli(*args: str, quiet: bool = True) -> tuple[float, float]:
 
 _SIMULATE = """
 import sys
-sys.path.insert(0, {root!r})
-from datasets.simulator.presets import preset
-from datasets.simulator.run import simulate
+from visiodometry.datasets.simulator.presets import preset
+from visiodometry.datasets.simulator.run import simulate
 simulate({out!r}, preset("random", seed={seed}, duration_s={duration}), format="mcap", quiet=True)
 """
 
@@ -77,7 +73,7 @@ simulate({out!r}, preset("random", seed={seed}, duration_s={duration}), format="
 def simulate_random(out: Path, duration_s: float, seed: int) -> None:
     """A ``random`` drive of about ``duration_s`` seconds (the command line's ``simulate``
     has no duration option), in a fresh process."""
-    code = _SIMULATE.format(root=str(ROOT), out=str(out), seed=seed, duration=float(duration_s))
+    code = _SIMULATE.format(out=str(out), seed=seed, duration=float(duration_s))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         sys.exit(f"bench_pipeline: simulating {out.name} failed:\n{proc.stderr}")

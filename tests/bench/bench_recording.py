@@ -4,8 +4,9 @@ Untimed set-up: simulate one preset (default ``paper-run2``: 118 s, 2945 frame s
 as mcap, sqlite3 and rosbag1. Timed, each in a fresh process, as ``visiodometry smooth``
 uses a recording: ``open_recording``; the index pass (``summary()`` and ``frame_plan()``);
 and a camera worker's re-open with ``camera_topics`` and one camera's ``set_frames`` with
-the plan. Each is timed on the direct storage path (``datasets.storage``) and on the
-``rosbags`` path (``datasets.recording._DIRECT = False``, the peer), ``--repeat`` times;
+the plan. Each is timed on the direct storage path (``visiodometry.datasets.storage``) and on the
+``rosbags`` path (``visiodometry.datasets.recording._DIRECT = False``, the peer), ``--repeat``
+times;
 the table gives the range. Ends with exactly one line::
 
     recording: mcap_index_s=<f> sqlite3_index_s=<f> bag1_index_s=<f> mcap_frame_ms=<f>
@@ -31,15 +32,12 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-
 FORMATS = {"mcap": "run", "sqlite3": "run_sqlite3", "bag1": "run.bag"}
 
 _STEP = r"""
 import json, pickle, sys, time
-import datasets.recording as R
-from datasets import open_recording
+import visiodometry.datasets.recording as R
+from visiodometry.datasets import open_recording
 path, what, direct, state = sys.argv[1], sys.argv[2], sys.argv[3] == "1", sys.argv[4]
 R._DIRECT = direct
 out = {}
@@ -62,7 +60,7 @@ print(json.dumps(out))
 
 
 def step(path: Path, what: str, direct: bool, state: Path) -> dict[str, float]:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ)
     cmd = [sys.executable, "-c", _STEP, str(path), what, "1" if direct else "0", str(state)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if out.returncode:
@@ -80,12 +78,12 @@ def main() -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_recording."))
     work.mkdir(parents=True, exist_ok=True)
     print(f"work folder: {work}")
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(os.environ)
     t0 = time.perf_counter()
     for fmt, name in FORMATS.items():
         target = work / f"{args.preset}-{name}"
         if not target.exists():
-            cmd = [sys.executable, "-m", "visiodometry.cli", "simulate", str(target)]
+            cmd = [sys.executable, "-m", "visiodometry", "simulate", str(target)]
             cmd += ["--preset", args.preset, "--format", fmt, "-q"]
             subprocess.run(cmd, env=env, check=True, capture_output=True)
     print(f"set-up (simulation, untimed): {time.perf_counter() - t0:.1f} s")

@@ -26,14 +26,10 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-
 _CHILD = """
 import json, sys, time
-sys.path.insert(0, {root!r})
-from datasets.simulator.run import simulate
-from datasets.simulator.presets import preset
+from visiodometry.datasets.simulator.run import simulate
+from visiodometry.datasets.simulator.presets import preset
 cfg = preset({preset!r}, **json.loads({overrides!r}))
 res = simulate({out!r}, cfg, format={fmt!r}, image_format={image!r}, quiet=True)
 print(json.dumps({{"frames": res.frames_per_camera, "wall_s": res.wall_s,
@@ -46,7 +42,6 @@ def run_child(
 ) -> dict[str, float]:
     """Simulate in a fresh process; returns its result and peak RSS."""
     code = _CHILD.format(
-        root=str(ROOT),
         preset=preset,
         overrides=json.dumps(overrides),
         out=str(out),
@@ -69,11 +64,16 @@ def stages(n: int = 150) -> dict[str, float]:
     import cv2
     import numpy as np
 
-    from calibration import se2
-    from calibration.rig import default_rig
-    from datasets import messages as msgs
-    from datasets.simulator.camera import CameraRenderer, Sensor, SensorModel, image_motion_px
-    from datasets.simulator.ground import GroundTexture
+    from visiodometry.core import se2
+    from visiodometry.core.rig import default_rig
+    from visiodometry.datasets import messages as msgs
+    from visiodometry.datasets.simulator.camera import (
+        CameraRenderer,
+        Sensor,
+        SensorModel,
+        image_motion_px,
+    )
+    from visiodometry.datasets.simulator.ground import GroundTexture
 
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)

@@ -208,7 +208,7 @@ def _captured() -> Iterator[tuple[io.StringIO, io.StringIO, list[str]]]:
 
 def run_cli(argv: Sequence[str], cwd: Path, bound_s: float = HANG_S) -> Run:
     """``visiodometry ARGV`` in this process, in ``cwd``, within ``bound_s`` seconds."""
-    from visiodometry import cli
+    from visiodometry.app import cli
 
     here = os.getcwd()
     rc: int | None = None
@@ -271,7 +271,7 @@ def _where_raised(tb: str) -> str:
 def library_verdict(call: Callable[[], Any]) -> tuple[Verdict | None, Any]:
     """Run a library function a command calls: ``(None, result)``, or a clean error's or a
     traceback's verdict. A clean error is a :class:`VisiodometryError` of one line."""
-    from calibration.errors import VisiodometryError
+    from visiodometry.core.errors import VisiodometryError
 
     try:
         with time_bound(HANG_S):
@@ -540,7 +540,7 @@ class Seeds:
 
 
 def _plan() -> tuple[Any, ...]:
-    from datasets.simulator.robot import still, straight, turn
+    from visiodometry.datasets.simulator.robot import still, straight, turn
 
     make = {"still": still, "straight": straight, "turn": turn}
     return tuple(make[kind](*values) for kind, *values in SEED_PLAN)
@@ -549,13 +549,13 @@ def _plan() -> tuple[Any, ...]:
 def make_seeds(root: Path) -> Seeds:
     """Simulate the seed recording in every format and make the text inputs beside it;
     run the unmutated recordings once for the reference results."""
-    from calibration.rig import save_rig
-    from calibration.synthetic import synthetic_tape, tape_lines
-    from datasets import open_recording, write_marks, write_survey, write_tum
-    from datasets.simulator.presets import SimConfig
-    from datasets.simulator.robot import SlipEvent
-    from datasets.simulator.run import simulate, survey_lengths
-    from datasets.trajectory import Trajectory, write_trajectory_csv
+    from visiodometry.calibration.synthetic import synthetic_tape, tape_lines
+    from visiodometry.core.rig import save_rig
+    from visiodometry.datasets import open_recording, write_marks, write_survey, write_tum
+    from visiodometry.datasets.simulator.presets import SimConfig
+    from visiodometry.datasets.simulator.robot import SlipEvent
+    from visiodometry.datasets.simulator.run import simulate, survey_lengths
+    from visiodometry.datasets.trajectory import Trajectory, write_trajectory_csv
 
     root.mkdir(parents=True, exist_ok=True)
     slip = (SlipEvent(0.12, 0.24, "left", "spin", 0.3),)  # (its labels are stored too)
@@ -644,7 +644,7 @@ def smooth_argv(rec: Path, rig: Path, out: Path, *extra: str) -> list[str]:
 
 def read_run_folder(out: Path) -> dict[str, Any]:
     """The trajectories (``stamps``, ``poses`` by method) and summary of a run folder."""
-    from datasets import read_tum
+    from visiodometry.datasets import read_tum
 
     result: dict[str, Any] = {"summary": json.loads((out / "summary.json").read_text())}
     for method in ("vis", "fused", "wheels"):
@@ -681,7 +681,7 @@ def pose_errors(seeds: Seeds, stamps: np.ndarray, poses: np.ndarray) -> tuple[fl
 
 
 def _relative(poses: np.ndarray) -> np.ndarray:
-    from calibration import se2
+    from visiodometry.core import se2
 
     if len(poses) == 0:
         return poses
@@ -982,11 +982,11 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def rig_check(seeds: Seeds, muts: Mutations, scratch: Path) -> Verdict:
-    """``--rig FILE``: read as :func:`calibration.rig.load_rig` (what every command calls);
+    """``--rig FILE``: read as :func:`visiodometry.core.rig.load_rig` (what every command calls);
     accepted, the rig must hold what the file says; a rig that differs from the seed's is
     then run through ``track``."""
-    from calibration.fileio import load_yaml
-    from calibration.rig import load_rig, rig_from_dict, rig_to_dict
+    from visiodometry.core.fileio import load_yaml
+    from visiodometry.core.rig import load_rig, rig_from_dict, rig_to_dict
 
     case = Sandbox(scratch)
     try:
@@ -1047,7 +1047,7 @@ def trajectory_check(name: str) -> Callable[[Seeds, Mutations, Path], Verdict]:
     def check(seeds: Seeds, muts: Mutations, scratch: Path) -> Verdict:
         from decimal import Decimal
 
-        from datasets import read_trajectory
+        from visiodometry.datasets import read_trajectory
 
         case = Sandbox(scratch)
         try:
@@ -1081,7 +1081,7 @@ def trajectory_check(name: str) -> Callable[[Seeds, Mutations, Path], Verdict]:
 
 def marks_check(seeds: Seeds, muts: Mutations, scratch: Path) -> Verdict:
     """``calibrate tape MARKS -o camera.yaml``; accepted, one mark per data row."""
-    from datasets import read_marks
+    from visiodometry.datasets import read_marks
 
     case = Sandbox(scratch)
     try:
@@ -1106,7 +1106,7 @@ def marks_check(seeds: Seeds, muts: Mutations, scratch: Path) -> Verdict:
 def survey_check(seeds: Seeds, muts: Mutations, scratch: Path) -> Verdict:
     """``--survey CSV``: read and solved as ``smooth`` does (the library functions it
     calls); accepted, the six lengths read must be the file's."""
-    from datasets import read_survey, survey_end_pose
+    from visiodometry.datasets import read_survey, survey_end_pose
 
     case = Sandbox(scratch)
     try:

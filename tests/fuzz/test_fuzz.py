@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets import Trajectory, read_tum, write_tum
 from tests.fuzz.fuzzing import (
     TARGET_NAMES,
     Mutation,
@@ -34,6 +33,7 @@ from tests.fuzz.fuzzing import (
     run_target,
     target,
 )
+from visiodometry.datasets import Trajectory, read_tum, write_tum
 
 
 @pytest.fixture(scope="module")

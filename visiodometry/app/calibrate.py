@@ -1,0 +1,244 @@
+"""Calibration from recordings: the glue between recordings, the front end and the solvers.
+
+The solvers in :mod:`calibration` take arrays; this module makes those arrays from
+recordings:
+
+* **tape** (paper §3.1): the graduation marks of tape-measure images, found by
+  :func:`visiodometry.calibration.tape_detect.detect_marks` from the one reading noted per image
+  (the
+  recording's tape notes), or read from a marks CSV, then
+  :func:`visiodometry.calibration.tape.calibrate_tape`;
+* **joint** (kinematic-extrinsic): a drive through the visiodometry front end with the
+  tape-calibrated cameras (V-frame motion per frame step with covariance), the wheel angle
+  increments over the same steps, then :func:`visiodometry.calibration.joint.calibrate_joint`; spot
+  rotations and straight drives found in it also give the paper's §3.2 estimate of
+  ``T_robot_vis`` (:func:`visiodometry.calibration.mounting.calibrate_mounting`) as a cross-check.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from visiodometry.app.pipeline import PipelineOptions, Steps, run_pipeline
+from visiodometry.calibration.export import calibrated_rig
+from visiodometry.calibration.joint import JointCalibration, calibrate_joint
+from visiodometry.calibration.mounting import MountingCalibration, calibrate_mounting
+from visiodometry.calibration.tape import TapeCalibration, calibrate_tape
+from visiodometry.calibration.tape_detect import detect_marks
+from visiodometry.core.errors import CalibrationError, CalibrationWarning, option_name
+from visiodometry.core.rig import Rig, Wheels
+from visiodometry.datasets.recording import Recording
+from visiodometry.fusion.wheels import WheelOdometry, WheelSamples
+
+Array = npt.NDArray[np.float64]
+
+
+@dataclass
+class TapeResult:
+    """The tape calibration and where its marks came from."""
+
+    calibration: TapeCalibration
+    rig: Rig
+    marks_source: str  # "detected" or the marks file
+    notes: tuple[str, ...]  # images without a tape, and other remarks
+    warnings: tuple[str, ...]
+
+
+@dataclass
+class JointResult:
+    """The joint calibration, the §3.2 cross-check, and the rig they give."""
+
+    joint: JointCalibration
+    mounting: MountingCalibration | None
+    rig: Rig
+    steps: int
+    valid_steps: int
+    warnings: tuple[str, ...]
+
+
+def tape_marks_from_recording(rec: Recording, rig: Rig) -> tuple[Any, tuple[str, ...]]:
+    """Detect the graduation marks in a recording of tape images.
+
+    Each image must have a tape note (the reading of the graduation nearest the image
+    centre, as a person notes it when taking the photographs); images without a note are
+    skipped.
+    """
+    notes = {(n.camera, n.stamp_ns): n for n in rec.tape_notes}
+    if not notes:
+        raise CalibrationError(
+            f"{rec.path}: no tape notes; each tape image needs the reading of the graduation "
+            "nearest its centre (tape_notes.csv: placement,camera,stamp_ns,reading_m)"
+        )
+    images, cameras, readings, placements = [], [], [], []
+    for cam in rig.cameras:
+        if cam.name not in rec.camera_names:
+            continue
+        for stamp, frame in rec.frames(cam.name):
+            note = notes.get((cam.name, stamp))
+            if note is None:
+                continue
+            images.append(frame)
+            cameras.append(cam)
+            readings.append(note.reading_m)
+            placements.append(note.placement)
+    if not images:
+        raise CalibrationError(
+            f"{rec.path}: none of the tape notes matches an image of cameras "
+            f"{[c.name for c in rig.cameras]} (check the stamps and camera names)"
+        )
+    return detect_marks(images, cameras, readings, placements)
+
+
+def calibrate_tape_source(
+    source: str | Path, nominal: Rig, *, estimate_aspect: bool = True
+) -> TapeResult:
+    """Tape calibration from a marks CSV or a recording of tape images."""
+    from visiodometry.datasets import open_recording, read_marks
+
+    path = Path(source)
+    notes: tuple[str, ...] = ()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", CalibrationWarning)
+        if path.suffix.lower() == ".csv":
+            marks = read_marks(path)
+            origin = str(path)
+        else:
+            with open_recording(path, rig=nominal) as rec:
+                marks, notes = tape_marks_from_recording(rec, nominal)
+            origin = "detected"
+        cal = calibrate_tape(marks, nominal.cameras, estimate_aspect=estimate_aspect)
+    said = tuple(str(w.message) for w in caught) + tuple(cal.warnings)
+    rig = calibrated_rig(nominal, tape=cal)
+    return TapeResult(cal, rig, origin, tuple(notes), tuple(dict.fromkeys(said)))
+
+
+def joint_inputs(
+    rec: Recording, rig: Rig, *, progress: bool = False
+) -> tuple[Array, Array, Array, Array, Steps]:
+    """Wheel angle increments and V-frame motions (with covariances) per frame step.
+
+    The steps are those the wheel readings reach (:func:`wheel_increments`): steps at the
+    start or end of the drive with stamps just outside the readings are left out. Steps
+    inside without wheel readings or without a visiodometry estimate are passed with NaN
+    motions, and the solver reports them as skipped. The returned ``Steps`` are all the
+    front end's steps.
+    """
+    wheels = rec.wheels
+    if wheels is None or len(wheels) < 2:
+        raise CalibrationError(
+            f"{rec.path}: no wheel data; the joint calibration needs wheel encoders "
+            f"(give {option_name('wheel_topic')})"
+        )
+    steps = run_pipeline(rec, rig, options=PipelineOptions(fuse=False, progress=progress)).steps
+    left, right = wheels.angles(rig.wheels)
+    dphi, covered, use = wheel_increments(
+        WheelSamples(wheels.stamps_ns, left, right), rig.wheels, steps.stamps_ns
+    )
+    ok = steps.valid & covered
+    # Steps without wheel readings or a visiodometry estimate are skipped by the solver
+    # (NaN motion); their wheel increments are set to zero, which it never uses.
+    dphi = np.where(ok[:, None], dphi, 0.0)
+    vis = np.where(ok[:, None], steps.vis_motion, np.nan)
+    cov = np.where(ok[:, None, None], steps.vis_cov, np.nan)
+    return dphi[use, 0], dphi[use, 1], vis[use], cov[use], steps
+
+
+def wheel_increments(
+    samples: WheelSamples, wheels: Wheels, stamps_ns: npt.ArrayLike
+) -> tuple[Array, npt.NDArray[np.bool_], slice]:
+    """Wheel angle increments between consecutive stamps, and which steps readings reach.
+
+    Parameters
+    ----------
+    samples
+        Encoder readings as unwrapped wheel angles (rad).
+    wheels
+        The rig's wheels (encoder resolution).
+    stamps_ns
+        ``n + 1`` frame-set stamps: step ``k`` goes from stamp ``k`` to ``k + 1``.
+
+    Returns
+    -------
+    dphi_rad
+        ``(n, 2)`` left and right wheel angle increments (NaN where not covered).
+    covered
+        ``(n,)`` whether readings cover both stamps of each step.
+    use
+        The steps from the first to the last that readings cover, when the stamps before
+        and after those lie just outside the readings
+        (:meth:`visiodometry.fusion.wheels.WheelOdometry.just_outside`: the encoders started a
+        moment
+        after the first frame or stopped a moment before the last, as the fusion counts
+        them too); on a side with a longer stretch outside the readings, every step (the
+        solver then reports those it skips).
+    """
+    odo = WheelOdometry(wheels)
+    odo.add_samples(samples.stamps_ns, samples.left_rad, samples.right_rad)
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    ang, _, at = odo.angles_at(stamps)
+    outside = odo.just_outside(stamps)
+    n = max(stamps.size - 1, 0)
+    reached = np.flatnonzero(at)
+    lo, hi = 0, n
+    if n and reached.size:
+        first, last = int(reached[0]), int(reached[-1])
+        lo = first if outside[:first].all() else 0
+        hi = max(last if outside[last + 1 :].all() else n, lo)
+    return np.diff(ang, axis=0), at[:-1] & at[1:], slice(lo, hi)
+
+
+def scale_sigma(rig: Rig) -> float:
+    """Relative 1-sigma of the camera scale from a tape-calibrated rig's uncertainty."""
+    rel = []
+    for i, cam in enumerate(rig.cameras):
+        sd = rig.uncertainty.get(f"cameras[{i}].scale_m_per_px")
+        if sd is not None:
+            rel.append(sd / float(cam.parameters()["scale_m_per_px"]))
+    return float(max(rel)) if rel else 0.0
+
+
+def calibrate_joint_recording(rec: Recording, rig: Rig, *, progress: bool = False) -> JointResult:
+    """Joint kinematic-extrinsic calibration from a drive (the rig's cameras are kept)."""
+    dl, dr, vis, cov, steps = joint_inputs(rec, rig, progress=progress)
+    tick = 2.0 * math.pi / rig.wheels.ticks_per_rev
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", CalibrationWarning)
+        joint = calibrate_joint(
+            dl,
+            dr,
+            vis,
+            vis_covariance=cov,
+            wheel_sigma_rad=tick / math.sqrt(12.0),
+            nominal=rig.wheels,
+            scale_rel_sigma=scale_sigma(rig),
+            nominal_T_robot_vis=rig.T_robot_vis,
+        )
+        mounting: MountingCalibration | None
+        try:
+            mounting = calibrate_mounting(dl, dr, vis)
+        except CalibrationError as err:
+            mounting = None
+            warnings.warn(f"paper 3.2 cross-check not possible: {err}", CalibrationWarning, 2)
+    said = tuple(str(w.message) for w in caught) + tuple(joint.warnings)
+    if mounting is not None:
+        said += tuple(mounting.warnings)
+    # Keep the tape calibration's uncertainty and residuals beside the new ones.
+    new = calibrated_rig(rig, mounting=mounting, joint=joint)
+    unc = {**rig.uncertainty, **new.uncertainty}
+    res = {**rig.residuals, **new.residuals}
+    out = new.with_values(uncertainty=unc, residuals=res)
+    return JointResult(
+        joint,
+        mounting,
+        out,
+        len(steps),
+        int(np.count_nonzero(np.isfinite(vis[:, 0]))),
+        tuple(dict.fromkeys(said)),
+    )

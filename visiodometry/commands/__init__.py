@@ -1,1 +1,0 @@
-"""The verbs of the ``visiodometry`` command line, one module each (see :mod:`visiodometry.cli`)."""
