@@ -56,10 +56,12 @@ from datasets.model import (
     stamp_problems,
 )
 from datasets.storage import (
+    BLOCK,
     MessageTable,
     Storage,
     StorageError,
     UnsupportedStorageError,
+    narrow,
     open_storage,
     read_rosbag2_metadata,
 )
@@ -355,8 +357,18 @@ class _Index:
     wheel_error: str = ""
     ground_truth: PoseSeries | None = None
     warnings: WarningCounter = field(default_factory=WarningCounter)
-    # camera topic -> (n, 3) storage file, payload offset, payload size of each message
-    frames: dict[str, npt.NDArray[np.int64]] = field(default_factory=dict)
+    # camera topic -> where each of its messages is stored
+    frames: dict[str, _FrameRows] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _FrameRows:
+    """Where each message of a camera topic is stored: storage file, payload offset and
+    payload size (columns of a :class:`datasets.storage.MessageTable`, as narrow)."""
+
+    source: npt.NDArray[np.integer[Any]]
+    offset: npt.NDArray[np.int64]
+    size: npt.NDArray[np.integer[Any]]
 
 
 @dataclass
@@ -377,12 +389,14 @@ class FrameLocations:
 
     ``rows[k, c]`` is ``(message index in its topic, storage file, payload offset, payload
     size)`` of camera ``c``'s frame of set ``k`` in the storage files ``storage`` (path,
-    size and modification time, checked before use), on topics ``topics``.
+    size and modification time, checked before use), on topics ``topics``: a structured
+    array with fields ``message``, ``source``, ``offset``, ``size``, each as narrow as its
+    values allow (about 18 bytes a frame).
     """
 
     storage: tuple[tuple[str, int, int], ...]
     topics: tuple[str, ...]
-    rows: npt.NDArray[np.int64]
+    rows: npt.NDArray[np.void]
 
 
 @dataclass(frozen=True)
@@ -629,7 +643,7 @@ class Recording:
         """The storage files the index's frame locations refer to (empty: none)."""
         return ()
 
-    def _located(self, plan: FramePlan, camera: int, topic: str) -> list[_At] | None:
+    def _located(self, plan: FramePlan, camera: int, topic: str) -> Iterator[_At] | None:
         """The stored frames of ``plan``'s camera ``camera`` where the plan locates them in
         this recording's storage, else ``None``."""
         return None
@@ -922,13 +936,21 @@ class Recording:
         storage = self._storage_identity()
         locations = None
         if storage and all(t in index.frames for t in topics):
-            rows = np.stack(
+            where = [index.frames[t] for t in topics]
+            kind = np.dtype(
                 [
-                    np.column_stack([m, index.frames[t][m]])
-                    for t, m in zip(topics, plan.member_messages.T)
-                ],
-                axis=1,
-            ).reshape(len(plan.set_stamps), len(topics), 4)
+                    ("message", narrow(plan.member_messages, np.uint32).dtype),
+                    ("source", np.result_type(*(w.source for w in where))),
+                    ("offset", np.int64),
+                    ("size", np.result_type(*(w.size for w in where))),
+                ]
+            )
+            rows = np.zeros((len(plan.set_stamps), len(topics)), dtype=kind)
+            for c, (w, m) in enumerate(zip(where, plan.member_messages.T)):
+                rows["message"][:, c] = m
+                rows["source"][:, c] = w.source[m]
+                rows["offset"][:, c] = w.offset[m]
+                rows["size"][:, c] = w.size[m]
             locations = FrameLocations(storage, topics, rows)
         return FramePlan(
             cameras=tuple(self.camera_names),
@@ -957,7 +979,7 @@ class Recording:
         located = self._located(plan, ci, topic)
         if located is not None:
             # the plan says where each frame is: read those alone, no pass over the topic
-            stamps = plan.member_stamps[:, ci].tolist()
+            stamps = map(int, plan.member_stamps[:, ci])
             for k, (stamp, payload) in enumerate(zip(stamps, located)):
                 where = _Where(self.path, topic, payload.message, stamp)
                 frame = self._decode(camera, payload, where)
@@ -1227,20 +1249,18 @@ class BagRecording(Recording):
         direct = self._storage()
         return direct.identity() if direct is not None else ()
 
-    def _located(self, plan: FramePlan, camera: int, topic: str) -> list[_At] | None:
+    def _located(self, plan: FramePlan, camera: int, topic: str) -> Iterator[_At] | None:
         loc = plan.locations
         if loc is None or loc.topics[camera] != topic:
             return None
         direct = self._storage()
         if direct is None or not direct.seekable or direct.identity() != loc.storage:
             return None  # (sqlite3: streaming the topic's rows is faster than row by row)
-        return [_At(m, src, off, size) for m, src, off, size in loc.rows[:, camera].tolist()]
+        return _ats(loc.rows[:, camera])
 
-    def _table(
-        self, store: Storage, topics: Sequence[str], doing: str, *, whole: Collection[str] = ()
-    ) -> MessageTable:
+    def _table(self, store: Storage, topics: Sequence[str], doing: str) -> MessageTable:
         try:
-            return store.table(topics, whole=whole)
+            return store.table(topics)
         except StorageError as err:
             raise DataError(f"{self.path}: corrupt or truncated data while {doing}: {err}") from err
 
@@ -1343,18 +1363,15 @@ class BagRecording(Recording):
 
     def _build_index_direct(self, direct: Storage) -> _Index:
         """:meth:`_build_index` from the storage's indexes: stamps from each message's first
-        bytes, wheel and pose messages decoded a stream at a time (:mod:`datasets.wire`).
-        The same index and the same first error as the message-by-message pass."""
+        bytes, wheel and pose messages decoded a block of messages at a time
+        (:mod:`datasets.wire`). The same index and the same first error as the
+        message-by-message pass; what it holds of a long recording is its compact index
+        (:class:`datasets.storage.MessageTable`) and a block of payloads."""
         index = _Index()
         store = self._reader.typestore
         types = {s.topic: s.msgtype for s in self._streams}
         headered = {t for t, ty in types.items() if msgs.has_header(store, ty)}
-        table = self._table(
-            direct,
-            list(types),
-            "indexing",
-            whole=[t for t in (self._wheel_topic, self._gt_topic) if t],
-        )
+        table = self._table(direct, list(types), "indexing")
         errors = _FirstError()
         log_t: dict[str, npt.NDArray[np.int64]] = {}
         header_t: dict[str, npt.NDArray[np.int64]] = {}
@@ -1376,8 +1393,8 @@ class BagRecording(Recording):
                     )
                 header_t[topic] = msgs.header_stamps_ns(table.head[rows], self.ros1)
             if topic in self._cameras.values():
-                index.frames[topic] = np.column_stack(
-                    [table.source[rows], table.offset[rows], table.size[rows]]
+                index.frames[topic] = _FrameRows(
+                    table.source[rows], table.offset[rows], table.size[rows]
                 )
         wheel_topic, gt_topic = self._wheel_topic, self._gt_topic
         wheel = _WheelDecoder(
@@ -1386,13 +1403,18 @@ class BagRecording(Recording):
         gt: PoseSeries | None = None
         if wheel_topic is not None:
             rows = rows_of[wheel_topic]
-            payloads = self._read_many(direct, table, rows, "indexing")
-            dec = self._stream(wheel_topic, payloads, rows, errors, wheel.fields())
-            wheel.add_stream(dec, table.log_ns[rows])
+            logs = table.log_ns[rows]
+            for k, payloads in self._blocks(direct, table, rows, "indexing"):
+                block = rows[k : k + len(payloads)]
+                dec = self._stream(wheel_topic, payloads, block, errors, wheel.fields(), k)
+                if dec is None:
+                    break  # a message cannot be decoded: the error is raised below
+                wheel.add_stream(dec, logs[k : k + len(payloads)], k)
+            wheel.finish(logs)
         if gt_topic is not None:
             rows = rows_of[gt_topic]
-            payloads = self._read_many(direct, table, rows, "indexing")
-            gt = self._poses_of(gt_topic, payloads, rows, table.log_ns[rows], errors)
+            gt = self._poses_of(gt_topic, direct, table, rows, errors)
+        del table
         errors.raise_first()
         self._stamps_into(index, log_t, header_t)
         index.wheels = wheel.samples()
@@ -1400,11 +1422,12 @@ class BagRecording(Recording):
             index.ground_truth = gt
         return index
 
-    def _read_many(
+    def _blocks(
         self, direct: Storage, table: MessageTable, rows: npt.NDArray[np.int64], doing: str
-    ) -> list[bytes]:
+    ) -> Iterator[tuple[int, list[bytes]]]:
+        """:meth:`datasets.storage.Storage.blocks`, its problems as :class:`DataError`."""
         try:
-            return direct.payloads(table, rows)
+            yield from direct.blocks(table, rows)
         except StorageError as err:
             raise DataError(f"{self.path}: corrupt or truncated data while {doing}: {err}") from err
 
@@ -1415,10 +1438,12 @@ class BagRecording(Recording):
         rows: npt.NDArray[np.int64],
         errors: _FirstError,
         fields: Sequence[str],
-    ) -> _Stream:
-        """The messages of one topic decoded a layout at a time: ``fields`` of the messages
-        that share a layout (:func:`datasets.wire.layout`), the others deserialised on their
-        own (the first that cannot be goes to ``errors``, at its storage row)."""
+        first: int = 0,
+    ) -> _Stream | None:
+        """A block of the messages of one topic (messages ``first``, ... of it, at storage
+        rows ``rows``) decoded a layout at a time: ``fields`` of the messages that share a
+        layout (:func:`datasets.wire.layout`), the others deserialised on their own. The
+        first that cannot be goes to ``errors``, at its storage row, and gives ``None``."""
         msgtype = self._conns[topic][0].msgtype
         store = self._reader.typestore
         sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
@@ -1426,9 +1451,9 @@ class BagRecording(Recording):
         single: list[int] = []
         for size in sorted(set(sizes.tolist())):
             idx = np.flatnonzero(sizes == size)
-            first = payloads[int(idx[0])]
+            head = payloads[int(idx[0])]
             try:
-                lay = wire.layout(store, msgtype, first, ros1=self.ros1)
+                lay = wire.layout(store, msgtype, head, ros1=self.ros1)
                 if any(f not in lay.leaves for f in fields):
                     raise wire.UnsupportedLayoutError(f"no field among {list(fields)}")
             except (wire.MalformedMessageError, wire.UnsupportedLayoutError):
@@ -1442,42 +1467,49 @@ class BagRecording(Recording):
             out.groups.append((idx[same], lay.strings, {f: lay.column(block, f) for f in fields}))
         for j in sorted(single):
             try:
-                out.single.append((j, self._deserialize(topic, payloads[j], f"message {j}")))
+                where = f"message {first + j}"
+                out.single.append((j, self._deserialize(topic, payloads[j], where)))
             except DataError as err:
                 errors.add(int(rows[j]), err)
-                break
+                return None
         return out
 
     def _poses_of(
         self,
         topic: str,
-        payloads: list[bytes],
+        direct: Storage,
+        table: MessageTable,
         rows: npt.NDArray[np.int64],
-        logs: npt.NDArray[np.int64],
         errors: _FirstError,
     ) -> PoseSeries:
-        """A pose topic's :class:`PoseSeries` from its payloads, as :meth:`_build_index`
-        decodes it (header stamps, zero ones replaced by bag time)."""
+        """A pose topic's :class:`PoseSeries` from its messages at ``rows`` of ``table``
+        (read a block at a time), as :meth:`_build_index` decodes it (header stamps, zero
+        ones replaced by bag time)."""
         msgtype = self._conns[topic][0].msgtype
         pre = "pose." if msgtype == msgs.POSE_STAMPED else "pose.pose."
         names = ["position.x", "position.y", *(f"orientation.{c}" for c in "xyzw")]
         fields = ["header.stamp.sec", "header.stamp.nanosec", *(pre + n for n in names)]
-        dec = self._stream(topic, payloads, rows, errors, fields)
-        n = len(payloads)
+        n = rows.size
         stamps = np.zeros(n, dtype=np.int64)
         poses = np.zeros((n, 3))
-        for idx, _, cols in dec.groups:
-            stamps[idx] = cols[fields[0]].astype(np.int64) * 1_000_000_000 + cols[fields[1]]
-            x, y, qx, qy, qz, qw = (cols[f].astype(np.float64) for f in fields[2:])
-            poses[idx, 0], poses[idx, 1] = x, y
-            poses[idx, 2] = [  # decode_pose's one definition of the heading, per pose
-                yaw_from_quaternion(*q)
-                for q in zip(qx.tolist(), qy.tolist(), qz.tolist(), qw.tolist())
-            ]
-        for j, msg in dec.single:
-            stamps[j] = msgs.stamp_of(msg)
-            poses[j] = msgs.decode_pose(msgtype, msg)
-        stamps = np.where(stamps == 0, logs, stamps)
+        for k, payloads in self._blocks(direct, table, rows, "indexing"):
+            dec = self._stream(topic, payloads, rows[k : k + len(payloads)], errors, fields, k)
+            if dec is None:
+                break  # a message cannot be decoded: the error is raised by the caller
+            for idx, _, cols in dec.groups:
+                at = idx + k
+                stamps[at] = cols[fields[0]].astype(np.int64) * 1_000_000_000 + cols[fields[1]]
+                x, y, qx, qy, qz, qw = (cols[f].astype(np.float64) for f in fields[2:])
+                poses[at, 0], poses[at, 1] = x, y
+                poses[at, 2] = [  # decode_pose's one definition of the heading, per pose
+                    yaw_from_quaternion(*q)
+                    for q in zip(qx.tolist(), qy.tolist(), qz.tolist(), qw.tolist())
+                ]
+            for j, msg in dec.single:
+                stamps[k + j] = msgs.stamp_of(msg)
+                poses[k + j] = msgs.decode_pose(msgtype, msg)
+        zero = stamps == 0
+        stamps[zero] = table.log_ns[rows[zero]]
         return PoseSeries(stamps, poses, topic)
 
     def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:
@@ -1627,6 +1659,14 @@ class _At:
     size: int
 
 
+def _ats(rows: npt.NDArray[np.void]) -> Iterator[_At]:
+    """The stored frames of :attr:`FrameLocations.rows` of one camera, made as they are
+    read (a list of them would be ten times the rows' size)."""
+    for k in range(0, rows.size, BLOCK):
+        for m, src, off, size in rows[k : k + BLOCK].tolist():
+            yield _At(m, src, off, size)
+
+
 class _FirstError:
     """The problem of the earliest message (storage order) among several found apart, so
     that a pass decoding streams apart reports what the message-by-message pass would."""
@@ -1682,6 +1722,10 @@ class _WheelDecoder:
         self.left: list[float] = []
         self.right: list[float] = []
         self.error = ""
+        # decoded a block at a time (add_stream): the samples of each block, and the first
+        # message and the count of those skipped (1: joint missing, 2: NaN)
+        self._parts: list[tuple[npt.NDArray[Any], ...]] = []
+        self._skipped: dict[int, tuple[int, int]] = {}
 
     def _pick(self, names: list[str], values: int) -> tuple[str, str] | None:
         if self.joints is not None:
@@ -1744,25 +1788,29 @@ class _WheelDecoder:
         """The fields :meth:`add_stream` reads."""
         return ["header.stamp.sec", "header.stamp.nanosec", "ticks" if self.ticks else "position"]
 
-    def add_stream(self, dec: _Stream, logs: npt.NDArray[np.int64]) -> None:
-        """Every message of the topic, decoded a layout at a time: the samples, warnings and
-        joint choice that :meth:`add` of each message in turn gives."""
+    def add_stream(self, dec: _Stream, logs: npt.NDArray[np.int64], first: int = 0) -> None:
+        """A block of the topic's messages (messages ``first``, ... of it, their bag times
+        ``logs``), decoded a layout at a time: the samples, warnings and joint choice that
+        :meth:`add` of each message in turn gives (blocks in order; then :meth:`finish`)."""
         n = logs.size
         field = self.fields()
-        first: tuple[list[str], int] | None = None  # message 0's joint names and values
-        for j, msg in dec.single:
-            if j == 0:
-                first = (
-                    [str(x) for x in msg.name],
-                    np.asarray(msg.ticks if self.ticks else msg.position).size,
-                )
-        for idx, strings, cols in dec.groups:
-            if idx.size and idx[0] == 0:
-                first = _names(strings), int(cols[field[2]].shape[1])
-        if first is None or self.error:
-            return  # no messages, or message 0 could not be decoded (an error is raised)
-        if self.names is None:
-            self.names = self._pick(*first)
+        if self.error:
+            return
+        if first == 0:
+            head: tuple[list[str], int] | None = None  # message 0's joint names and values
+            for j, msg in dec.single:
+                if j == 0:
+                    head = (
+                        [str(x) for x in msg.name],
+                        np.asarray(msg.ticks if self.ticks else msg.position).size,
+                    )
+            for idx, strings, cols in dec.groups:
+                if idx.size and idx[0] == 0:
+                    head = _names(strings), int(cols[field[2]].shape[1])
+            if head is None:
+                return  # no messages, or message 0 could not be decoded (an error is raised)
+            if self.names is None:
+                self.names = self._pick(*head)
         if self.names is None:
             return
         status = np.full(n, -1, dtype=np.int8)  # 0 sample, 1 joint missing, 2 NaN
@@ -1795,33 +1843,48 @@ class _WheelDecoder:
             if not self.ticks:
                 bad = ~(np.isfinite(lv) & np.isfinite(rv))
             status[idx] = np.where(bad, 2, 0)
+        for code in (1, 2):
+            hit = np.flatnonzero(status == code)
+            if hit.size:
+                at, count = self._skipped.get(code, (first + int(hit[0]), 0))
+                self._skipped[code] = (at, count + int(hit.size))
+        ok = status == 0
+        self._parts.append((stamps[ok], left[ok], right[ok]))
+
+    def finish(self, logs: npt.NDArray[np.int64]) -> None:
+        """The warnings of the samples :meth:`add_stream` skipped (``logs``: the bag times
+        of all the topic's messages)."""
+        if self.names is None:
+            return
         for code, kind, what in (
             (1, "missing wheel joint", f"joint {list(self.names)} missing; sample skipped"),
             (2, "NaN wheel angle", "NaN joint position; sample skipped"),
         ):
-            hit = np.flatnonzero(status == code)
-            if hit.size:
-                i = int(hit[0])
+            if code in self._skipped:
+                i, count = self._skipped[code]
                 where = f"{self.topic} message {i} (t={_secs(int(logs[i]))})"
-                self.index.warnings.add(kind, f"{where}: {what}", int(hit.size))
-        ok = status == 0
-        self.stamps.extend(stamps[ok].tolist())
-        self.left.extend(left[ok].tolist())
-        self.right.extend(right[ok].tolist())
+                self.index.warnings.add(kind, f"{where}: {what}", count)
 
     def samples(self) -> WheelSamples | None:
         self.index.wheel_error = self.error
         if not self.topic or self.error:
             return None
-        stamps = self.stamps
         names = self.names if self.names and self.names != ("0", "1") else ("left", "right")
-        if not stamps:
+        if self._parts:  # decoded a block at a time: the arrays, joined once
+            stamps = np.concatenate([b[0] for b in self._parts])
+            left = np.concatenate([b[1] for b in self._parts])
+            right = np.concatenate([b[2] for b in self._parts])
+            self._parts = []
+        else:
+            stamps = np.array(self.stamps, dtype=np.int64)
+            left, right = np.array(self.left), np.array(self.right)
+        if not stamps.size:
             self.index.wheel_error = f"{self.rec.path}: {self.topic}: no usable wheel samples"
             return None
         return WheelSamples(
-            np.array(stamps, dtype=np.int64),
-            np.array(self.left),
-            np.array(self.right),
+            stamps.astype(np.int64, copy=False),
+            left,
+            right,
             "ticks" if self.ticks else "rad",
             self.topic,
             names,

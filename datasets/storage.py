@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import os
 import struct
-from collections.abc import Collection, Sequence
-from dataclasses import dataclass, field
+from array import array
+from collections.abc import Collection, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path, PurePath
 from typing import Any, cast
 
@@ -33,10 +34,11 @@ import numpy.typing as npt
 from calibration.fileio import load_yaml
 
 HEAD = 12  # payload bytes kept per message: a ROS 1 or CDR header stamp ends at byte 12
-INLINE = 512  # payloads of ``whole`` topics up to this size are read with the table
+BLOCK = 4096  # messages handled at a time where a pass would otherwise hold all of them
 
 IntArray = npt.NDArray[np.int64]
 ByteArray = npt.NDArray[np.uint8]
+AnyInt = npt.NDArray[np.integer[Any]]
 
 
 class StorageError(Exception):
@@ -47,24 +49,35 @@ class UnsupportedStorageError(Exception):
     """Storage this module does not read (the text says why): read it through rosbags."""
 
 
+def narrow(values: AnyInt, *dtypes: type[np.integer[Any]]) -> AnyInt:
+    """``values`` in the first of ``dtypes`` (else int64) that holds each of them exactly:
+    an index of a long recording in as few bytes a message as its numbers need."""
+    lo = int(values.min()) if values.size else 0
+    hi = int(values.max()) if values.size else 0
+    for dt in dtypes:
+        info = np.iinfo(dt)
+        if info.min <= lo and hi <= info.max:
+            return values.astype(dt, copy=False)
+    return values.astype(np.int64, copy=False)
+
+
 @dataclass(frozen=True)
 class MessageTable:
     """Where the messages of some topics are, in the order ``rosbags`` yields them.
 
     Row ``r``: topic ``topics[topic[r]]``, log time ``log_ns[r]``, payload of ``size[r]``
     bytes at ``offset[r]`` of storage file ``source[r]`` (sqlite3: the row id), and
-    ``head[r]`` its first :data:`HEAD` bytes (zero past the payload's end). ``small``
-    holds whole payloads read with the table (row -> bytes; see :meth:`Storage.table`).
+    ``head[r]`` its first :data:`HEAD` bytes (zero past the payload's end). Columns are as
+    narrow as their values allow (:func:`narrow`): about 35 bytes a message.
     """
 
     topics: tuple[str, ...]
-    topic: IntArray
+    topic: AnyInt
     log_ns: IntArray
-    source: IntArray
+    source: AnyInt
     offset: IntArray
-    size: IntArray
+    size: AnyInt
     head: ByteArray
-    small: dict[int, bytes] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.topic.size)
@@ -76,24 +89,70 @@ class MessageTable:
         return np.flatnonzero(self.topic == self.topics.index(topic))
 
 
-def _table(
-    topics: Sequence[str],
-    parts: Sequence[Sequence[IntArray]],
-    heads: Sequence[ByteArray],
-    smalls: Sequence[dict[int, bytes]] = (),
-) -> MessageTable:
+@dataclass
+class _Part:
+    """Rows of a table, made a block at a time (see :func:`_table`)."""
+
+    topic: AnyInt
+    log_ns: IntArray
+    source: AnyInt
+    offset: IntArray
+    size: AnyInt
+    head: ByteArray
+
+
+def _part(
+    topic: AnyInt, log_ns: AnyInt, source: int, offset: AnyInt, size: AnyInt, head: ByteArray
+) -> _Part:
+    head = np.array(head, dtype=np.uint8)  # its own (compact) array, not a view of a block
+    head[np.arange(HEAD)[None, :] >= size[:, None]] = 0
+    return _Part(
+        narrow(topic, np.uint8, np.uint16),
+        np.asarray(log_ns, dtype=np.int64),
+        np.full(topic.size, source, dtype=np.uint16),
+        np.asarray(offset, dtype=np.int64),
+        narrow(size, np.uint32),
+        head,
+    )
+
+
+def _concat(parts: Sequence[_Part]) -> _Part:
+    if len(parts) == 1:
+        return parts[0]
+    cols = {
+        f: np.concatenate([getattr(p, f) for p in parts])
+        for f in ("topic", "log_ns", "source", "offset", "size", "head")
+    }
+    return _Part(
+        narrow(cols["topic"], np.uint8, np.uint16),
+        cols["log_ns"],
+        narrow(cols["source"], np.uint16),
+        cols["offset"],
+        narrow(cols["size"], np.uint32),
+        cols["head"],
+    )
+
+
+def _table(topics: Sequence[str], parts: Sequence[_Part]) -> MessageTable:
+    """The table of ``parts`` (one per storage file, in file order)."""
     if not parts:
         z = np.zeros(0, dtype=np.int64)
-        return MessageTable(tuple(topics), z, z, z, z, z, np.zeros((0, HEAD), dtype=np.uint8))
-    cols = [np.concatenate([p[i] for p in parts]).astype(np.int64) for i in range(5)]
-    head = np.concatenate(heads)
-    head[np.arange(HEAD)[None, :] >= cols[4][:, None]] = 0
-    small: dict[int, bytes] = {}
-    start = 0
-    for part, got in zip(parts, smalls):
-        small.update((start + r, b) for r, b in got.items())
-        start += len(part[0])
-    return MessageTable(tuple(topics), cols[0], cols[1], cols[2], cols[3], cols[4], head, small)
+        return MessageTable(
+            tuple(topics),
+            z.astype(np.uint8),
+            z,
+            z.astype(np.uint16),
+            z,
+            z.astype(np.uint32),
+            np.zeros((0, HEAD), dtype=np.uint8),
+        )
+    p = _concat(parts)
+    return MessageTable(tuple(topics), p.topic, p.log_ns, p.source, p.offset, p.size, p.head)
+
+
+def _sorted(part: _Part, order: IntArray) -> _Part:
+    """``part``'s rows in ``order`` (a column at a time)."""
+    return _Part(*(getattr(part, f)[order] for f in _Part.__dataclass_fields__))
 
 
 class Storage:
@@ -103,16 +162,16 @@ class Storage:
 
     seekable = True  # single payloads are cheap to read apart (not so in sqlite3: stream them)
 
-    def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
-        """The messages of ``topics``; those of ``whole`` come with their payloads where they
-        are small (read in the same pass)."""
+    def table(self, topics: Sequence[str]) -> MessageTable:
+        """The messages of ``topics`` (their payloads are read apart: :meth:`blocks`)."""
         raise NotImplementedError
 
-    def payloads(self, table: MessageTable, rows: IntArray) -> list[bytes]:
-        """Whole payloads of ``rows``: those read with the table, the others read now."""
-        missing = [r for r in rows.tolist() if r not in table.small]
-        got = dict(zip(missing, self.read_many(table, np.array(missing, dtype=np.int64))))
-        return [table.small[r] if r in table.small else got[r] for r in rows.tolist()]
+    def blocks(self, table: MessageTable, rows: IntArray) -> Iterator[tuple[int, list[bytes]]]:
+        """Whole payloads of ``rows``, :data:`BLOCK` at a time: ``(position in rows of the
+        block's first, their payloads)``, so that a pass over a long recording's messages
+        holds a block of them at once, not all."""
+        for k in range(0, rows.size, BLOCK):
+            yield k, self.read_many(table, rows[k : k + BLOCK])
 
     def read_at(self, source: int, offset: int, size: int) -> bytes:
         """The payload of ``size`` bytes at ``offset`` of storage file ``source`` (as in a
@@ -126,10 +185,6 @@ class Storage:
     def read(self, table: MessageTable, row: int) -> bytes:
         """The payload of row ``row``."""
         return self.read_at(int(table.source[row]), int(table.offset[row]), int(table.size[row]))
-
-    def read_into(self, table: MessageTable, row: int, out: ByteArray) -> None:
-        """The payload of row ``row`` into ``out`` (exactly its size)."""
-        self.read_into_at(int(table.source[row]), int(table.offset[row]), out)
 
     def read_many(self, table: MessageTable, rows: IntArray) -> list[bytes]:
         """Whole payloads of ``rows``."""
@@ -341,7 +396,7 @@ class _FileStorage(Storage):
             )
         return data
 
-    def _gather(self, src: int, offsets: IntArray, width: int) -> ByteArray:
+    def _gather(self, src: int, offsets: AnyInt, width: int) -> ByteArray:
         """``width`` bytes at each of ``offsets`` (zero past the end of the file)."""
         fd = self._fds[src]
         pread = os.pread if hasattr(os, "pread") else None
@@ -393,18 +448,34 @@ def _column(rows: ByteArray, start: int, dtype: str) -> IntArray:
 # =========================================================================== mcap
 
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
+_CHUNK_INDEX = np.dtype([("channel", "<u2"), ("offset", "<u8")])  # a chunk index's map
 
 
 @dataclass(frozen=True)
-class _McapChunk:
-    start_ns: int
-    end_ns: int
-    offset: int
-    length: int
-    index_offsets: dict[int, int]
-    index_length: int
-    compression: str
-    uncompressed_size: int
+class _McapChunks:
+    """The chunk indexes of an mcap file's summary, as arrays: one row per chunk, in file
+    order (``start_ns``, ``end_ns``, ``offset``, ``length``, ``index_length``,
+    ``uncompressed``), and one row per message index of a chunk (``index_chunk``, the
+    chunk's row; ``index_channel``; ``index_offset``, where it is in the file), in the order
+    the chunk indexes list them. About 60 bytes a chunk (a chunk holds a few images)."""
+
+    start_ns: IntArray
+    end_ns: IntArray
+    offset: IntArray
+    length: IntArray
+    index_length: IntArray
+    uncompressed: IntArray
+    index_chunk: AnyInt
+    index_channel: AnyInt
+    index_offset: IntArray
+
+    def __len__(self) -> int:
+        return int(self.offset.size)
+
+    def index_offsets(self, chunk: int) -> dict[int, int]:
+        """Channel -> file offset of chunk ``chunk``'s message indexes, in index order."""
+        sel = np.flatnonzero(self.index_chunk == chunk)
+        return dict(zip(self.index_channel[sel].tolist(), self.index_offset[sel].tolist()))
 
 
 class McapStorage(_FileStorage):
@@ -422,7 +493,7 @@ class McapStorage(_FileStorage):
             self.close()
             raise StorageError(f"unreadable mcap summary: {err}") from err
 
-    def _summary(self, src: int) -> tuple[dict[int, tuple[str, str]], list[_McapChunk]]:
+    def _summary(self, src: int) -> tuple[dict[int, tuple[str, str]], _McapChunks]:
         size = self.sizes[src]
         if size < 8 + 37:
             raise StorageError(f"{self.paths[src].name}: too short for an mcap file")
@@ -438,7 +509,10 @@ class McapStorage(_FileStorage):
         data = self._exact(src, end - start, start, "mcap summary")
         schemas: dict[int, str] = {}
         channels: dict[int, tuple[str, int]] = {}
-        chunks: list[_McapChunk] = []
+        fields = array("q")  # per chunk: t0, t1, offset, length, index length, uncompressed
+        maps = bytearray()  # the chunks' message index maps (channel u16, offset u64 each)
+        owner = array("i")  # the chunk of each map entry
+        packed: set[str] = set()
         pos = 0
         while pos + 9 <= len(data):
             op, n = data[pos], _u64(data, pos + 1)
@@ -455,58 +529,89 @@ class McapStorage(_FileStorage):
             elif op == 0x08:
                 t0, t1, offset, length = struct.unpack_from("<QQQQ", body, 0)
                 nmap = _u32(body, 32)
-                index = dict(struct.iter_unpack("<HQ", body[36 : 36 + nmap]))
+                entries = body[36 : 36 + nmap]
+                if len(entries) % _CHUNK_INDEX.itemsize:
+                    raise struct.error(
+                        "iterative unpacking requires a buffer of a multiple of 10 bytes"
+                    )
                 p = 36 + nmap
                 index_length = _u64(body, p)
                 compression, p = _string(body, p + 8)
                 _, uncompressed = struct.unpack_from("<QQ", body, p)
-                chunks.append(
-                    _McapChunk(
-                        t0, t1, offset, length, index, index_length, compression, uncompressed
-                    )
-                )
-        if not chunks and channels:
+                owner.extend([len(fields) // 6] * (len(entries) // _CHUNK_INDEX.itemsize))
+                maps += entries
+                fields.extend((t0, t1, offset, length, index_length, uncompressed))
+                if compression:
+                    packed.add(compression)
+        if not fields and channels:
             raise UnsupportedStorageError("mcap file without chunk indexes")
-        packed = sorted({c.compression for c in chunks if c.compression})
         if packed:
-            raise UnsupportedStorageError(f"compressed ({', '.join(packed)}) mcap chunks")
+            raise UnsupportedStorageError(f"compressed ({', '.join(sorted(packed))}) mcap chunks")
         named = {cid: (topic, schemas.get(sid, "")) for cid, (topic, sid) in channels.items()}
-        return named, sorted(chunks, key=lambda c: c.offset)
+        cols = np.frombuffer(fields, dtype=np.int64).reshape(-1, 6)
+        order = np.argsort(cols[:, 2], kind="stable")  # by file position
+        rank = np.empty(order.size, dtype=np.int64)
+        rank[order] = np.arange(order.size)
+        index = np.frombuffer(bytes(maps), dtype=_CHUNK_INDEX)
+        chunk_of = rank[np.frombuffer(owner, dtype=np.int32)] if index.size else rank[:0]
+        by_chunk = np.argsort(chunk_of, kind="stable")  # each chunk's maps in their order
+        c = [np.ascontiguousarray(cols[order, k]) for k in range(6)]
+        return named, _McapChunks(
+            c[0],
+            c[1],
+            c[2],
+            c[3],
+            c[4],
+            c[5],
+            narrow(chunk_of[by_chunk], np.int32),
+            index["channel"][by_chunk].astype(np.uint16),
+            index["offset"][by_chunk].astype(np.int64),
+        )
 
-    def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
+    def table(self, topics: Sequence[str]) -> MessageTable:
         want = _wanted(self.connections, topics)
         order = {t: k for k, t in enumerate(topics)}
-        inline = [order[t] for t in whole if t in order]
-        parts, heads, smalls = [], [], []
+        parts = []
         for src, (channels, chunks) in enumerate(self._summaries):
             mine = {cid: order[t] for cid, (t, ty) in channels.items() if ty in want.get(t, ())}
             if mine:
-                part, head, small = self._file_table(src, mine, chunks, inline)
-                parts.append(part)
-                heads.append(head)
-                smalls.append(small)
-        return _table(topics, parts, heads, smalls)
+                part = self._file_table(src, mine, chunks)
+                if part is not None:
+                    parts.append(part)
+        return _table(topics, parts)
 
-    def _file_table(
-        self, src: int, mine: dict[int, int], chunks: list[_McapChunk], inline: list[int]
-    ) -> tuple[tuple[IntArray, ...], ByteArray, dict[int, bytes]]:
+    def _file_table(self, src: int, mine: dict[int, int], chunks: _McapChunks) -> _Part | None:
+        """The rows of file ``src``'s channels ``mine`` (channel -> topic), read a block of
+        chunks at a time; the first message (in table order) whose record is not what its
+        index says is the error."""
         name = self.paths[src].name
+        used = np.flatnonzero(np.isin(chunks.index_channel, list(mine)))
+        if not used.size:
+            return None
         blobs: list[bytes] = []  # message index entries (log time, offset in the chunk)
         meta: list[tuple[int, ...]] = []  # count, topic, channel, data start, end, t0, t1
-        for chunk in chunks:
-            used = [(cid, off) for cid, off in chunk.index_offsets.items() if cid in mine]
-            if not used:
-                continue
-            record = self._exact(src, 9 + 40, chunk.offset, f"{name}: chunk")
-            if record[0] != 0x06 or _u64(record, 41) != chunk.uncompressed_size:
+        pending = 0
+        parts: list[_Part] = []
+        worst: list[tuple[int, int, int]] = []  # (log time, position, channel) of a bad one
+        bounds = np.flatnonzero(np.diff(chunks.index_chunk[used])) + 1
+        for group in np.split(used, bounds):
+            c = int(chunks.index_chunk[group[0]])
+            offset, length = int(chunks.offset[c]), int(chunks.length[c])
+            uncompressed = int(chunks.uncompressed[c])
+            record = self._exact(src, 9 + 40, offset, f"{name}: chunk")
+            if record[0] != 0x06 or _u64(record, 41) != uncompressed:
                 raise StorageError(
-                    f"{name}: the chunk index points at byte {chunk.offset}, "
+                    f"{name}: the chunk index points at byte {offset}, "
                     "which is not an uncompressed chunk"
                 )
-            data_at = chunk.offset + 9 + 40  # the chunk record's fields, then its records
-            region_at = chunk.offset + chunk.length
-            region = self._exact(src, chunk.index_length, region_at, f"{name}: message index")
-            for cid, off in used:
+            data_at = offset + 9 + 40  # the chunk record's fields, then its records
+            region_at = offset + length
+            region = self._exact(
+                src, int(chunks.index_length[c]), region_at, f"{name}: message index"
+            )
+            for cid, off in zip(
+                chunks.index_channel[group].tolist(), chunks.index_offset[group].tolist()
+            ):
                 rel = off - region_at
                 if not 0 <= rel <= len(region) - 15 or region[rel] != 0x07:
                     raise StorageError(f"{name}: message index at byte {off} is not one")
@@ -516,33 +621,47 @@ class McapStorage(_FileStorage):
                 if rel + 15 + nbytes > len(region) or nbytes % 16:
                     raise StorageError(f"{name}: message index at byte {off} runs past its end")
                 blobs.append(region[rel + 15 : rel + 15 + nbytes])
-                end = data_at + chunk.uncompressed_size
-                meta.append(
-                    (nbytes // 16, mine[cid], cid, data_at, end, chunk.start_ns, chunk.end_ns)
-                )
-        if not meta:
-            z = np.zeros(0, dtype=np.int64)
-            return (z, z, z, z, z), np.zeros((0, HEAD), dtype=np.uint8), {}
+                end = data_at + uncompressed
+                t0, t1 = int(chunks.start_ns[c]), int(chunks.end_ns[c])
+                meta.append((nbytes // 16, mine[cid], cid, data_at, end, t0, t1))
+                pending += nbytes // 16
+            if pending >= BLOCK:
+                parts.append(self._records(src, blobs, meta, worst))
+                blobs, meta, pending = [], [], 0
+        if meta:
+            parts.append(self._records(src, blobs, meta, worst))
+        if worst:
+            log, at, chan = min(worst)
+            raise StorageError(
+                f"{name}: the message index points at byte {at}, which is not a "
+                f"message of channel {chan} at log time {log}"
+            )
+        part = _concat(parts)
+        # log time, then file position: rosbags' merge of the chunks
+        return _sorted(part, np.lexsort((part.offset, part.log_ns)))
+
+    def _records(
+        self,
+        src: int,
+        blobs: list[bytes],
+        meta: list[tuple[int, ...]],
+        worst: list[tuple[int, int, int]],
+    ) -> _Part:
+        """The rows of a block of message index entries, their records read and checked
+        (the earliest bad one goes to ``worst``)."""
         m = np.array(meta, dtype=np.int64)
         m = np.repeat(m, m[:, 0], axis=0)
         entries = np.frombuffer(b"".join(blobs), dtype="<u8").reshape(-1, 2).astype(np.int64)
         keep = (entries[:, 0] >= m[:, 5]) & (entries[:, 0] <= m[:, 6])  # as rosbags reads chunks
         entries, m = entries[keep], m[keep]
-        log, at = entries[:, 0], m[:, 3] + entries[:, 1]
-        srt = np.lexsort((at, log))  # log time, then file position: rosbags' merge of the chunks
-        log, at, topic, chan, stop = log[srt], at[srt], m[srt, 1], m[srt, 2], m[srt, 4]
-        rec = np.zeros((at.size, 31 + HEAD), dtype=np.uint8)
-        wide = np.isin(topic, inline)
-        rec[~wide] = self._gather(src, at[~wide], 31 + HEAD)
-        small: dict[int, bytes] = {}
-        rows = np.flatnonzero(wide)
-        if rows.size:
-            big = self._gather(src, at[rows], 31 + INLINE)
-            rec[rows] = big[:, : 31 + HEAD]
-            sizes = _column(big, 1, "<u8") - 22
-            for k, (r, n) in enumerate(zip(rows.tolist(), sizes.tolist())):
-                if 0 <= n <= INLINE:
-                    small[r] = big[k, 31 : 31 + n].tobytes()
+        log, at, topic, chan, stop = (
+            entries[:, 0],
+            m[:, 3] + entries[:, 1],
+            m[:, 1],
+            m[:, 2],
+            m[:, 4],
+        )
+        rec = self._gather(src, at, 31 + HEAD)
         length = _column(rec, 1, "<u8")
         ok = (
             (rec[:, 0] == 0x05)
@@ -552,13 +671,11 @@ class McapStorage(_FileStorage):
             & (at + 9 + length <= stop)
         )
         if not ok.all():
-            bad = int(np.flatnonzero(~ok)[0])
-            raise StorageError(
-                f"{name}: the message index points at byte {int(at[bad])}, which is not a "
-                f"message of channel {int(chan[bad])} at log time {int(log[bad])}"
-            )
-        parts = (topic, log, np.full(topic.size, src, dtype=np.int64), at + 31, length - 22)
-        return parts, np.array(rec[:, 31:], dtype=np.uint8), small
+            bad = np.flatnonzero(~ok)
+            first = bad[np.lexsort((at[bad], log[bad]))[0]]
+            worst.append((int(log[first]), int(at[first]), int(chan[first])))
+            length = np.where(ok, length, 22)
+        return _part(topic, log, src, at + 31, length - 22, rec[:, 31:])
 
 
 def _string(data: bytes, pos: int) -> tuple[str, int]:
@@ -601,14 +718,6 @@ def _field_int(fields: dict[str, bytes], key: str, fmt: str, what: str) -> int:
     except (KeyError, struct.error) as err:
         raise StorageError(f"{what}: no valid {key!r} field") from err
     return value
-
-
-def _field_time(fields: dict[str, bytes], key: str, what: str) -> int:
-    try:
-        sec, nsec = struct.unpack("<II", fields[key])
-    except (KeyError, struct.error) as err:
-        raise StorageError(f"{what}: no valid {key!r} field") from err
-    return int(sec) * 1_000_000_000 + int(nsec)
 
 
 class Bag1Storage(_FileStorage):
@@ -675,7 +784,7 @@ class Bag1Storage(_FileStorage):
             chunks.append((chunk_pos + p + 4, _u32(head, p), counts))
         return chunks
 
-    def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
+    def table(self, topics: Sequence[str]) -> MessageTable:
         what = self.paths[0].name
         order = {t: k for k, t in enumerate(topics)}
         # the reader's connection order within the request, as rosbags merges them
@@ -684,6 +793,8 @@ class Bag1Storage(_FileStorage):
         topic_of = {cid: order[t] for cid, t in conns}
         blobs: list[bytes] = []  # index entries (time sec, nsec, offset in the chunk)
         meta: list[tuple[int, ...]] = []  # count, rank, data start, data end, topic, connection
+        pending = 0
+        cols: list[tuple[AnyInt, ...]] = []  # a block of chunks' entries at a time
         fast = _IndexHeader()
         for data_at, data_size, counts in self._chunks:
             if not any(c in rank for c in counts):
@@ -704,37 +815,73 @@ class Bag1Storage(_FileStorage):
                 if conn in rank:
                     blobs.append(region[p + 4 : p + 4 + n])
                     meta.append((count, rank[conn], data_at, index_at, topic_of[conn], conn))
+                    pending += count
                 pos = p + 4 + n
-        if not meta:
-            return _table(topics, [], [])
+            if pending >= BLOCK:
+                cols.append(self._entries(blobs, meta))
+                blobs, meta, pending = [], [], 0
+        if meta:
+            cols.append(self._entries(blobs, meta))
+        if not cols:
+            return _table(topics, [])
+        time, at, stop, topic, chan, ranks = (
+            np.concatenate([c[k] for c in cols]) if len(cols) > 1 else cols[0][k] for k in range(6)
+        )
+        del cols
+        # rosbags merges the connections' time-sorted indexes: by time, then connection
+        srt = np.lexsort((np.arange(time.size), ranks, time))
+        time, at, stop, topic, chan = time[srt], at[srt], stop[srt], topic[srt], chan[srt]
+        del srt, ranks
+        parts = []
+        faults: list[tuple[tuple[int, ...], StorageError]] = []
+        templates: dict[int, tuple[Any, ...] | None] = {}
+        for k in range(0, time.size, BLOCK):
+            s = slice(k, k + BLOCK)
+            offset, size, head = self._records(
+                k, time[s], at[s], stop[s], chan[s], templates, faults
+            )
+            parts.append(_part(topic[s], time[s], 0, offset, size, head))
+        if faults:
+            raise min(faults, key=lambda f: f[0])[1]
+        return _table(topics, [_concat(parts)])
+
+    @staticmethod
+    def _entries(blobs: list[bytes], meta: list[tuple[int, ...]]) -> tuple[AnyInt, ...]:
+        """Time, record position, chunk data end, topic, connection and connection rank of
+        each index entry of a block of chunks, in entry order."""
         m = np.array(meta, dtype=np.int64)
         m = np.repeat(m, m[:, 0], axis=0)
         e = np.frombuffer(b"".join(blobs), dtype="<u4").reshape(-1, 3).astype(np.int64)
         time = e[:, 0] * 1_000_000_000 + e[:, 1]
-        # rosbags merges the connections' time-sorted indexes: by time, then connection
-        srt = np.lexsort((np.arange(time.size), m[:, 1], time))
-        time, at = time[srt], (m[:, 2] + e[:, 2])[srt]
-        stop, topic, chan = m[srt, 3], m[srt, 4], m[srt, 5]
-        offset = np.zeros(time.size, dtype=np.int64)
-        size = np.zeros(time.size, dtype=np.int64)
-        head = np.zeros((time.size, HEAD), dtype=np.uint8)
-        small: dict[int, bytes] = {}
-        wide = np.isin(topic, [order[t] for t in whole if t in order])
-        for sel, w in ((~wide, self._WIDTH), (wide, self._WIDTH + INLINE)):
-            rows = np.flatnonzero(sel)
-            got = self._records(time[rows], at[rows], stop[rows], chan[rows], w)
-            offset[rows], size[rows], head[rows] = got[:3]
-            small.update((int(rows[k]), b) for k, b in got[3].items())
-        parts = [(topic, time, np.zeros(time.size, dtype=np.int64), offset, size)]
-        return _table(topics, parts, [head], [small])
+        return (
+            time,
+            m[:, 2] + e[:, 2],
+            m[:, 3],
+            narrow(m[:, 4], np.uint8, np.uint16),
+            narrow(m[:, 5], np.uint16, np.uint32),
+            narrow(m[:, 1], np.uint8, np.uint16),
+        )
 
     def _records(
-        self, time: IntArray, at: IntArray, end: IntArray, conn: IntArray, w: int
-    ) -> tuple[IntArray, IntArray, ByteArray, dict[int, bytes]]:
-        """Payload offsets, sizes and first bytes of the message records at ``at`` (read
-        ``w`` bytes at each; whole payloads where they fit in those)."""
+        self,
+        first: int,
+        time: AnyInt,
+        at: AnyInt,
+        end: AnyInt,
+        conn: AnyInt,
+        templates: dict[int, tuple[Any, ...] | None],
+        faults: list[tuple[tuple[int, ...], StorageError]],
+    ) -> tuple[IntArray, IntArray, ByteArray]:
+        """Payload offsets, sizes and first bytes of a block of the message records at
+        ``at`` (rows ``first``, ... of the table).
+
+        Records are read by the layout of the first record of their header length
+        (``templates``, kept across the blocks), those of another layout the general way.
+        The problems go to ``faults`` keyed as the records of all blocks read at once would
+        meet them: by header length, then row, before those of records read the general way.
+        """
         what = self.paths[0].name
-        small: dict[int, bytes] = {}
+        w = self._WIDTH
         rec = self._gather(0, at, w)
         hl = _column(rec, 0, "<u4")
         offset = np.zeros(at.size, dtype=np.int64)
@@ -743,27 +890,20 @@ class Bag1Storage(_FileStorage):
         slow = np.zeros(at.size, dtype=bool)
         for h in sorted(set(hl.tolist())):
             idx = np.flatnonzero(hl == h)
-            if 8 + h + HEAD > w:
+            if h not in templates:
+                templates[h] = None
+                if 8 + h + HEAD <= w:
+                    try:
+                        templates[h] = self._template(rec[idx[0], :w], h, int(at[idx[0]]))
+                    except StorageError as err:
+                        faults.append(((0, h, -1), err))
+            template = templates[h]
+            if template is None:
                 slow[idx] = True
                 continue
-            first = bytes(rec[idx[0], :w])
-            fields, _ = _header(first, 0, f"{what}: message at byte {int(at[idx[0]])}")
-            where = _field_slots(first, h)
-            if (
-                fields.get("op") != bytes([_OP_MSGDATA])
-                or "conn" not in where
-                or "time" not in where
-            ):
-                slow[idx] = True
-                continue
-            structure = np.ones(4 + h, dtype=bool)
-            (c0, c1), (t0, t1) = where["conn"], where["time"]
-            if c1 - c0 != 4 or t1 - t0 != 8:
-                slow[idx] = True
-                continue
-            structure[c0:c1] = structure[t0:t1] = False
+            (c0, t0), structure, want = template
             part = rec[idx, : 4 + h][:, structure]
-            same = (part == part[0]).all(axis=1)
+            same = (part == want).all(axis=1)
             slow[idx[~same]] = True
             idx = idx[same]
             got_conn = _column(rec[idx], c0, "<u4")
@@ -772,21 +912,48 @@ class Bag1Storage(_FileStorage):
             offset[idx] = at[idx] + 8 + h
             size[idx] = _column(rec[idx], 4 + h, "<u4")
             head[idx] = rec[idx, 8 + h : 8 + h + HEAD]
-            if w > self._WIDTH:
-                for i, n in zip(idx.tolist(), size[idx].tolist()):
-                    if 8 + h + n <= w:
-                        small[i] = rec[i, 8 + h : 8 + h + n].tobytes()
             bad = (got_conn != conn[idx]) | (got_time != time[idx])
             bad |= offset[idx] + size[idx] > end[idx]
             if bad.any():
                 i = int(idx[np.flatnonzero(bad)[0]])
-                raise StorageError(
-                    f"{what}: the index points at byte {int(at[i])}, which is not a message of "
-                    f"connection {int(conn[i])} at time {int(time[i])} within its chunk"
+                faults.append(
+                    (
+                        (0, h, first + i),
+                        StorageError(
+                            f"{what}: the index points at byte {int(at[i])}, which is not a "
+                            f"message of connection {int(conn[i])} at time {int(time[i])} "
+                            "within its chunk"
+                        ),
+                    )
                 )
+        if faults:
+            return offset, size, head  # the error is known: it comes before these records
         for i in np.flatnonzero(slow).tolist():
-            offset[i], size[i], head[i] = self._record(int(at[i]), int(end[i]), int(conn[i]))
-        return offset, size, head, small
+            try:
+                offset[i], size[i], head[i] = self._record(int(at[i]), int(end[i]), int(conn[i]))
+            except StorageError as err:
+                faults.append(((1, first + i), err))
+                break
+        return offset, size, head
+
+    def _template(
+        self, first: ByteArray, h: int, at: int
+    ) -> tuple[tuple[int, int], npt.NDArray[np.bool_], ByteArray] | None:
+        """The layout of message records of header length ``h`` like ``first`` (read at
+        ``at``): where the connection and time are, which bytes are structure and their
+        values; ``None`` where such records are to be read the general way."""
+        what = self.paths[0].name
+        record = bytes(first)
+        fields, _ = _header(record, 0, f"{what}: message at byte {at}")
+        where = _field_slots(record, h)
+        if fields.get("op") != bytes([_OP_MSGDATA]) or "conn" not in where or "time" not in where:
+            return None
+        (c0, c1), (t0, t1) = where["conn"], where["time"]
+        if c1 - c0 != 4 or t1 - t0 != 8:
+            return None
+        structure = np.ones(4 + h, dtype=bool)
+        structure[c0:c1] = structure[t0:t1] = False
+        return (c0, t0), structure, np.array(first[: 4 + h][structure])
 
     def _record(self, at: int, end: int, conn: int) -> tuple[int, int, ByteArray]:
         """One message record the general way (connection records may come before it)."""
@@ -900,10 +1067,10 @@ class Sqlite3Storage(Storage):
             db.close()
         self._dbs = []
 
-    def table(self, topics: Sequence[str], *, whole: Collection[str] = ()) -> MessageTable:
+    def table(self, topics: Sequence[str]) -> MessageTable:
         want = _wanted(self.connections, topics)
         order = {t: k for k, t in enumerate(topics)}
-        parts, heads, smalls = [], [], []
+        parts = []
         try:
             for src, db in enumerate(self._dbs):
                 ids = {
@@ -912,40 +1079,37 @@ class Sqlite3Storage(Storage):
                 if not ids:
                     continue
                 marks = ",".join("?" * len(ids))
-                full = [i for i, (n, _) in self._topics[src].items() if i in ids and n in whole]
-                rows = db.execute(
+                cursor = db.execute(
                     "SELECT id, topic_id, timestamp, length(data), CASE "
-                    f"WHEN topic_id IN ({','.join('?' * len(full)) or 'NULL'}) THEN data "
                     f"WHEN length(data) <= {self._SMALL} THEN substr(data, 1, {HEAD}) END "
                     f"FROM messages WHERE topic_id IN ({marks})",
-                    [*full, *ids],
-                ).fetchall()
-                if not rows:
-                    continue
-                _check_rows(rows)
-                rid = np.array([r[0] for r in rows], dtype=np.int64)
-                tid = np.array([ids[r[1]] for r in rows], dtype=np.int64)
-                log = np.array([r[2] for r in rows], dtype=np.int64)
-                size = np.array([r[3] for r in rows], dtype=np.int64)
-                srt = np.lexsort((rid, log))  # rosbags: ORDER BY timestamp (ties in row order)
-                firsts = [rows[k][4] for k in srt.tolist()]
-                small: dict[int, bytes] = {}
-                fulls = set(full)
-                for j, k in enumerate(srt.tolist()):
-                    if firsts[j] is None:  # a large payload: read its first bytes alone
-                        firsts[j] = self._blob(src, int(rid[k]), 0, HEAD)
-                    elif rows[k][1] in fulls:
-                        small[j] = bytes(firsts[j])
-                        firsts[j] = small[j][:HEAD]
-                blob = b"".join(bytes(f).ljust(HEAD, b"\0") for f in firsts)
-                head = np.frombuffer(blob, dtype=np.uint8).reshape(len(rows), HEAD).copy()
-                src_col = np.full(len(rows), src, dtype=np.int64)
-                parts.append((tid[srt], log[srt], src_col, rid[srt], size[srt]))
-                heads.append(head)
-                smalls.append(small)
+                    list(ids),
+                )
+                blocks = []
+                while rows := cursor.fetchmany(BLOCK):
+                    _check_rows(rows)
+                    firsts = [
+                        self._blob(src, r[0], 0, HEAD) if r[4] is None else bytes(r[4])
+                        for r in rows
+                    ]
+                    blob = b"".join(f.ljust(HEAD, b"\0") for f in firsts)
+                    blocks.append(
+                        _part(
+                            np.array([ids[r[1]] for r in rows], dtype=np.int64),
+                            np.array([r[2] for r in rows], dtype=np.int64),
+                            src,
+                            np.array([r[0] for r in rows], dtype=np.int64),
+                            np.array([r[3] for r in rows], dtype=np.int64),
+                            np.frombuffer(blob, dtype=np.uint8).reshape(len(rows), HEAD),
+                        )
+                    )
+                if blocks:
+                    part = _concat(blocks)
+                    # rosbags: ORDER BY timestamp (ties in row order)
+                    parts.append(_sorted(part, np.lexsort((part.offset, part.log_ns))))
         except self._sqlite.Error as err:
             raise StorageError(f"unreadable sqlite3 messages: {err}") from err
-        return _table(topics, parts, heads, smalls)
+        return _table(topics, parts)
 
     def _blob(self, src: int, rowid: int, start: int, length: int) -> bytes:
         db = self._dbs[src]

@@ -370,8 +370,8 @@ def test_damaged_indexes_are_reported(tmp_path: Path) -> None:
         if fmt == "mcap":
             data_file = next(path.glob("*.mcap"))
             st: Any = storage.McapStorage([data_file], conns)
-            chunk = st._summaries[0][1][0]
-            entry = min(chunk.index_offsets.values()) + 15  # the first message index entry
+            chunks = st._summaries[0][1]
+            entry = min(chunks.index_offsets(0).values()) + 15  # the first message index entry
             at, fmt_ = entry + 8, "<Q"  # its offset in the chunk
         else:
             data_file = path
