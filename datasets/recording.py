@@ -1207,6 +1207,13 @@ class BagRecording(Recording):
                 f"{path}: cannot open {format} (truncated or corrupt?): {_why(err)}{hint}"
             ) from err
         self._open = True
+        # the reader's own index goes once the storage is read directly (:meth:`_storage`);
+        # its types stay, to decode messages
+        self._through_rosbags = True
+        self._typestore = self._reader.typestore
+        self._connections = [
+            (int(c.id), str(c.topic), str(c.msgtype)) for c in self._reader.connections
+        ]
         self._conns: dict[str, list[Any]] = {}
         counts: dict[str, int] = {}
         types: dict[str, str] = {}
@@ -1226,23 +1233,35 @@ class BagRecording(Recording):
     def close(self) -> None:
         if self._open:
             self._open = False
-            self._reader.close()
+            self._release_reader()
             if self._direct is not None:
                 self._direct.close()
                 self._direct = None
 
+    def _release_reader(self) -> None:
+        """Close the ``rosbags`` reader (and free its index of the storage)."""
+        if self._through_rosbags:
+            self._through_rosbags = False
+            self._reader.close()
+
     def _storage(self) -> Storage | None:
         """Direct access to the storage (:mod:`datasets.storage`), or ``None`` where it is
-        read through ``rosbags`` (compressed or unindexed storage)."""
+        read through ``rosbags`` (compressed or unindexed storage).
+
+        Where the storage is read directly and its payloads are cheap to read apart (mcap,
+        rosbag1), everything is read that way from then on and the ``rosbags`` reader is
+        closed: a file indexed once, not twice (the reader's index of a rosbag1 file has an
+        object per message, of an mcap file a few per chunk)."""
         if self._direct_state == "unopened":
-            conns = [(int(c.id), str(c.topic), str(c.msgtype)) for c in self._reader.connections]
             try:
-                self._direct = open_storage(self.format, self.path, conns)
+                self._direct = open_storage(self.format, self.path, self._connections)
                 self._direct_state = "open"
             except UnsupportedStorageError as err:
                 self._direct_state = str(err)
             except StorageError as err:
                 raise DataError(f"{self.path}: corrupt or truncated storage: {err}") from err
+            if _DIRECT and self._direct is not None and self._direct.seekable:
+                self._release_reader()
         return self._direct if _DIRECT else None
 
     def _storage_identity(self) -> tuple[tuple[str, int, int], ...]:
@@ -1265,8 +1284,19 @@ class BagRecording(Recording):
             raise DataError(f"{self.path}: corrupt or truncated data while {doing}: {err}") from err
 
     def _messages(self, topics: Collection[str], doing: str) -> Iterator[tuple[str, int, bytes]]:
+        """``(topic, bag time, payload)`` of the messages of ``topics``, in storage order."""
         conns = [c for t in topics for c in self._conns.get(t, [])]
         if not conns:
+            return
+        if not self._through_rosbags:
+            direct = self._direct
+            if direct is None:
+                raise DataError(f"{self.path}: the recording was closed while {doing}")
+            table = self._table(direct, [t for t in topics if t in self._conns], doing)
+            every = np.arange(len(table))
+            for k, payloads in self._blocks(direct, table, every, doing):
+                for r, raw in enumerate(payloads, k):
+                    yield table.topics[int(table.topic[r])], int(table.log_ns[r]), raw
             return
         last = ("", 0)
         try:
@@ -1282,18 +1312,31 @@ class BagRecording(Recording):
     def _deserialize(self, topic: str, raw: bytes, where: str) -> Any:
         msgtype = self._conns[topic][0].msgtype
         try:
-            return self._reader.deserialize(raw, msgtype)
+            return self._deserialize_raw(raw, msgtype)
         except Exception as err:
             raise DataError(
                 f"{self.path}: {topic} {where}: cannot decode {msgtype}: {_why(err)}"
             ) from err
+
+    def _deserialize_raw(self, raw: bytes, msgtype: str) -> Any:
+        """``rosbags``' message of ``raw``, as its reader deserialises it (with the
+        reader's types, its errors; the reader may be closed)."""
+        from rosbags.highlevel import AnyReaderError
+        from rosbags.serde import SerdeError
+
+        try:
+            if self.ros1:
+                return self._typestore.deserialize_ros1(raw, msgtype)
+            return self._typestore.deserialize_cdr(raw, msgtype)
+        except SerdeError as err:
+            raise AnyReaderError(*err.args) from None
 
     def _build_index(self) -> _Index:
         direct = self._storage()
         if direct is not None:
             return self._build_index_direct(direct)
         index = _Index()
-        store = self._reader.typestore
+        store = self._typestore
         types = {s.topic: s.msgtype for s in self._streams}
         headered = {t for t, ty in types.items() if msgs.has_header(store, ty)}
         header_t: dict[str, list[int]] = {t: [] for t in types}
@@ -1368,7 +1411,7 @@ class BagRecording(Recording):
         message-by-message pass; what it holds of a long recording is its compact index
         (:class:`datasets.storage.MessageTable`) and a block of payloads."""
         index = _Index()
-        store = self._reader.typestore
+        store = self._typestore
         types = {s.topic: s.msgtype for s in self._streams}
         headered = {t for t, ty in types.items() if msgs.has_header(store, ty)}
         table = self._table(direct, list(types), "indexing")
@@ -1445,7 +1488,7 @@ class BagRecording(Recording):
         layout (:func:`datasets.wire.layout`), the others deserialised on their own. The
         first that cannot be goes to ``errors``, at its storage row, and gives ``None``."""
         msgtype = self._conns[topic][0].msgtype
-        store = self._reader.typestore
+        store = self._typestore
         sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
         out = _Stream([], [])
         single: list[int] = []
@@ -1515,7 +1558,7 @@ class BagRecording(Recording):
     def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:
         topics = [self._cameras[c] for c in cameras]
         types = {s.topic: s.msgtype for s in self._streams}
-        store = self._reader.typestore
+        store = self._typestore
         use_header = {t: msgs.has_header(store, types[t]) for t in topics}
         direct = self._storage()
         if direct is not None and direct.seekable:
@@ -1579,7 +1622,7 @@ class BagRecording(Recording):
         if msgtype == msgs.IMAGE:
             return self._image(topic, payload, where, owned=False)
         try:
-            msg = self._reader.deserialize(payload, msgtype)
+            msg = self._deserialize_raw(payload, msgtype)
         except Exception as err:
             raise DataError(f"{where}: cannot decode {msgtype}: {_why(err)}") from err
         return msgs.decode_frame(msgtype, msg, str(where))
@@ -1622,7 +1665,7 @@ class BagRecording(Recording):
     def _read_poses(self, topic: str) -> PoseSeries:
         msgtype = self._conns[topic][0].msgtype
         stamps, poses = [], []
-        header = msgs.has_header(self._reader.typestore, msgtype)
+        header = msgs.has_header(self._typestore, msgtype)
         for i, (_, log_ns, raw) in enumerate(self._messages([topic], f"reading {topic}")):
             msg = self._deserialize(topic, raw, f"message {i}")
             stamps.append(msgs.stamp_of(msg) if header else log_ns)
