@@ -1385,43 +1385,53 @@ class BagRecording(Recording):
         """Each topic's stamps (header stamps where there are, zero ones replaced by bag
         time) and header-to-bag offsets into ``index``."""
         for topic, logs in log_t.items():
-            hdr = header_t.get(topic)
-            if hdr is not None and hdr.size:
-                zero = hdr == 0  # an unset stamp: the message is timed by the bag
-                index.stamps[topic] = np.where(zero, logs, hdr)
-                index.sources[topic] = "bag" if zero.all() else "header"
-                if zero.any():
-                    index.warnings.add(
-                        "zero header stamps",
-                        f"{topic}: {int(zero.sum())} message(s) with a zero header stamp; "
-                        "bag time used for them",
-                        int(zero.sum()),
-                    )
-                if not zero.all():
-                    off = (logs[~zero] - hdr[~zero]) * 1e-6
-                    index.offsets[topic] = (float(np.median(off)), float(np.abs(off).max()))
-            else:
-                index.stamps[topic] = logs
-                index.sources[topic] = "bag"
+            BagRecording._topic_stamps(index, topic, logs, header_t.get(topic))
+
+    @staticmethod
+    def _topic_stamps(
+        index: _Index,
+        topic: str,
+        logs: npt.NDArray[np.int64],
+        hdr: npt.NDArray[np.int64] | None,
+    ) -> None:
+        """One topic's stamps and offset into ``index`` (:meth:`_stamps_into`)."""
+        if hdr is not None and hdr.size:
+            zero = hdr == 0  # an unset stamp: the message is timed by the bag
+            index.stamps[topic] = np.where(zero, logs, hdr)
+            index.sources[topic] = "bag" if zero.all() else "header"
+            if zero.any():
+                index.warnings.add(
+                    "zero header stamps",
+                    f"{topic}: {int(zero.sum())} message(s) with a zero header stamp; "
+                    "bag time used for them",
+                    int(zero.sum()),
+                )
+            if not zero.all():
+                off = (logs[~zero] - hdr[~zero]) * 1e-6
+                index.offsets[topic] = (float(np.median(off)), float(np.abs(off).max()))
+        else:
+            index.stamps[topic] = logs
+            index.sources[topic] = "bag"
 
     def _build_index_direct(self, direct: Storage) -> _Index:
         """:meth:`_build_index` from the storage's indexes: stamps from each message's first
         bytes, wheel and pose messages decoded a block of messages at a time
         (:mod:`datasets.wire`). The same index and the same first error as the
         message-by-message pass; what it holds of a long recording is its compact index
-        (:class:`datasets.storage.MessageTable`) and a block of payloads."""
+        (:class:`datasets.storage.MessageTable`, then the rows of the wheel and pose topics
+        alone while they are decoded) and a block of payloads."""
         index = _Index()
         store = self._typestore
         types = {s.topic: s.msgtype for s in self._streams}
         headered = {t for t, ty in types.items() if msgs.has_header(store, ty)}
         table = self._table(direct, list(types), "indexing")
         errors = _FirstError()
-        log_t: dict[str, npt.NDArray[np.int64]] = {}
-        header_t: dict[str, npt.NDArray[np.int64]] = {}
-        rows_of: dict[str, npt.NDArray[np.int64]] = {}
+        wheel_topic, gt_topic = self._wheel_topic, self._gt_topic
+        decoded: dict[str, tuple[npt.NDArray[np.integer[Any]], MessageTable]] = {}
         for topic in types:
-            rows = rows_of[topic] = table.rows(topic)
-            log_t[topic] = table.log_ns[rows]
+            rows = table.rows(topic)
+            logs = table.log_ns[rows]
+            hdr = None
             if topic in headered and rows.size:
                 short = np.flatnonzero(table.size[rows] < 12)
                 if short.size:
@@ -1430,36 +1440,41 @@ class BagRecording(Recording):
                         int(rows[i]),
                         DataError(
                             f"{self.path}: {topic} message {i} (bag time "
-                            f"{_secs(int(log_t[topic][i]))}): message of "
+                            f"{_secs(int(logs[i]))}): message of "
                             f"{int(table.size[rows[i]])} bytes is too short for a header"
                         ),
                     )
-                header_t[topic] = msgs.header_stamps_ns(table.head[rows], self.ros1)
+                hdr = np.empty(rows.size, dtype=np.int64)
+                for k in range(0, rows.size, BLOCK):
+                    block = table.head[rows[k : k + BLOCK]]
+                    hdr[k : k + BLOCK] = msgs.header_stamps_ns(block, self.ros1)
+            self._topic_stamps(index, topic, logs, hdr)
+            del hdr
             if topic in self._cameras.values():
                 index.frames[topic] = _FrameRows(
                     table.source[rows], table.offset[rows], table.size[rows]
                 )
-        wheel_topic, gt_topic = self._wheel_topic, self._gt_topic
+            if topic in (wheel_topic, gt_topic):
+                decoded[topic] = (narrow(rows, np.int32), table.take(rows))
+        del table  # what is left to read: the wheel and pose messages' rows
         wheel = _WheelDecoder(
             self, wheel_topic, types.get(wheel_topic or ""), self._wheel_joints, index
         )
         gt: PoseSeries | None = None
         if wheel_topic is not None:
-            rows = rows_of[wheel_topic]
-            logs = table.log_ns[rows]
-            for k, payloads in self._blocks(direct, table, rows, "indexing"):
-                block = rows[k : k + len(payloads)]
-                dec = self._stream(wheel_topic, payloads, block, errors, wheel.fields(), k)
+            at, part = decoded.pop(wheel_topic)
+            for k, payloads in self._blocks(direct, part, np.arange(len(part)), "indexing"):
+                some = at[k : k + len(payloads)]
+                dec = self._stream(wheel_topic, payloads, some, errors, wheel.fields(), k)
                 if dec is None:
                     break  # a message cannot be decoded: the error is raised below
-                wheel.add_stream(dec, logs[k : k + len(payloads)], k)
-            wheel.finish(logs)
+                wheel.add_stream(dec, part.log_ns[k : k + len(payloads)], k)
+            wheel.finish(part.log_ns)
+            del part
         if gt_topic is not None:
-            rows = rows_of[gt_topic]
-            gt = self._poses_of(gt_topic, direct, table, rows, errors)
-        del table
+            at, part = decoded.pop(gt_topic)
+            gt = self._poses_of(gt_topic, direct, part, at, errors)
         errors.raise_first()
-        self._stamps_into(index, log_t, header_t)
         index.wheels = wheel.samples()
         if gt_topic is not None:
             index.ground_truth = gt
@@ -1478,7 +1493,7 @@ class BagRecording(Recording):
         self,
         topic: str,
         payloads: list[bytes],
-        rows: npt.NDArray[np.int64],
+        rows: npt.NDArray[np.integer[Any]],
         errors: _FirstError,
         fields: Sequence[str],
         first: int = 0,
@@ -1522,20 +1537,20 @@ class BagRecording(Recording):
         topic: str,
         direct: Storage,
         table: MessageTable,
-        rows: npt.NDArray[np.int64],
+        rows: npt.NDArray[np.integer[Any]],
         errors: _FirstError,
     ) -> PoseSeries:
-        """A pose topic's :class:`PoseSeries` from its messages at ``rows`` of ``table``
-        (read a block at a time), as :meth:`_build_index` decodes it (header stamps, zero
-        ones replaced by bag time)."""
+        """A pose topic's :class:`PoseSeries` from its messages, the rows of ``table`` (at
+        storage rows ``rows``; read a block at a time), as :meth:`_build_index` decodes it
+        (header stamps, zero ones replaced by bag time)."""
         msgtype = self._conns[topic][0].msgtype
         pre = "pose." if msgtype == msgs.POSE_STAMPED else "pose.pose."
         names = ["position.x", "position.y", *(f"orientation.{c}" for c in "xyzw")]
         fields = ["header.stamp.sec", "header.stamp.nanosec", *(pre + n for n in names)]
-        n = rows.size
+        n = len(table)
         stamps = np.zeros(n, dtype=np.int64)
         poses = np.zeros((n, 3))
-        for k, payloads in self._blocks(direct, table, rows, "indexing"):
+        for k, payloads in self._blocks(direct, table, np.arange(n), "indexing"):
             dec = self._stream(topic, payloads, rows[k : k + len(payloads)], errors, fields, k)
             if dec is None:
                 break  # a message cannot be decoded: the error is raised by the caller
@@ -1552,7 +1567,7 @@ class BagRecording(Recording):
                 stamps[k + j] = msgs.stamp_of(msg)
                 poses[k + j] = msgs.decode_pose(msgtype, msg)
         zero = stamps == 0
-        stamps[zero] = table.log_ns[rows[zero]]
+        stamps[zero] = table.log_ns[zero]
         return PoseSeries(stamps, poses, topic)
 
     def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:

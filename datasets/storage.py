@@ -34,7 +34,7 @@ import numpy.typing as npt
 from calibration.fileio import load_yaml
 
 HEAD = 12  # payload bytes kept per message: a ROS 1 or CDR header stamp ends at byte 12
-BLOCK = 4096  # messages handled at a time where a pass would otherwise hold all of them
+BLOCK = 1024  # messages handled at a time where a pass would otherwise hold all of them
 
 IntArray = npt.NDArray[np.int64]
 ByteArray = npt.NDArray[np.uint8]
@@ -88,6 +88,19 @@ class MessageTable:
             return np.zeros(0, dtype=np.int64)
         return np.flatnonzero(self.topic == self.topics.index(topic))
 
+    def take(self, rows: AnyInt) -> MessageTable:
+        """The table of ``rows`` alone, without their first bytes (what reading their
+        payloads needs: a wheel topic's rows, say, once the stamps are known)."""
+        return MessageTable(
+            self.topics,
+            self.topic[rows],
+            self.log_ns[rows],
+            self.source[rows],
+            self.offset[rows],
+            self.size[rows],
+            np.zeros((len(rows), 0), dtype=np.uint8),
+        )
+
 
 @dataclass
 class _Part:
@@ -116,13 +129,20 @@ def _part(
     )
 
 
-def _concat(parts: Sequence[_Part]) -> _Part:
+_COLUMNS = ("topic", "log_ns", "source", "offset", "size", "head")
+
+
+def _concat(parts: list[_Part]) -> _Part:
+    """The rows of ``parts`` in one, joined a column at a time and emptying ``parts`` (so
+    that a long recording's rows are held about once, not twice, while they are joined)."""
     if len(parts) == 1:
-        return parts[0]
-    cols = {
-        f: np.concatenate([getattr(p, f) for p in parts])
-        for f in ("topic", "log_ns", "source", "offset", "size", "head")
-    }
+        return parts.pop()
+    cols: dict[str, Any] = {}
+    for f in _COLUMNS:
+        cols[f] = np.concatenate([getattr(p, f) for p in parts])
+        for p in parts:
+            setattr(p, f, None)
+    parts.clear()
     return _Part(
         narrow(cols["topic"], np.uint8, np.uint16),
         cols["log_ns"],
@@ -133,7 +153,14 @@ def _concat(parts: Sequence[_Part]) -> _Part:
     )
 
 
-def _table(topics: Sequence[str], parts: Sequence[_Part]) -> MessageTable:
+def _sort(part: _Part, order: IntArray) -> _Part:
+    """``part``'s rows put in ``order``, a column at a time."""
+    for f in _COLUMNS:
+        setattr(part, f, getattr(part, f)[order])
+    return part
+
+
+def _table(topics: Sequence[str], parts: list[_Part]) -> MessageTable:
     """The table of ``parts`` (one per storage file, in file order)."""
     if not parts:
         z = np.zeros(0, dtype=np.int64)
@@ -148,11 +175,6 @@ def _table(topics: Sequence[str], parts: Sequence[_Part]) -> MessageTable:
         )
     p = _concat(parts)
     return MessageTable(tuple(topics), p.topic, p.log_ns, p.source, p.offset, p.size, p.head)
-
-
-def _sorted(part: _Part, order: IntArray) -> _Part:
-    """``part``'s rows in ``order`` (a column at a time)."""
-    return _Part(*(getattr(part, f)[order] for f in _Part.__dataclass_fields__))
 
 
 class Storage:
@@ -638,7 +660,7 @@ class McapStorage(_FileStorage):
             )
         part = _concat(parts)
         # log time, then file position: rosbags' merge of the chunks
-        return _sorted(part, np.lexsort((part.offset, part.log_ns)))
+        return _sort(part, np.lexsort((part.offset, part.log_ns)))
 
     def _records(
         self,
@@ -794,7 +816,7 @@ class Bag1Storage(_FileStorage):
         blobs: list[bytes] = []  # index entries (time sec, nsec, offset in the chunk)
         meta: list[tuple[int, ...]] = []  # count, rank, data start, data end, topic, connection
         pending = 0
-        cols: list[tuple[AnyInt, ...]] = []  # a block of chunks' entries at a time
+        cols: list[list[AnyInt]] = []  # a block of chunks' entries at a time
         fast = _IndexHeader()
         for data_at, data_size, counts in self._chunks:
             if not any(c in rank for c in counts):
@@ -824,14 +846,19 @@ class Bag1Storage(_FileStorage):
             cols.append(self._entries(blobs, meta))
         if not cols:
             return _table(topics, [])
-        time, at, stop, topic, chan, ranks = (
-            np.concatenate([c[k] for c in cols]) if len(cols) > 1 else cols[0][k] for k in range(6)
-        )
-        del cols
+        joined: list[AnyInt] = []  # a column at a time, each block's freed as it is joined
+        for k in range(6):
+            joined.append(np.concatenate([c[k] for c in cols]))
+            for c in cols:
+                c[k] = joined[-1][:0]
+        cols.clear()
         # rosbags merges the connections' time-sorted indexes: by time, then connection
-        srt = np.lexsort((np.arange(time.size), ranks, time))
-        time, at, stop, topic, chan = time[srt], at[srt], stop[srt], topic[srt], chan[srt]
-        del srt, ranks
+        srt = np.lexsort((np.arange(joined[0].size), joined[5], joined[0]))
+        joined.pop()
+        for k in range(5):
+            joined[k] = joined[k][srt]
+        del srt
+        time, at, stop, topic, chan = joined
         parts = []
         faults: list[tuple[tuple[int, ...], StorageError]] = []
         templates: dict[int, tuple[Any, ...] | None] = {}
@@ -846,21 +873,21 @@ class Bag1Storage(_FileStorage):
         return _table(topics, [_concat(parts)])
 
     @staticmethod
-    def _entries(blobs: list[bytes], meta: list[tuple[int, ...]]) -> tuple[AnyInt, ...]:
+    def _entries(blobs: list[bytes], meta: list[tuple[int, ...]]) -> list[AnyInt]:
         """Time, record position, chunk data end, topic, connection and connection rank of
         each index entry of a block of chunks, in entry order."""
         m = np.array(meta, dtype=np.int64)
         m = np.repeat(m, m[:, 0], axis=0)
         e = np.frombuffer(b"".join(blobs), dtype="<u4").reshape(-1, 3).astype(np.int64)
         time = e[:, 0] * 1_000_000_000 + e[:, 1]
-        return (
+        return [
             time,
             m[:, 2] + e[:, 2],
             m[:, 3],
             narrow(m[:, 4], np.uint8, np.uint16),
             narrow(m[:, 5], np.uint16, np.uint32),
             narrow(m[:, 1], np.uint8, np.uint16),
-        )
+        ]
 
     def _records(
         self,
@@ -1106,7 +1133,7 @@ class Sqlite3Storage(Storage):
                 if blocks:
                     part = _concat(blocks)
                     # rosbags: ORDER BY timestamp (ties in row order)
-                    parts.append(_sorted(part, np.lexsort((part.offset, part.log_ns))))
+                    parts.append(_sort(part, np.lexsort((part.offset, part.log_ns))))
         except self._sqlite.Error as err:
             raise StorageError(f"unreadable sqlite3 messages: {err}") from err
         return _table(topics, parts)
