@@ -642,14 +642,17 @@ class McapStorage(_FileStorage):
                 nbytes = _u32(region, rel + 11)
                 if rel + 15 + nbytes > len(region) or nbytes % 16:
                     raise StorageError(f"{name}: message index at byte {off} runs past its end")
-                blobs.append(region[rel + 15 : rel + 15 + nbytes])
                 end = data_at + uncompressed
                 t0, t1 = int(chunks.start_ns[c]), int(chunks.end_ns[c])
-                meta.append((nbytes // 16, mine[cid], cid, data_at, end, t0, t1))
-                pending += nbytes // 16
-            if pending >= BLOCK:
-                parts.append(self._records(src, blobs, meta, worst))
-                blobs, meta, pending = [], [], 0
+                # a block at a time, however many messages a chunk holds
+                for a in range(rel + 15, rel + 15 + nbytes, 16 * BLOCK):
+                    b = min(a + 16 * BLOCK, rel + 15 + nbytes)
+                    blobs.append(region[a:b])
+                    meta.append(((b - a) // 16, mine[cid], cid, data_at, end, t0, t1))
+                    pending += (b - a) // 16
+                    if pending >= BLOCK:
+                        parts.append(self._records(src, blobs, meta, worst))
+                        blobs, meta, pending = [], [], 0
         if meta:
             parts.append(self._records(src, blobs, meta, worst))
         if worst:
@@ -835,13 +838,17 @@ class Bag1Storage(_FileStorage):
                         f"{what}: index data at byte {index_at + pos} runs past its end"
                     )
                 if conn in rank:
-                    blobs.append(region[p + 4 : p + 4 + n])
-                    meta.append((count, rank[conn], data_at, index_at, topic_of[conn], conn))
-                    pending += count
+                    # a block at a time, however many messages a chunk holds
+                    for a in range(p + 4, p + 4 + n, 12 * BLOCK):
+                        b = min(a + 12 * BLOCK, p + 4 + n)
+                        blobs.append(region[a:b])
+                        tail = (rank[conn], data_at, index_at, topic_of[conn], conn)
+                        meta.append(((b - a) // 12, *tail))
+                        pending += (b - a) // 12
+                        if pending >= BLOCK:
+                            cols.append(self._entries(blobs, meta))
+                            blobs, meta, pending = [], [], 0
                 pos = p + 4 + n
-            if pending >= BLOCK:
-                cols.append(self._entries(blobs, meta))
-                blobs, meta, pending = [], [], 0
         if meta:
             cols.append(self._entries(blobs, meta))
         if not cols:

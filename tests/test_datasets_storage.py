@@ -641,3 +641,62 @@ def test_split_rosbag2_reads_as_one_recording(
         {k: v.replace(str(split), str(whole)) for k, v in examples.items()},
     )
     assert direct == want
+
+
+# --------------------------------------------------------------------------- memory
+
+DRIVE_RATES_HZ = {"camera": 25, "wheels": 50, "ground truth": 25}  # two cameras
+
+
+def write_drive(path: Path, seconds: int) -> int:
+    """A drive of ``seconds`` with tiny frames (the index does not read them): two cameras,
+    wheels and ground truth at the simulator's rates. Returns its number of messages."""
+    img = np.zeros((4, 4), dtype=np.uint8)
+    with RecordingWriter(path, format="mcap", cameras=("left", "right")) as w:
+        for k in range(seconds * DRIVE_RATES_HZ["wheels"]):
+            t = T0 + k * 20_000_000
+            w.write_wheels(t, k, 2 * k)
+            if k % 2 == 0:
+                w.write_frame("left", t, img)
+                w.write_frame("right", t + 1_000_000, img)
+                w.write_ground_truth(t, (0.01 * k, 0.0, 0.0))
+    return seconds * (2 * DRIVE_RATES_HZ["camera"] + 75)
+
+
+def index_peak_bytes(path: Path) -> int:
+    """The traced peak of building ``path``'s index (Python allocations, above what the
+    opened recording holds)."""
+    import tracemalloc
+
+    with open_recording(path) as rec:
+        tracemalloc.start()
+        try:
+            base = tracemalloc.get_traced_memory()[0]
+            rec.summary()
+            rec.frame_plan()
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+    return peak - base
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory: pytest.TempPathFactory) -> dict[int, tuple[Path, int]]:
+    root = tmp_path_factory.mktemp("drives")
+    return {s: (root / f"drive{s}", write_drive(root / f"drive{s}", s)) for s in (20, 80)}
+
+
+def test_the_index_build_holds_a_compact_index_not_the_payloads(
+    drives: dict[int, tuple[Path, int]],
+) -> None:
+    # What building the index of a longer drive may hold more, per message: its compact
+    # index (stamp 8 B; a frame's location 14 B; a wheel sample 24 B, a pose 32 B) and,
+    # while it is built, the storage table (35 B a message) and a topic's stamps being
+    # made (3 x 8 B). About 70 B a message on this drive; 150 B is the bound. Holding every
+    # wheel and pose payload at once (as bytes objects, about 130 B each, with a table
+    # entry) goes past it, as did the former build at about 1 kB a message.
+    (short, n_short), (long, n_long) = drives[20], drives[80]
+    index_peak_bytes(short)  # modules imported, caches filled: not what is measured
+    growth = index_peak_bytes(long) - index_peak_bytes(short)
+    per_message = growth / (n_long - n_short)
+    assert per_message < 150, f"{per_message:.0f} B a message more at the index build's peak"
