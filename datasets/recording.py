@@ -56,10 +56,12 @@ from visiodometry.datasets.model import (
     stamp_problems,
 )
 from visiodometry.datasets.storage import (
+    BLOCK,
     MessageTable,
     Storage,
     StorageError,
     UnsupportedStorageError,
+    narrow,
     open_storage,
     read_rosbag2_metadata,
 )
@@ -355,8 +357,18 @@ class _Index:
     wheel_error: str = ""
     ground_truth: PoseSeries | None = None
     warnings: WarningCounter = field(default_factory=WarningCounter)
-    # camera topic -> (n, 3) storage file, payload offset, payload size of each message
-    frames: dict[str, npt.NDArray[np.int64]] = field(default_factory=dict)
+    # camera topic -> where each of its messages is stored
+    frames: dict[str, _FrameRows] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _FrameRows:
+    """Where each message of a camera topic is stored: storage file, payload offset and
+    payload size (columns of a :class:`visiodometry.datasets.storage.MessageTable`, as narrow)."""
+
+    source: npt.NDArray[np.integer[Any]]
+    offset: npt.NDArray[np.int64]
+    size: npt.NDArray[np.integer[Any]]
 
 
 @dataclass
@@ -377,12 +389,14 @@ class FrameLocations:
 
     ``rows[k, c]`` is ``(message index in its topic, storage file, payload offset, payload
     size)`` of camera ``c``'s frame of set ``k`` in the storage files ``storage`` (path,
-    size and modification time, checked before use), on topics ``topics``.
+    size and modification time, checked before use), on topics ``topics``: a structured
+    array with fields ``message``, ``source``, ``offset``, ``size``, each as narrow as its
+    values allow (about 18 bytes a frame).
     """
 
     storage: tuple[tuple[str, int, int], ...]
     topics: tuple[str, ...]
-    rows: npt.NDArray[np.int64]
+    rows: npt.NDArray[np.void]
 
 
 @dataclass(frozen=True)
@@ -629,7 +643,7 @@ class Recording:
         """The storage files the index's frame locations refer to (empty: none)."""
         return ()
 
-    def _located(self, plan: FramePlan, camera: int, topic: str) -> list[_At] | None:
+    def _located(self, plan: FramePlan, camera: int, topic: str) -> Iterator[_At] | None:
         """The stored frames of ``plan``'s camera ``camera`` where the plan locates them in
         this recording's storage, else ``None``."""
         return None
@@ -922,13 +936,21 @@ class Recording:
         storage = self._storage_identity()
         locations = None
         if storage and all(t in index.frames for t in topics):
-            rows = np.stack(
+            where = [index.frames[t] for t in topics]
+            kind = np.dtype(
                 [
-                    np.column_stack([m, index.frames[t][m]])
-                    for t, m in zip(topics, plan.member_messages.T)
-                ],
-                axis=1,
-            ).reshape(len(plan.set_stamps), len(topics), 4)
+                    ("message", narrow(plan.member_messages, np.uint32).dtype),
+                    ("source", np.result_type(*(w.source for w in where))),
+                    ("offset", np.int64),
+                    ("size", np.result_type(*(w.size for w in where))),
+                ]
+            )
+            rows = np.zeros((len(plan.set_stamps), len(topics)), dtype=kind)
+            for c, (w, m) in enumerate(zip(where, plan.member_messages.T)):
+                rows["message"][:, c] = m
+                rows["source"][:, c] = w.source[m]
+                rows["offset"][:, c] = w.offset[m]
+                rows["size"][:, c] = w.size[m]
             locations = FrameLocations(storage, topics, rows)
         return FramePlan(
             cameras=tuple(self.camera_names),
@@ -957,7 +979,7 @@ class Recording:
         located = self._located(plan, ci, topic)
         if located is not None:
             # the plan says where each frame is: read those alone, no pass over the topic
-            stamps = plan.member_stamps[:, ci].tolist()
+            stamps = map(int, plan.member_stamps[:, ci])
             for k, (stamp, payload) in enumerate(zip(stamps, located)):
                 where = _Where(self.path, topic, payload.message, stamp)
                 frame = self._decode(camera, payload, where)
@@ -1185,6 +1207,13 @@ class BagRecording(Recording):
                 f"{path}: cannot open {format} (truncated or corrupt?): {_why(err)}{hint}"
             ) from err
         self._open = True
+        # the reader's own index goes once the storage is read directly (:meth:`_storage`);
+        # its types stay, to decode messages
+        self._through_rosbags = True
+        self._typestore = self._reader.typestore
+        self._connections = [
+            (int(c.id), str(c.topic), str(c.msgtype)) for c in self._reader.connections
+        ]
         self._conns: dict[str, list[Any]] = {}
         counts: dict[str, int] = {}
         types: dict[str, str] = {}
@@ -1204,50 +1233,71 @@ class BagRecording(Recording):
     def close(self) -> None:
         if self._open:
             self._open = False
-            self._reader.close()
+            self._release_reader()
             if self._direct is not None:
                 self._direct.close()
                 self._direct = None
 
+    def _release_reader(self) -> None:
+        """Close the ``rosbags`` reader (and free its index of the storage)."""
+        if self._through_rosbags:
+            self._through_rosbags = False
+            self._reader.close()
+
     def _storage(self) -> Storage | None:
         """Direct access to the storage (:mod:`visiodometry.datasets.storage`), or ``None`` where
         it is
-        read through ``rosbags`` (compressed or unindexed storage)."""
+        read through ``rosbags`` (compressed or unindexed storage).
+
+        Where the storage is read directly and its payloads are cheap to read apart (mcap,
+        rosbag1), everything is read that way from then on and the ``rosbags`` reader is
+        closed: a file indexed once, not twice (the reader's index of a rosbag1 file has an
+        object per message, of an mcap file a few per chunk)."""
         if self._direct_state == "unopened":
-            conns = [(int(c.id), str(c.topic), str(c.msgtype)) for c in self._reader.connections]
             try:
-                self._direct = open_storage(self.format, self.path, conns)
+                self._direct = open_storage(self.format, self.path, self._connections)
                 self._direct_state = "open"
             except UnsupportedStorageError as err:
                 self._direct_state = str(err)
             except StorageError as err:
                 raise DataError(f"{self.path}: corrupt or truncated storage: {err}") from err
+            if _DIRECT and self._direct is not None and self._direct.seekable:
+                self._release_reader()
         return self._direct if _DIRECT else None
 
     def _storage_identity(self) -> tuple[tuple[str, int, int], ...]:
         direct = self._storage()
         return direct.identity() if direct is not None else ()
 
-    def _located(self, plan: FramePlan, camera: int, topic: str) -> list[_At] | None:
+    def _located(self, plan: FramePlan, camera: int, topic: str) -> Iterator[_At] | None:
         loc = plan.locations
         if loc is None or loc.topics[camera] != topic:
             return None
         direct = self._storage()
         if direct is None or not direct.seekable or direct.identity() != loc.storage:
             return None  # (sqlite3: streaming the topic's rows is faster than row by row)
-        return [_At(m, src, off, size) for m, src, off, size in loc.rows[:, camera].tolist()]
+        return _ats(loc.rows[:, camera])
 
-    def _table(
-        self, store: Storage, topics: Sequence[str], doing: str, *, whole: Collection[str] = ()
-    ) -> MessageTable:
+    def _table(self, store: Storage, topics: Sequence[str], doing: str) -> MessageTable:
         try:
-            return store.table(topics, whole=whole)
+            return store.table(topics)
         except StorageError as err:
             raise DataError(f"{self.path}: corrupt or truncated data while {doing}: {err}") from err
 
     def _messages(self, topics: Collection[str], doing: str) -> Iterator[tuple[str, int, bytes]]:
+        """``(topic, bag time, payload)`` of the messages of ``topics``, in storage order."""
         conns = [c for t in topics for c in self._conns.get(t, [])]
         if not conns:
+            return
+        if not self._through_rosbags:
+            direct = self._direct
+            if direct is None:
+                raise DataError(f"{self.path}: the recording was closed while {doing}")
+            table = self._table(direct, [t for t in topics if t in self._conns], doing)
+            every = np.arange(len(table))
+            for k, payloads in self._blocks(direct, table, every, doing):
+                for r, raw in enumerate(payloads, k):
+                    yield table.topics[int(table.topic[r])], int(table.log_ns[r]), raw
             return
         last = ("", 0)
         try:
@@ -1263,18 +1313,31 @@ class BagRecording(Recording):
     def _deserialize(self, topic: str, raw: bytes, where: str) -> Any:
         msgtype = self._conns[topic][0].msgtype
         try:
-            return self._reader.deserialize(raw, msgtype)
+            return self._deserialize_raw(raw, msgtype)
         except Exception as err:
             raise DataError(
                 f"{self.path}: {topic} {where}: cannot decode {msgtype}: {_why(err)}"
             ) from err
+
+    def _deserialize_raw(self, raw: bytes, msgtype: str) -> Any:
+        """``rosbags``' message of ``raw``, as its reader deserialises it (with the
+        reader's types, its errors; the reader may be closed)."""
+        from rosbags.highlevel import AnyReaderError
+        from rosbags.serde import SerdeError
+
+        try:
+            if self.ros1:
+                return self._typestore.deserialize_ros1(raw, msgtype)
+            return self._typestore.deserialize_cdr(raw, msgtype)
+        except SerdeError as err:
+            raise AnyReaderError(*err.args) from None
 
     def _build_index(self) -> _Index:
         direct = self._storage()
         if direct is not None:
             return self._build_index_direct(direct)
         index = _Index()
-        store = self._reader.typestore
+        store = self._typestore
         types = {s.topic: s.msgtype for s in self._streams}
         headered = {t for t, ty in types.items() if msgs.has_header(store, ty)}
         header_t: dict[str, list[int]] = {t: [] for t in types}
@@ -1323,47 +1386,54 @@ class BagRecording(Recording):
         """Each topic's stamps (header stamps where there are, zero ones replaced by bag
         time) and header-to-bag offsets into ``index``."""
         for topic, logs in log_t.items():
-            hdr = header_t.get(topic)
-            if hdr is not None and hdr.size:
-                zero = hdr == 0  # an unset stamp: the message is timed by the bag
-                index.stamps[topic] = np.where(zero, logs, hdr)
-                index.sources[topic] = "bag" if zero.all() else "header"
-                if zero.any():
-                    index.warnings.add(
-                        "zero header stamps",
-                        f"{topic}: {int(zero.sum())} message(s) with a zero header stamp; "
-                        "bag time used for them",
-                        int(zero.sum()),
-                    )
-                if not zero.all():
-                    off = (logs[~zero] - hdr[~zero]) * 1e-6
-                    index.offsets[topic] = (float(np.median(off)), float(np.abs(off).max()))
-            else:
-                index.stamps[topic] = logs
-                index.sources[topic] = "bag"
+            BagRecording._topic_stamps(index, topic, logs, header_t.get(topic))
+
+    @staticmethod
+    def _topic_stamps(
+        index: _Index,
+        topic: str,
+        logs: npt.NDArray[np.int64],
+        hdr: npt.NDArray[np.int64] | None,
+    ) -> None:
+        """One topic's stamps and offset into ``index`` (:meth:`_stamps_into`)."""
+        if hdr is not None and hdr.size:
+            zero = hdr == 0  # an unset stamp: the message is timed by the bag
+            index.stamps[topic] = np.where(zero, logs, hdr)
+            index.sources[topic] = "bag" if zero.all() else "header"
+            if zero.any():
+                index.warnings.add(
+                    "zero header stamps",
+                    f"{topic}: {int(zero.sum())} message(s) with a zero header stamp; "
+                    "bag time used for them",
+                    int(zero.sum()),
+                )
+            if not zero.all():
+                off = (logs[~zero] - hdr[~zero]) * 1e-6
+                index.offsets[topic] = (float(np.median(off)), float(np.abs(off).max()))
+        else:
+            index.stamps[topic] = logs
+            index.sources[topic] = "bag"
 
     def _build_index_direct(self, direct: Storage) -> _Index:
         """:meth:`_build_index` from the storage's indexes: stamps from each message's first
-        bytes, wheel and pose messages decoded a stream at a time
-        (:mod:`visiodometry.datasets.wire`).
-        The same index and the same first error as the message-by-message pass."""
+        bytes, wheel and pose messages decoded a block of messages at a time
+        (:mod:`visiodometry.datasets.wire`). The same index and the same first error as the
+        message-by-message pass; what it holds of a long recording is its compact index
+        (:class:`visiodometry.datasets.storage.MessageTable`, then the rows of the wheel and pose
+        topics
+        alone while they are decoded) and a block of payloads."""
         index = _Index()
-        store = self._reader.typestore
+        store = self._typestore
         types = {s.topic: s.msgtype for s in self._streams}
         headered = {t for t, ty in types.items() if msgs.has_header(store, ty)}
-        table = self._table(
-            direct,
-            list(types),
-            "indexing",
-            whole=[t for t in (self._wheel_topic, self._gt_topic) if t],
-        )
+        table = self._table(direct, list(types), "indexing")
         errors = _FirstError()
-        log_t: dict[str, npt.NDArray[np.int64]] = {}
-        header_t: dict[str, npt.NDArray[np.int64]] = {}
-        rows_of: dict[str, npt.NDArray[np.int64]] = {}
+        wheel_topic, gt_topic = self._wheel_topic, self._gt_topic
+        decoded: dict[str, tuple[npt.NDArray[np.integer[Any]], MessageTable]] = {}
         for topic in types:
-            rows = rows_of[topic] = table.rows(topic)
-            log_t[topic] = table.log_ns[rows]
+            rows = table.rows(topic)
+            logs = table.log_ns[rows]
+            hdr = None
             if topic in headered and rows.size:
                 short = np.flatnonzero(table.size[rows] < 12)
                 if short.size:
@@ -1372,41 +1442,53 @@ class BagRecording(Recording):
                         int(rows[i]),
                         DataError(
                             f"{self.path}: {topic} message {i} (bag time "
-                            f"{_secs(int(log_t[topic][i]))}): message of "
+                            f"{_secs(int(logs[i]))}): message of "
                             f"{int(table.size[rows[i]])} bytes is too short for a header"
                         ),
                     )
-                header_t[topic] = msgs.header_stamps_ns(table.head[rows], self.ros1)
+                hdr = np.empty(rows.size, dtype=np.int64)
+                for k in range(0, rows.size, BLOCK):
+                    block = table.head[rows[k : k + BLOCK]]
+                    hdr[k : k + BLOCK] = msgs.header_stamps_ns(block, self.ros1)
+            self._topic_stamps(index, topic, logs, hdr)
+            del hdr
             if topic in self._cameras.values():
-                index.frames[topic] = np.column_stack(
-                    [table.source[rows], table.offset[rows], table.size[rows]]
+                index.frames[topic] = _FrameRows(
+                    table.source[rows], table.offset[rows], table.size[rows]
                 )
-        wheel_topic, gt_topic = self._wheel_topic, self._gt_topic
+            if topic in (wheel_topic, gt_topic):
+                decoded[topic] = (narrow(rows, np.int32), table.take(rows))
+        del table  # what is left to read: the wheel and pose messages' rows
         wheel = _WheelDecoder(
             self, wheel_topic, types.get(wheel_topic or ""), self._wheel_joints, index
         )
         gt: PoseSeries | None = None
         if wheel_topic is not None:
-            rows = rows_of[wheel_topic]
-            payloads = self._read_many(direct, table, rows, "indexing")
-            dec = self._stream(wheel_topic, payloads, rows, errors, wheel.fields())
-            wheel.add_stream(dec, table.log_ns[rows])
+            at, part = decoded.pop(wheel_topic)
+            for k, payloads in self._blocks(direct, part, np.arange(len(part)), "indexing"):
+                some = at[k : k + len(payloads)]
+                dec = self._stream(wheel_topic, payloads, some, errors, wheel.fields(), k)
+                if dec is None:
+                    break  # a message cannot be decoded: the error is raised below
+                wheel.add_stream(dec, part.log_ns[k : k + len(payloads)], k)
+            wheel.finish(part.log_ns)
+            del part
         if gt_topic is not None:
-            rows = rows_of[gt_topic]
-            payloads = self._read_many(direct, table, rows, "indexing")
-            gt = self._poses_of(gt_topic, payloads, rows, table.log_ns[rows], errors)
+            at, part = decoded.pop(gt_topic)
+            gt = self._poses_of(gt_topic, direct, part, at, errors)
         errors.raise_first()
-        self._stamps_into(index, log_t, header_t)
         index.wheels = wheel.samples()
         if gt_topic is not None:
             index.ground_truth = gt
         return index
 
-    def _read_many(
+    def _blocks(
         self, direct: Storage, table: MessageTable, rows: npt.NDArray[np.int64], doing: str
-    ) -> list[bytes]:
+    ) -> Iterator[tuple[int, list[bytes]]]:
+        """:meth:`visiodometry.datasets.storage.Storage.blocks`, its problems as
+        :class:`DataError`."""
         try:
-            return direct.payloads(table, rows)
+            yield from direct.blocks(table, rows)
         except StorageError as err:
             raise DataError(f"{self.path}: corrupt or truncated data while {doing}: {err}") from err
 
@@ -1414,24 +1496,26 @@ class BagRecording(Recording):
         self,
         topic: str,
         payloads: list[bytes],
-        rows: npt.NDArray[np.int64],
+        rows: npt.NDArray[np.integer[Any]],
         errors: _FirstError,
         fields: Sequence[str],
-    ) -> _Stream:
-        """The messages of one topic decoded a layout at a time: ``fields`` of the messages
-        that share a layout (:func:`visiodometry.datasets.wire.layout`), the others deserialised on
-        their
-        own (the first that cannot be goes to ``errors``, at its storage row)."""
+        first: int = 0,
+    ) -> _Stream | None:
+        """A block of the messages of one topic (messages ``first``, ... of it, at storage
+        rows ``rows``) decoded a layout at a time: ``fields`` of the messages that share a
+        layout (:func:`visiodometry.datasets.wire.layout`), the others deserialised on their own.
+        The
+        first that cannot be goes to ``errors``, at its storage row, and gives ``None``."""
         msgtype = self._conns[topic][0].msgtype
-        store = self._reader.typestore
+        store = self._typestore
         sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
         out = _Stream([], [])
         single: list[int] = []
         for size in sorted(set(sizes.tolist())):
             idx = np.flatnonzero(sizes == size)
-            first = payloads[int(idx[0])]
+            head = payloads[int(idx[0])]
             try:
-                lay = wire.layout(store, msgtype, first, ros1=self.ros1)
+                lay = wire.layout(store, msgtype, head, ros1=self.ros1)
                 if any(f not in lay.leaves for f in fields):
                     raise wire.UnsupportedLayoutError(f"no field among {list(fields)}")
             except (wire.MalformedMessageError, wire.UnsupportedLayoutError):
@@ -1445,48 +1529,55 @@ class BagRecording(Recording):
             out.groups.append((idx[same], lay.strings, {f: lay.column(block, f) for f in fields}))
         for j in sorted(single):
             try:
-                out.single.append((j, self._deserialize(topic, payloads[j], f"message {j}")))
+                where = f"message {first + j}"
+                out.single.append((j, self._deserialize(topic, payloads[j], where)))
             except DataError as err:
                 errors.add(int(rows[j]), err)
-                break
+                return None
         return out
 
     def _poses_of(
         self,
         topic: str,
-        payloads: list[bytes],
-        rows: npt.NDArray[np.int64],
-        logs: npt.NDArray[np.int64],
+        direct: Storage,
+        table: MessageTable,
+        rows: npt.NDArray[np.integer[Any]],
         errors: _FirstError,
     ) -> PoseSeries:
-        """A pose topic's :class:`PoseSeries` from its payloads, as :meth:`_build_index`
-        decodes it (header stamps, zero ones replaced by bag time)."""
+        """A pose topic's :class:`PoseSeries` from its messages, the rows of ``table`` (at
+        storage rows ``rows``; read a block at a time), as :meth:`_build_index` decodes it
+        (header stamps, zero ones replaced by bag time)."""
         msgtype = self._conns[topic][0].msgtype
         pre = "pose." if msgtype == msgs.POSE_STAMPED else "pose.pose."
         names = ["position.x", "position.y", *(f"orientation.{c}" for c in "xyzw")]
         fields = ["header.stamp.sec", "header.stamp.nanosec", *(pre + n for n in names)]
-        dec = self._stream(topic, payloads, rows, errors, fields)
-        n = len(payloads)
+        n = len(table)
         stamps = np.zeros(n, dtype=np.int64)
         poses = np.zeros((n, 3))
-        for idx, _, cols in dec.groups:
-            stamps[idx] = cols[fields[0]].astype(np.int64) * 1_000_000_000 + cols[fields[1]]
-            x, y, qx, qy, qz, qw = (cols[f].astype(np.float64) for f in fields[2:])
-            poses[idx, 0], poses[idx, 1] = x, y
-            poses[idx, 2] = [  # decode_pose's one definition of the heading, per pose
-                yaw_from_quaternion(*q)
-                for q in zip(qx.tolist(), qy.tolist(), qz.tolist(), qw.tolist())
-            ]
-        for j, msg in dec.single:
-            stamps[j] = msgs.stamp_of(msg)
-            poses[j] = msgs.decode_pose(msgtype, msg)
-        stamps = np.where(stamps == 0, logs, stamps)
+        for k, payloads in self._blocks(direct, table, np.arange(n), "indexing"):
+            dec = self._stream(topic, payloads, rows[k : k + len(payloads)], errors, fields, k)
+            if dec is None:
+                break  # a message cannot be decoded: the error is raised by the caller
+            for idx, _, cols in dec.groups:
+                at = idx + k
+                stamps[at] = cols[fields[0]].astype(np.int64) * 1_000_000_000 + cols[fields[1]]
+                x, y, qx, qy, qz, qw = (cols[f].astype(np.float64) for f in fields[2:])
+                poses[at, 0], poses[at, 1] = x, y
+                poses[at, 2] = [  # decode_pose's one definition of the heading, per pose
+                    yaw_from_quaternion(*q)
+                    for q in zip(qx.tolist(), qy.tolist(), qz.tolist(), qw.tolist())
+                ]
+            for j, msg in dec.single:
+                stamps[k + j] = msgs.stamp_of(msg)
+                poses[k + j] = msgs.decode_pose(msgtype, msg)
+        zero = stamps == 0
+        stamps[zero] = table.log_ns[zero]
         return PoseSeries(stamps, poses, topic)
 
     def _camera_payloads(self, cameras: Sequence[str]) -> Iterator[tuple[int, int, int, Any]]:
         topics = [self._cameras[c] for c in cameras]
         types = {s.topic: s.msgtype for s in self._streams}
-        store = self._reader.typestore
+        store = self._typestore
         use_header = {t: msgs.has_header(store, types[t]) for t in topics}
         direct = self._storage()
         if direct is not None and direct.seekable:
@@ -1550,7 +1641,7 @@ class BagRecording(Recording):
         if msgtype == msgs.IMAGE:
             return self._image(topic, payload, where, owned=False)
         try:
-            msg = self._reader.deserialize(payload, msgtype)
+            msg = self._deserialize_raw(payload, msgtype)
         except Exception as err:
             raise DataError(f"{where}: cannot decode {msgtype}: {_why(err)}") from err
         return msgs.decode_frame(msgtype, msg, str(where))
@@ -1594,7 +1685,7 @@ class BagRecording(Recording):
     def _read_poses(self, topic: str) -> PoseSeries:
         msgtype = self._conns[topic][0].msgtype
         stamps, poses = [], []
-        header = msgs.has_header(self._reader.typestore, msgtype)
+        header = msgs.has_header(self._typestore, msgtype)
         for i, (_, log_ns, raw) in enumerate(self._messages([topic], f"reading {topic}")):
             msg = self._deserialize(topic, raw, f"message {i}")
             stamps.append(msgs.stamp_of(msg) if header else log_ns)
@@ -1630,6 +1721,14 @@ class _At:
     source: int
     offset: int
     size: int
+
+
+def _ats(rows: npt.NDArray[np.void]) -> Iterator[_At]:
+    """The stored frames of :attr:`FrameLocations.rows` of one camera, made as they are
+    read (a list of them would be ten times the rows' size)."""
+    for k in range(0, rows.size, BLOCK):
+        for m, src, off, size in rows[k : k + BLOCK].tolist():
+            yield _At(m, src, off, size)
 
 
 class _FirstError:
@@ -1687,6 +1786,10 @@ class _WheelDecoder:
         self.left: list[float] = []
         self.right: list[float] = []
         self.error = ""
+        # decoded a block at a time (add_stream): the samples of each block, and the first
+        # message and the count of those skipped (1: joint missing, 2: NaN)
+        self._parts: list[tuple[npt.NDArray[Any], ...]] = []
+        self._skipped: dict[int, tuple[int, int]] = {}
 
     def _pick(self, names: list[str], values: int) -> tuple[str, str] | None:
         if self.joints is not None:
@@ -1749,25 +1852,29 @@ class _WheelDecoder:
         """The fields :meth:`add_stream` reads."""
         return ["header.stamp.sec", "header.stamp.nanosec", "ticks" if self.ticks else "position"]
 
-    def add_stream(self, dec: _Stream, logs: npt.NDArray[np.int64]) -> None:
-        """Every message of the topic, decoded a layout at a time: the samples, warnings and
-        joint choice that :meth:`add` of each message in turn gives."""
+    def add_stream(self, dec: _Stream, logs: npt.NDArray[np.int64], first: int = 0) -> None:
+        """A block of the topic's messages (messages ``first``, ... of it, their bag times
+        ``logs``), decoded a layout at a time: the samples, warnings and joint choice that
+        :meth:`add` of each message in turn gives (blocks in order; then :meth:`finish`)."""
         n = logs.size
         field = self.fields()
-        first: tuple[list[str], int] | None = None  # message 0's joint names and values
-        for j, msg in dec.single:
-            if j == 0:
-                first = (
-                    [str(x) for x in msg.name],
-                    np.asarray(msg.ticks if self.ticks else msg.position).size,
-                )
-        for idx, strings, cols in dec.groups:
-            if idx.size and idx[0] == 0:
-                first = _names(strings), int(cols[field[2]].shape[1])
-        if first is None or self.error:
-            return  # no messages, or message 0 could not be decoded (an error is raised)
-        if self.names is None:
-            self.names = self._pick(*first)
+        if self.error:
+            return
+        if first == 0:
+            head: tuple[list[str], int] | None = None  # message 0's joint names and values
+            for j, msg in dec.single:
+                if j == 0:
+                    head = (
+                        [str(x) for x in msg.name],
+                        np.asarray(msg.ticks if self.ticks else msg.position).size,
+                    )
+            for idx, strings, cols in dec.groups:
+                if idx.size and idx[0] == 0:
+                    head = _names(strings), int(cols[field[2]].shape[1])
+            if head is None:
+                return  # no messages, or message 0 could not be decoded (an error is raised)
+            if self.names is None:
+                self.names = self._pick(*head)
         if self.names is None:
             return
         status = np.full(n, -1, dtype=np.int8)  # 0 sample, 1 joint missing, 2 NaN
@@ -1800,33 +1907,48 @@ class _WheelDecoder:
             if not self.ticks:
                 bad = ~(np.isfinite(lv) & np.isfinite(rv))
             status[idx] = np.where(bad, 2, 0)
+        for code in (1, 2):
+            hit = np.flatnonzero(status == code)
+            if hit.size:
+                at, count = self._skipped.get(code, (first + int(hit[0]), 0))
+                self._skipped[code] = (at, count + int(hit.size))
+        ok = status == 0
+        self._parts.append((stamps[ok], left[ok], right[ok]))
+
+    def finish(self, logs: npt.NDArray[np.int64]) -> None:
+        """The warnings of the samples :meth:`add_stream` skipped (``logs``: the bag times
+        of all the topic's messages)."""
+        if self.names is None:
+            return
         for code, kind, what in (
             (1, "missing wheel joint", f"joint {list(self.names)} missing; sample skipped"),
             (2, "NaN wheel angle", "NaN joint position; sample skipped"),
         ):
-            hit = np.flatnonzero(status == code)
-            if hit.size:
-                i = int(hit[0])
+            if code in self._skipped:
+                i, count = self._skipped[code]
                 where = f"{self.topic} message {i} (t={_secs(int(logs[i]))})"
-                self.index.warnings.add(kind, f"{where}: {what}", int(hit.size))
-        ok = status == 0
-        self.stamps.extend(stamps[ok].tolist())
-        self.left.extend(left[ok].tolist())
-        self.right.extend(right[ok].tolist())
+                self.index.warnings.add(kind, f"{where}: {what}", count)
 
     def samples(self) -> WheelSamples | None:
         self.index.wheel_error = self.error
         if not self.topic or self.error:
             return None
-        stamps = self.stamps
         names = self.names if self.names and self.names != ("0", "1") else ("left", "right")
-        if not stamps:
+        if self._parts:  # decoded a block at a time: the arrays, joined once
+            stamps = np.concatenate([b[0] for b in self._parts])
+            left = np.concatenate([b[1] for b in self._parts])
+            right = np.concatenate([b[2] for b in self._parts])
+            self._parts = []
+        else:
+            stamps = np.array(self.stamps, dtype=np.int64)
+            left, right = np.array(self.left), np.array(self.right)
+        if not stamps.size:
             self.index.wheel_error = f"{self.rec.path}: {self.topic}: no usable wheel samples"
             return None
         return WheelSamples(
-            np.array(stamps, dtype=np.int64),
-            np.array(self.left),
-            np.array(self.right),
+            stamps.astype(np.int64, copy=False),
+            left,
+            right,
             "ticks" if self.ticks else "rad",
             self.topic,
             names,
