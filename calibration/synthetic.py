@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from visiodometry.calibration.tape import TapeMarks
 from visiodometry.core.errors import InputError
 from visiodometry.core.rig import Camera, Rig, Wheels
+from visiodometry.core.tape_marks import TapeMarks
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -41,10 +41,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from visiodometry.calibration.tape import TapeMarks
 from visiodometry.core.checks import finite_array
 from visiodometry.core.errors import CalibrationError, InputError
 from visiodometry.core.rig import Camera
+from visiodometry.core.tape_marks import TapeMarks
 
 Array = npt.NDArray[np.float64]
 

@@ -1,5 +1,5 @@
 """Recordings: the data model, rosbag1/rosbag2/folder readers and writers, trajectory
-files, the ground-truth survey, and the simulator. Imports only ``calibration``.
+files, the ground-truth survey, and the simulator. Imports only ``visiodometry.core``.
 
 The interfaces the rest of the toolkit builds on:
 
@@ -16,7 +16,7 @@ The interfaces the rest of the toolkit builds on:
 
 from __future__ import annotations
 
-from visiodometry.calibration.tape import TapeMarks
+from visiodometry.core.tape_marks import TapeMarks
 from visiodometry.datasets.errors import DataError
 from visiodometry.datasets.marks import read_marks, write_marks
 from visiodometry.datasets.metadata import RecordingMetadata

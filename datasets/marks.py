@@ -18,7 +18,7 @@ the tape reading in metres (a 1 mm graduation reading 41.2 cm is ``0.412``). Rea
 increase along the tape; seen from above, the tape body lies to the right when facing the
 direction of increasing readings (the graduations run from the straight edge into the body).
 
-In memory the marks are a :class:`visiodometry.calibration.tape.TapeMarks` (what the tape
+In memory the marks are a :class:`visiodometry.core.tape_marks.TapeMarks` (what the tape
 calibration
 takes), whose placement labels are text: the file's numbers read as ``"0"``, ``"1"``, ...;
 writing needs labels that are such numbers.
@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from visiodometry.calibration.tape import TapeMarks
 from visiodometry.core.atomic import write_text_atomic
 from visiodometry.core.errors import InputError
+from visiodometry.core.tape_marks import TapeMarks
 from visiodometry.datasets.errors import DataError
 from visiodometry.datasets.textio import csv_float, read_text
 

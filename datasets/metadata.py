@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from visiodometry.calibration.tape import TapeMarks
 from visiodometry.core.errors import VisiodometryError
 from visiodometry.core.plain import plain
 from visiodometry.core.rig import Rig, rig_from_dict, rig_to_dict
+from visiodometry.core.tape_marks import TapeMarks
 from visiodometry.datasets.errors import DataError
 from visiodometry.datasets.model import SlipLabel, TapeNote
 from visiodometry.datasets.survey import PAIRS, SurveyLengths

@@ -36,9 +36,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from visiodometry.calibration.tape import TapeMarks
 from visiodometry.core.errors import option_name
 from visiodometry.core.rig import Rig
+from visiodometry.core.tape_marks import TapeMarks
 from visiodometry.datasets import folder as fmt_folder
 from visiodometry.datasets import messages as msgs
 from visiodometry.datasets import wire

@@ -27,10 +27,10 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from visiodometry.calibration.tape import TapeMarks
 from visiodometry.core import se2
 from visiodometry.core.errors import ConfigError
 from visiodometry.core.rig import Camera, Rig
+from visiodometry.core.tape_marks import TapeMarks
 from visiodometry.datasets.simulator.camera import CameraRenderer, Sensor, SensorModel
 from visiodometry.datasets.simulator.ground import GroundTexture, hash_u64
 
