@@ -35,10 +35,10 @@ from visiodometry.calibration.joint import (
     WEAK_RELATIVE,
     WEAK_YAW_RAD,
     JointCalibration,
-    _group,
-    _kinds,
     calibrate_joint,
 )
+from visiodometry.calibration.joint.kinds import _kinds
+from visiodometry.calibration.joint.model import _group
 from visiodometry.core import se2
 from visiodometry.core.errors import CalibrationError, CalibrationWarning
 from visiodometry.core.rig import Wheels

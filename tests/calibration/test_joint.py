@@ -22,16 +22,13 @@ import pytest
 from visiodometry.calibration import synthetic
 from visiodometry.calibration.joint import (
     PARAMETER_NAMES,
-    _group,
-    _kinds,
-    _Noise,
-    _residual_covariance,
-    _residuals,
-    _Whitener,
     auto_window,
     calibrate_joint,
     mirror_solution,
 )
+from visiodometry.calibration.joint.kinds import _kinds
+from visiodometry.calibration.joint.model import _group, _residuals
+from visiodometry.calibration.joint.noise import _Noise, _residual_covariance, _Whitener
 from visiodometry.core import se2
 from visiodometry.core.errors import CalibrationError, CalibrationWarning, InputError
 from visiodometry.core.rig import Rig, default_rig
