@@ -8,9 +8,9 @@ The solvers take arrays and return rig parameters with uncertainties:
 (``T_robot_vis`` from spot rotations and straight drives, paper §3.2),
 :mod:`~visiodometry.calibration.joint` (wheel radii, wheelbase and ``T_robot_vis`` jointly,
 after Censi et al. 2013) and :mod:`~visiodometry.calibration.export` (the calibrated rig, ROS
-diff_drive_controller values); :mod:`~visiodometry.calibration.synthetic` generates
-calibration data with known truth. Imports only :mod:`visiodometry.core`; the rig model and
-the errors are re-exported here for convenience.
+diff_drive_controller values). Calibration drives with known truth to try them on are the
+simulator's (:mod:`visiodometry.datasets.simulator.calibration_drive`). Imports only
+:mod:`visiodometry.core`; the rig model and the errors are re-exported here for convenience.
 """
 
 from visiodometry.core.errors import (

@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.calibration.synthetic_tape import synthetic_tape, tape_lines
 from visiodometry.app import cli
-from visiodometry.calibration.synthetic import synthetic_tape, tape_lines
 from visiodometry.core.rig import dump_rig, save_rig
 from visiodometry.datasets import open_recording, write_marks
 from visiodometry.datasets.simulator.presets import SimConfig

@@ -7,20 +7,17 @@ wheelbase off nominal by up to 2 %, ``T_robot_vis`` off by up to 20 mm and 3 deg
 second camera's scale, yaw and origin off by up to 1 %, 1 degree and 5 mm. Then:
 
 1. tape, end to end: the simulator's tape images of the true rig
-   (``visiodometry.datasets.simulator.tape``:
-   6 placements across both views, 2 per camera at 45 and -30 degrees to them), marks found
-   by ``visiodometry.calibration.tape_detect`` from the noted readings, ``calibrate_tape`` with the
-   pixel
-   aspect; for comparison also hand-clicked-quality marks (``visiodometry.calibration.synthetic``,
-   0.15 px
-   localisation noise, 2 misread graduations);
-2. drive: the calibration drive of ``visiodometry.calibration.synthetic`` at 25 fps (full spot
-   rotations
-   both ways, 1 m straight runs forward and back, four arcs): 500-tick encoders (1.2 mm per
-   tick), 0.03 px shift noise at 0.1 mm/px with cameras 0.48 m apart, V motions solved with
-   the *tape-calibrated* cameras, 4 failed shifts and 2 slipping intervals;
-   ``calibrate_mounting`` (paper §3.2) and ``calibrate_joint`` (started from nothing but
-   the data);
+   (``visiodometry.datasets.simulator.tape``: 6 placements across both views, 2 per camera at
+   45 and -30 degrees to them), marks found by ``visiodometry.calibration.tape_detect`` from
+   the noted readings, ``calibrate_tape`` with the pixel aspect; for comparison also
+   hand-clicked-quality marks (``tests/calibration/synthetic_tape.py``, 0.15 px localisation
+   noise, 2 misread graduations);
+2. drive: the calibration drive of ``visiodometry.datasets.simulator.calibration_drive`` at
+   25 fps (full spot rotations both ways, 1 m straight runs forward and back, four arcs):
+   500-tick encoders (1.2 mm per tick), 0.03 px shift noise at 0.1 mm/px with cameras 0.48 m
+   apart, V motions solved with the *tape-calibrated* cameras, 4 failed shifts and 2 slipping
+   intervals; ``calibrate_mounting`` (paper §3.2) and ``calibrate_joint`` (started from
+   nothing but the data);
 3. end to end through the toolkit's own front end, once: the simulator's ``calibration``
    preset (78 s of spot half-turns, straight drives and arcs, rendered images, encoders on
    their own clock), the tape calibrated from its rendered tape images, the recording run
@@ -47,7 +44,6 @@ from types import ModuleType
 
 import numpy as np
 
-from visiodometry.calibration import synthetic
 from visiodometry.calibration.joint import calibrate_joint
 from visiodometry.calibration.mounting import calibrate_mounting
 from visiodometry.calibration.tape import TapeCalibration, calibrate_tape
@@ -55,24 +51,28 @@ from visiodometry.calibration.tape_detect import detect_marks
 from visiodometry.core import se2
 from visiodometry.core.errors import CalibrationWarning
 from visiodometry.core.rig import Rig, default_rig
+from visiodometry.datasets.simulator.calibration_drive import calibration_drive, perturbed_rig
 from visiodometry.datasets.simulator.tape import render_tape_views
 
 TESTS = Path(__file__).resolve().parents[1]
 
 
 def _helper(name: str) -> ModuleType:
-    """A module of the test suite's own (``tests/<name>.py``), by path."""
+    """A module of the test suite's own (``tests/<name>.py``, ``name`` may hold a folder),
+    by path."""
     spec = importlib.util.spec_from_file_location(
-        f"visiodometry_bench_{name}", TESTS / f"{name}.py"
+        f"visiodometry_bench_{name.replace('/', '_')}", TESTS / f"{name}.py"
     )
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # (its dataclasses look their module up there)
     spec.loader.exec_module(module)
     return module
 
 
 read_tuples = _helper("_censi").read_tuples
 shared_data_dir = _helper("conftest").shared_data_dir
+clicked_tape = _helper("calibration/synthetic_tape")
 
 MARK_SIGMA_PX = 0.15
 
@@ -232,9 +232,9 @@ def main() -> int:
     )
     for seed in range(args.seeds):
         rng = np.random.default_rng(1000 + seed)
-        truth = synthetic.perturbed_rig(nominal, rng)
-        lines = synthetic.tape_lines(truth.cameras, rng)
-        clicked = synthetic.synthetic_tape(
+        truth = perturbed_rig(nominal, rng)
+        lines = clicked_tape.tape_lines(truth.cameras, rng)
+        clicked = clicked_tape.synthetic_tape(
             truth.cameras, lines, rng, mark_sigma_px=MARK_SIGMA_PX, n_misread=2
         )
         with warnings.catch_warnings():
@@ -242,9 +242,7 @@ def main() -> int:
             tape, t_detect, n_marks = detected_tape(truth, nominal, seed)
             scale_err, scale_sd = scale_error(tape, truth)
             clicked_err, _ = scale_error(calibrate_tape(clicked.marks, nominal.cameras), truth)
-            drive = synthetic.calibration_drive(
-                truth, nominal=nominal, seed=seed, solve_cameras=tape.cameras
-            )
+            drive = calibration_drive(truth, nominal=nominal, seed=seed, solve_cameras=tape.cameras)
             mount = calibrate_mounting(drive.dphi_left_rad, drive.dphi_right_rad, drive.vis_motion)
             t0 = time.perf_counter()
             joint = calibrate_joint(

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from visiodometry.calibration import synthetic
+from tests.calibration.synthetic_tape import synthetic_tape, tape_lines
 from visiodometry.calibration.export import (
     calibrated_rig,
     dump_ros_diff_drive,
@@ -21,15 +21,16 @@ from visiodometry.calibration.mounting import calibrate_mounting
 from visiodometry.calibration.tape import calibrate_tape
 from visiodometry.core.errors import CalibrationWarning, InputError
 from visiodometry.core.rig import Wheels, default_rig, load_rig, save_rig
+from visiodometry.datasets.simulator.calibration_drive import calibration_drive, perturbed_rig
 
 NOMINAL = default_rig()
 
 
 def test_calibrated_rig_round_trips_with_uncertainties(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
-    truth = synthetic.perturbed_rig(NOMINAL, rng)
-    tape = synthetic.synthetic_tape(truth.cameras, synthetic.tape_lines(truth.cameras, rng), rng)
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=0)
+    truth = perturbed_rig(NOMINAL, rng)
+    tape = synthetic_tape(truth.cameras, tape_lines(truth.cameras, rng), rng)
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
         t = calibrate_tape(tape.marks, NOMINAL.cameras)
@@ -72,9 +73,7 @@ def test_uncalibrated_parts_keep_nominal_values() -> None:
 
 def test_tape_cameras_must_be_the_rigs() -> None:
     rng = np.random.default_rng(1)
-    tape = synthetic.synthetic_tape(
-        NOMINAL.cameras, synthetic.tape_lines(NOMINAL.cameras, rng), rng
-    )
+    tape = synthetic_tape(NOMINAL.cameras, tape_lines(NOMINAL.cameras, rng), rng)
     t = calibrate_tape(tape.marks, NOMINAL.cameras)
     other = NOMINAL.with_values(cameras=(NOMINAL.cameras[0],))
     with pytest.raises(InputError, match=r"tape calibration's cameras \['left', 'right'\]"):

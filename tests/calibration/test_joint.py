@@ -1,6 +1,6 @@
 """Joint kinematic-extrinsic calibration on drives with known truth.
 
-The drives (``visiodometry.calibration.synthetic.calibration_drive``) are the paper's robot at 25
+The drives (``visiodometry.calibration.calibration_drive``) are the paper's robot at 25
 fps:
 500-tick encoders (1.2 mm per tick), shift noise 0.03 px at 0.1 mm/px over cameras 0.48 m
 apart, 4 failed shifts and 2 slipping intervals. From that noise the solver's 1-sigma is
@@ -19,7 +19,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from visiodometry.calibration import synthetic
 from visiodometry.calibration.joint import (
     PARAMETER_NAMES,
     auto_window,
@@ -32,12 +31,17 @@ from visiodometry.calibration.joint.noise import _Noise, _residual_covariance, _
 from visiodometry.core import se2
 from visiodometry.core.errors import CalibrationError, CalibrationWarning, InputError
 from visiodometry.core.rig import Rig, default_rig
+from visiodometry.datasets.simulator.calibration_drive import (
+    SyntheticDrive,
+    calibration_drive,
+    perturbed_rig,
+)
 
 NOMINAL = default_rig()
 
 
 def _truth(seed: int) -> Rig:
-    return synthetic.perturbed_rig(NOMINAL, np.random.default_rng(seed))
+    return perturbed_rig(NOMINAL, np.random.default_rng(seed))
 
 
 def _values(rig: Rig) -> np.ndarray:
@@ -45,7 +49,7 @@ def _values(rig: Rig) -> np.ndarray:
     return np.array([w.radius_left_m, w.radius_right_m, w.wheelbase_m, *rig.T_robot_vis])
 
 
-def _solve(drive: synthetic.SyntheticDrive, **kwargs: object):  # type: ignore[no-untyped-def]
+def _solve(drive: SyntheticDrive, **kwargs: object):  # type: ignore[no-untyped-def]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
         return calibrate_joint(
@@ -69,7 +73,7 @@ def _assert_targets(err: np.ndarray, truth: np.ndarray, sd: np.ndarray) -> None:
 @pytest.mark.parametrize("seed", [0, 1])
 def test_recovers_radii_wheelbase_and_mounting(seed: int) -> None:
     truth = _truth(seed)
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=seed)
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=seed)
     res = _solve(drive, nominal=NOMINAL.wheels)
     tv = _values(truth)
     _assert_targets(res.values - tv, tv, np.sqrt(np.diag(res.covariance)))
@@ -83,7 +87,7 @@ def test_recovers_radii_wheelbase_and_mounting(seed: int) -> None:
 
 def test_outlier_intervals_are_found_and_reported() -> None:
     truth = _truth(2)
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=2)
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=2)
     with pytest.warns(CalibrationWarning, match="wheel slip or failed exteroceptive motion"):
         res = calibrate_joint(
             drive.dphi_left_rad,
@@ -105,7 +109,7 @@ def test_outlier_intervals_are_found_and_reported() -> None:
 def test_model_is_exact_on_noise_free_data() -> None:
     truth = _truth(3)
     exact = truth.with_values(wheels=replace(truth.wheels, ticks_per_rev=10**9))
-    drive = synthetic.calibration_drive(
+    drive = calibration_drive(
         exact, nominal=NOMINAL, seed=3, shift_noise_px=0.0, n_shift_failures=0, n_slips=0
     )
     good = np.ones(len(drive.vis_motion), dtype=bool)
@@ -119,9 +123,7 @@ def test_residual_covariance_matches_the_noise_at_the_truth() -> None:
     truth = _truth(4)
     d2 = []
     for seed in range(4):
-        drive = synthetic.calibration_drive(
-            truth, nominal=NOMINAL, seed=seed, n_shift_failures=0, n_slips=0
-        )
+        drive = calibration_drive(truth, nominal=NOMINAL, seed=seed, n_shift_failures=0, n_slips=0)
         good = np.ones(len(drive.vis_motion), dtype=bool)
         groups = _group(
             drive.dphi_left_rad,
@@ -141,7 +143,7 @@ def test_covariance_matches_the_scatter_of_repeated_drives() -> None:
     truth = _truth(5)
     errs, sds = [], []
     for seed in range(20):
-        drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=100 + seed)
+        drive = calibration_drive(truth, nominal=NOMINAL, seed=100 + seed)
         res = _solve(drive)
         errs.append(res.values - _values(truth))
         sds.append(np.sqrt(np.diag(res.covariance)))
@@ -154,7 +156,7 @@ def test_covariance_matches_the_scatter_of_repeated_drives() -> None:
 
 def test_mirror_solution_fits_exactly_and_the_physical_one_is_returned() -> None:
     truth = _truth(6)
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=6)
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=6)
     good = np.ones(len(drive.vis_motion), dtype=bool)
     groups = _group(drive.dphi_left_rad, drive.dphi_right_rad, drive.vis_motion, None, good, 10)
     x = _values(truth)
@@ -171,7 +173,7 @@ def test_mirror_solution_fits_exactly_and_the_physical_one_is_returned() -> None
 
 def test_scale_and_radii_are_not_both_observable() -> None:
     truth = _truth(7)
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=7)
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=7)
     base = _solve(drive)
     k = 1.01  # a camera scale 1 % too large
     scaled = drive.vis_motion.copy()
@@ -202,7 +204,7 @@ def test_scale_and_radii_are_not_both_observable() -> None:
 
 def test_estimated_noise_when_none_is_given() -> None:
     truth = _truth(8)
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=8)
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=8)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
         res = calibrate_joint(
@@ -252,7 +254,7 @@ def test_whitening_with_model_error_matches_the_dense_covariance() -> None:
 
 
 def _with_kind_offsets(
-    drive: synthetic.SyntheticDrive, truth: Rig, sigma: np.ndarray, seed: int
+    drive: SyntheticDrive, truth: Rig, sigma: np.ndarray, seed: int
 ) -> np.ndarray:
     """V motions with one offset per kind of manoeuvre (robot-frame twist, proportional to
     each interval's wheel motion, ``sigma`` at the median motion): the model error of a
@@ -283,7 +285,7 @@ def test_model_error_between_manoeuvres_is_in_the_covariance() -> None:
     ):
         plan += [step, ("pause", 0.5)]
     truth = _truth(20)
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=20, plan=tuple(plan))  # type: ignore[arg-type]
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=20, plan=tuple(plan))  # type: ignore[arg-type]
     per_interval = np.array([30e-6, 30e-6, 8e-5])  # 0.5 % of 6 mm and of 0.016 rad
     bent = replace(drive, vis_motion=_with_kind_offsets(drive, truth, per_interval, seed=20))
     window = 10  # about 20 residuals per kind (the errors-in-variables bias stays 0.1 %)
@@ -300,7 +302,7 @@ def test_model_error_between_manoeuvres_is_in_the_covariance() -> None:
 
 
 def test_auto_window_follows_the_encoder_resolution() -> None:
-    drive = synthetic.calibration_drive(_truth(0), nominal=NOMINAL, seed=0)
+    drive = calibration_drive(_truth(0), nominal=NOMINAL, seed=0)
     w = auto_window(drive.dphi_left_rad, drive.dphi_right_rad, drive.wheel_sigma_rad)
     # sqrt(2) * tick / sqrt(12) / (0.003 * median motion per interval): about 30 at 25 fps
     assert 20 <= w <= 40
@@ -311,8 +313,8 @@ def test_auto_window_follows_the_encoder_resolution() -> None:
 # --------------------------------------------------------------------------- bad input
 
 
-def _plan_drive(plan: tuple[tuple[str, object], ...]) -> synthetic.SyntheticDrive:
-    return synthetic.calibration_drive(
+def _plan_drive(plan: tuple[tuple[str, object], ...]) -> SyntheticDrive:
+    return calibration_drive(
         _truth(9),
         nominal=NOMINAL,
         seed=9,
@@ -354,13 +356,13 @@ def test_turning_one_wheel_only_is_named() -> None:
 
 
 def test_encoder_counting_backwards_is_named() -> None:
-    drive = synthetic.calibration_drive(_truth(10), nominal=NOMINAL, seed=10)
+    drive = calibration_drive(_truth(10), nominal=NOMINAL, seed=10)
     with pytest.raises(CalibrationError, match="left encoder counts backwards"):
         calibrate_joint(-drive.dphi_left_rad, drive.dphi_right_rad, drive.vis_motion)
 
 
 def test_nan_intervals_are_skipped_with_a_warning() -> None:
-    drive = synthetic.calibration_drive(_truth(11), nominal=NOMINAL, seed=11)
+    drive = calibration_drive(_truth(11), nominal=NOMINAL, seed=11)
     vis = drive.vis_motion.copy()
     vis[[5, 500, 501]] = np.nan
     with pytest.warns(CalibrationWarning) as caught:

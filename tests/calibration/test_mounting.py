@@ -1,12 +1,13 @@
 """Manoeuvre detection from wheel increments and ``T_robot_vis`` from them (paper §3.2).
 
-Truth: ``visiodometry.calibration.synthetic`` drives (0.03 px shift noise, 500-tick encoders). The
-robot origin in V comes from about 800 spot-rotation steps of about 1 degree: 1-sigma near
-0.06 mm; the heading from about 350 straight steps: near 0.001 degrees. With equal wheel
-radii the commanded spot rotation turns exactly about the kinematic origin; with radii
+Truth: the simulator's calibration drives
+(``visiodometry.datasets.simulator.calibration_drive``: 0.03 px shift noise, 500-tick
+encoders). The robot origin in V comes from about 800 spot-rotation steps of about 1 degree:
+1-sigma near 0.06 mm; the heading from about 350 straight steps: near 0.001 degrees. With equal
+wheel radii the commanded spot rotation turns exactly about the kinematic origin; with radii
 differing by ``d`` its centre sits ``b d / 4`` to the side, which the test checks too. The
-robot's speed ripple (2 % by default) moves the centre the same way at random, by about
-0.2 mm over these drives; the accuracy tests drive without ripple to test the method alone.
+robot's speed ripple (2 % by default) moves the centre the same way at random, by about 0.2 mm
+over these drives; the accuracy tests drive without ripple to testthe method alone.
 """
 
 from __future__ import annotations
@@ -18,17 +19,17 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from visiodometry.calibration import synthetic
 from visiodometry.calibration.manoeuvres import classify_intervals, find_manoeuvres
 from visiodometry.calibration.mounting import calibrate_mounting
 from visiodometry.core.errors import CalibrationError, CalibrationWarning, InputError
 from visiodometry.core.rig import Rig, default_rig
+from visiodometry.datasets.simulator.calibration_drive import calibration_drive, perturbed_rig
 
 NOMINAL = default_rig()
 
 
 def _truth(seed: int, *, equal_radii: bool) -> Rig:
-    truth = synthetic.perturbed_rig(NOMINAL, np.random.default_rng(seed))
+    truth = perturbed_rig(NOMINAL, np.random.default_rng(seed))
     if equal_radii:
         r = truth.wheels.radius_left_m
         truth = truth.with_values(wheels=replace(truth.wheels, radius_right_m=r))
@@ -36,7 +37,7 @@ def _truth(seed: int, *, equal_radii: bool) -> Rig:
 
 
 def test_manoeuvres_match_the_driven_plan() -> None:
-    drive = synthetic.calibration_drive(_truth(0, equal_radii=False), nominal=NOMINAL, seed=0)
+    drive = calibration_drive(_truth(0, equal_radii=False), nominal=NOMINAL, seed=0)
     found = find_manoeuvres(drive.dphi_left_rad, drive.dphi_right_rad)
     planned = [(k, a, b) for k, a, b in drive.segments if k in ("spot", "straight")]
     for kind, a, b in planned:
@@ -59,7 +60,7 @@ def test_manoeuvres_match_the_driven_plan() -> None:
 @pytest.mark.parametrize("seed", [1, 2])
 def test_recovers_mounting_with_equal_radii(seed: int) -> None:
     truth = _truth(seed, equal_radii=True)
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=seed, speed_ripple=0.0)
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=seed, speed_ripple=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
         res = calibrate_mounting(drive.dphi_left_rad, drive.dphi_right_rad, drive.vis_motion)
@@ -85,7 +86,7 @@ def test_unequal_radii_move_the_spot_rotation_centre_as_predicted() -> None:
     w = truth.wheels
     d = 0.02  # right wheel 2 % larger
     truth = truth.with_values(wheels=replace(w, radius_right_m=w.radius_left_m * (1 + d)))
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=3, speed_ripple=0.0)
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=3, speed_ripple=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
         res = calibrate_mounting(drive.dphi_left_rad, drive.dphi_right_rad, drive.vis_motion)
@@ -98,7 +99,7 @@ def test_unequal_radii_move_the_spot_rotation_centre_as_predicted() -> None:
 
 
 def test_no_spot_rotation_is_named() -> None:
-    drive = synthetic.calibration_drive(
+    drive = calibration_drive(
         _truth(4, equal_radii=True),
         nominal=NOMINAL,
         seed=4,
@@ -109,7 +110,7 @@ def test_no_spot_rotation_is_named() -> None:
 
 
 def test_no_straight_drive_is_named() -> None:
-    drive = synthetic.calibration_drive(
+    drive = calibration_drive(
         _truth(5, equal_radii=True),
         nominal=NOMINAL,
         seed=5,
@@ -120,7 +121,7 @@ def test_no_straight_drive_is_named() -> None:
 
 
 def test_nan_motions_are_skipped_and_bad_shapes_refused() -> None:
-    drive = synthetic.calibration_drive(_truth(6, equal_radii=True), nominal=NOMINAL, seed=6)
+    drive = calibration_drive(_truth(6, equal_radii=True), nominal=NOMINAL, seed=6)
     vis = drive.vis_motion.copy()
     vis[100] = np.nan
     with pytest.warns(CalibrationWarning) as caught:

@@ -1,12 +1,12 @@
 """Tape-measure camera calibration (paper §3.1 as one least-squares problem).
 
-Truth comes from ``visiodometry.calibration.synthetic``: marks projected through known cameras with
-0.15 px Gaussian localisation noise (a good sub-pixel detector). Tolerances follow from it:
-about 23 marks over 230 px per camera and placement fix the scale along the tape to
-0.15 / (230 sqrt(23 / 12)) = 0.05 %, six placements to about 0.02 % (so 0.08 % is 4 sigma);
-camera 2's offset across the 0.48 m baseline to about 0.1 mm (the line's angle from camera
-1's 25 mm view, times the baseline; 0.5 mm allowed). Every check is against the truth and
-within 4 sigma of the reported uncertainty.
+Truth comes from ``tests/calibration/synthetic_tape.py``: marks projected through known
+cameras with 0.15 px Gaussian localisation noise (a good sub-pixel detector). Tolerances
+follow from it: about 23 marks over 230 px per camera and placement fix the scale along the
+tape to 0.15 / (230 sqrt(23 / 12)) = 0.05 %, six placements to about 0.02 % (so 0.08 % is 4
+sigma); camera 2's offset across the 0.48 m baseline to about 0.1 mm (the line's angle from
+camera 1's 25 mm view, times the baseline; 0.5 mm allowed). Every check is against the truth
+and within 4 sigma of the reported uncertainty.
 """
 
 from __future__ import annotations
@@ -18,15 +18,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from visiodometry.calibration import synthetic
+from tests.calibration.synthetic_tape import synthetic_tape, tape_lines
 from visiodometry.calibration.tape import TapeMarks, _Layout, _Problem, calibrate_tape
 from visiodometry.core.errors import CalibrationError, CalibrationWarning, InputError
 from visiodometry.core.rig import PAL_ASPECT, Camera, default_rig
+from visiodometry.datasets.simulator.calibration_drive import perturbed_rig
 
 
 def _truth(seed: int, **kwargs: float) -> tuple[tuple[Camera, ...], np.random.Generator]:
     rng = np.random.default_rng(seed)
-    return synthetic.perturbed_rig(default_rig(), rng, **kwargs).cameras, rng
+    return perturbed_rig(default_rig(), rng, **kwargs).cameras, rng
 
 
 def _quiet(*args: object, **kwargs: object):  # type: ignore[no-untyped-def]
@@ -59,7 +60,7 @@ def _check(
 
 def test_recovers_cameras_from_marks() -> None:
     truth, rng = _truth(1)
-    tape = synthetic.synthetic_tape(truth, synthetic.tape_lines(truth, rng), rng)
+    tape = synthetic_tape(truth, tape_lines(truth, rng), rng)
     res = _quiet(tape.marks, default_rig().cameras)
     _check(res.cameras, truth, res.uncertainty)
     assert set(res.uncertainty) == {
@@ -77,15 +78,15 @@ def test_recovers_cameras_from_marks() -> None:
 
 def test_one_placement_is_enough_with_known_aspect() -> None:
     truth, rng = _truth(2)
-    lines = synthetic.tape_lines(truth, rng, n_across=1, single_angles_deg=())
-    tape = synthetic.synthetic_tape(truth, lines, rng)
+    lines = tape_lines(truth, rng, n_across=1, single_angles_deg=())
+    tape = synthetic_tape(truth, lines, rng)
     res = _quiet(tape.marks, default_rig().cameras)
     _check(res.cameras, truth, res.uncertainty)
 
 
 def test_residuals_are_mapped_mark_minus_point_on_line() -> None:
     truth, rng = _truth(3)
-    tape = synthetic.synthetic_tape(truth, synthetic.tape_lines(truth, rng), rng)
+    tape = synthetic_tape(truth, tape_lines(truth, rng), rng)
     res = _quiet(tape.marks, default_rig().cameras)
     marks = tape.marks
     for k in range(0, len(marks), 17):
@@ -104,7 +105,7 @@ def test_residuals_are_mapped_mark_minus_point_on_line() -> None:
 
 def test_jacobian_matches_finite_differences() -> None:
     truth, rng = _truth(4)
-    tape = synthetic.synthetic_tape(truth, synthetic.tape_lines(truth, rng), rng)
+    tape = synthetic_tape(truth, tape_lines(truth, rng), rng)
     res = _quiet(tape.marks, default_rig().cameras, estimate_aspect=True)
     # rebuild the problem at the solution, perturb every parameter
     from visiodometry.calibration import tape as tape_mod
@@ -155,9 +156,7 @@ def test_aspect_estimated_from_placements_at_different_angles() -> None:
         )
         for i, c in enumerate(nominal.cameras)
     )
-    tape = synthetic.synthetic_tape(
-        truth, synthetic.tape_lines(truth, rng, single_angles_deg=(45.0, 90.0)), rng
-    )
+    tape = synthetic_tape(truth, tape_lines(truth, rng, single_angles_deg=(45.0, 90.0)), rng)
     res = _quiet(tape.marks, nominal.cameras, estimate_aspect=True)
     assert res.aspect_estimated == (True, True)
     for i, (got, want) in enumerate(zip(res.cameras, truth)):
@@ -174,9 +173,7 @@ def test_aspect_estimated_from_placements_at_different_angles() -> None:
 
 def test_aspect_not_observable_from_parallel_placements_is_said() -> None:
     truth, rng = _truth(6)
-    tape = synthetic.synthetic_tape(
-        truth, synthetic.tape_lines(truth, rng, single_angles_deg=()), rng
-    )
+    tape = synthetic_tape(truth, tape_lines(truth, rng, single_angles_deg=()), rng)
     with pytest.warns(CalibrationWarning) as caught:
         res = calibrate_tape(tape.marks, default_rig().cameras, estimate_aspect=True)
     assert [str(w.message) for w in caught] == list(res.warnings)
@@ -189,7 +186,7 @@ def test_aspect_not_observable_from_parallel_placements_is_said() -> None:
 
 def test_misread_graduations_are_flagged_and_excluded() -> None:
     truth, rng = _truth(7)
-    tape = synthetic.synthetic_tape(truth, synthetic.tape_lines(truth, rng), rng, n_misread=3)
+    tape = synthetic_tape(truth, tape_lines(truth, rng), rng, n_misread=3)
     with pytest.warns(CalibrationWarning, match="off its line; excluded"):
         res = calibrate_tape(tape.marks, default_rig().cameras)
     assert set(np.flatnonzero(~res.inlier)) == set(tape.misread.tolist())
@@ -200,11 +197,11 @@ def test_misread_graduations_are_flagged_and_excluded() -> None:
 
 def test_covariance_matches_the_scatter_of_repeated_calibrations() -> None:
     truth, rng = _truth(8)
-    lines = synthetic.tape_lines(truth, rng)
+    lines = tape_lines(truth, rng)
     errs, sds = [], []
     for seed in range(40):
         r = np.random.default_rng(100 + seed)
-        tape = synthetic.synthetic_tape(truth, lines, r)
+        tape = synthetic_tape(truth, lines, r)
         res = _quiet(tape.marks, default_rig().cameras)
         c = res.cameras[1]
         errs.append(
@@ -314,7 +311,7 @@ def test_marks_read_from_a_csv_file_calibrate(tmp_path: Path) -> None:
     from visiodometry.datasets.marks import read_marks, write_marks
 
     truth, rng = _truth(9)
-    tape = synthetic.synthetic_tape(truth, synthetic.tape_lines(truth, rng), rng)
+    tape = synthetic_tape(truth, tape_lines(truth, rng), rng)
     m = tape.marks
     numbered = [str(int(str(p)[1:])) for p in m.placement]  # "p3" -> "3"
     write_marks(tmp_path / "marks.csv", TapeMarks(numbered, m.camera, m.u_px, m.v_px, m.reading_m))

@@ -19,7 +19,6 @@ import math
 import numpy as np
 import pytest
 
-from visiodometry.calibration import synthetic
 from visiodometry.calibration.tape import calibrate_tape
 from visiodometry.calibration.tape_detect import (
     _levenberg_marquardt_batch,
@@ -29,6 +28,7 @@ from visiodometry.calibration.tape_detect import (
 )
 from visiodometry.core.errors import CalibrationError, InputError
 from visiodometry.core.rig import Camera, Rig, default_rig
+from visiodometry.datasets.simulator.calibration_drive import perturbed_rig
 from visiodometry.datasets.simulator.tape import TapeStyle, default_placements, render_tape_views
 
 NOMINAL = default_rig()
@@ -61,7 +61,7 @@ def _errors(views: object, nominal: Rig) -> tuple[np.ndarray, int, int]:
 def tape_views() -> tuple[Rig, object]:
     """A perturbed rig and its images of the simulator's default placements (6 across both
     views, 2 per camera at 45 and -30 degrees to them)."""
-    truth = synthetic.perturbed_rig(NOMINAL, np.random.default_rng(2))
+    truth = perturbed_rig(NOMINAL, np.random.default_rng(2))
     return truth, render_tape_views(truth, seed=2)
 
 
@@ -126,7 +126,7 @@ def test_an_unmirrored_camera_reads_the_other_way() -> None:
 def test_textured_ground(ground: str) -> None:
     if ground == "grass":
         pytest.importorskip("skimage")  # the grass photograph comes from scikit-image
-    truth = synthetic.perturbed_rig(NOMINAL, np.random.default_rng(4))
+    truth = perturbed_rig(NOMINAL, np.random.default_rng(4))
     placements = default_placements(truth, seed=4)
     views = render_tape_views(
         truth, seed=4, ground=ground, placements=placements[:2] + placements[6:7]

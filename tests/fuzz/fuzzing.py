@@ -546,10 +546,28 @@ def _plan() -> tuple[Any, ...]:
     return tuple(make[kind](*values) for kind, *values in SEED_PLAN)
 
 
+def _suite_module(name: str) -> Any:
+    """A module of the test suite (``tests/<name>.py``), loaded by path."""
+    import importlib.util
+
+    known = f"visiodometry_{name.replace('/', '_')}"
+    if known in sys.modules:
+        return sys.modules[known]
+    path = Path(__file__).resolve().parents[1] / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(known, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[known] = module  # (its dataclasses look their module up there)
+    spec.loader.exec_module(module)
+    return module
+
+
 def make_seeds(root: Path) -> Seeds:
     """Simulate the seed recording in every format and make the text inputs beside it;
     run the unmutated recordings once for the reference results."""
-    from visiodometry.calibration.synthetic import synthetic_tape, tape_lines
+    # the test suite's hand-clicked tape marks, by path: the harness is also loaded by path
+    clicked = _suite_module("calibration/synthetic_tape")
+    synthetic_tape, tape_lines = clicked.synthetic_tape, clicked.tape_lines
     from visiodometry.core.rig import save_rig
     from visiodometry.datasets import open_recording, write_marks, write_survey, write_tum
     from visiodometry.datasets.simulator.presets import SimConfig

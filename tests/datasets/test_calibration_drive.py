@@ -1,4 +1,4 @@
-"""The calibration data generator obeys the rig model and its stated noise."""
+"""The simulator's calibration drive obeys the rig model and its stated noise."""
 
 from __future__ import annotations
 
@@ -6,36 +6,16 @@ import math
 
 import numpy as np
 
-from visiodometry.calibration import synthetic
 from visiodometry.core import se2
 from visiodometry.core.rig import default_rig
+from visiodometry.datasets.simulator.calibration_drive import calibration_drive, perturbed_rig
 
 NOMINAL = default_rig()
 
 
-def test_noise_free_tape_marks_lie_on_their_lines_at_their_readings() -> None:
-    rng = np.random.default_rng(0)
-    truth = synthetic.perturbed_rig(NOMINAL, rng)
-    lines = synthetic.tape_lines(truth.cameras, rng)
-    tape = synthetic.synthetic_tape(truth.cameras, lines, rng, mark_sigma_px=0.0)
-    m = tape.marks
-    for k in range(len(m)):
-        cam = truth.camera(str(m.camera[k]))
-        j = int(str(m.placement[k])[1:]) - 1
-        x, y, a = lines[j]
-        want = np.array([x, y]) + (m.reading_m[k] - tape.anchor_reading_m[j]) * np.array(
-            [math.cos(a), math.sin(a)]
-        )
-        np.testing.assert_allclose(cam.pixel_to_vis(m.uv_px[k]), want, atol=1e-12)
-        assert 0 <= m.u_px[k] <= cam.width_px - 1 and 0 <= m.v_px[k] <= cam.height_px - 1
-    # every across placement reaches both cameras
-    seen = {(str(p), str(c)) for p, c in zip(m.placement, m.camera)}
-    assert all((f"p{j + 1}", "left") in seen and (f"p{j + 1}", "right") in seen for j in range(4))
-
-
 def test_drive_follows_the_plan_and_the_encoders_count_ticks() -> None:
-    truth = synthetic.perturbed_rig(NOMINAL, np.random.default_rng(1))
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=1, n_slips=0)
+    truth = perturbed_rig(NOMINAL, np.random.default_rng(1))
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=1, n_slips=0)
     tick = 2 * math.pi / truth.wheels.ticks_per_rev
     np.testing.assert_allclose(np.round(drive.dphi_left_rad / tick) * tick, drive.dphi_left_rad)
     for kind, a, b in drive.segments:
@@ -50,8 +30,8 @@ def test_drive_follows_the_plan_and_the_encoders_count_ticks() -> None:
 
 
 def test_vis_motion_noise_matches_its_covariance() -> None:
-    truth = synthetic.perturbed_rig(NOMINAL, np.random.default_rng(2))
-    drive = synthetic.calibration_drive(truth, nominal=NOMINAL, seed=2, n_shift_failures=0)
+    truth = perturbed_rig(NOMINAL, np.random.default_rng(2))
+    drive = calibration_drive(truth, nominal=NOMINAL, seed=2, n_shift_failures=0)
     true_vis = truth.robot_to_vis_motion(drive.robot_motion)
     d = se2.logmap(se2.between(true_vis, drive.vis_motion))  # V^-1 V_hat, tangent space
     m2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(drive.vis_covariance), d)

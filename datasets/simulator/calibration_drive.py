@@ -1,17 +1,20 @@
-"""Calibration data with known truth: tape marks and calibration drives.
+"""Calibration drives with known truth: the data of the joint calibration and of the
+mounting calibration (paper §3.2) without rendering images.
 
-Used by the tests and the calibration benchmark, and importable by anyone who wants to try
-the solvers on data whose answer is known. Everything is generated through the rig model
-(``Camera.vis_to_pixel``, ``Camera.shift_for_motion``, ``Wheels.motion``), so the data obey
-exactly the conventions the solvers assume, with realistic noise on top:
+Everything is generated through the rig model (``Camera.shift_for_motion``,
+``Wheels.motion``), so the data obey exactly the conventions the solvers assume, with
+realistic noise on top: wheel angles from quantised encoder counts (ticks, not angles, are
+what a real robot reports), V-frame motions estimated by least squares from the two cameras'
+shifts with Gaussian shift noise (the noise and covariance a visiodometry motion solve
+produces, to first order), a few intervals with a failed shift (phase-correlation mis-peak)
+and a few with wheel slip. The rendered counterpart is the ``calibration`` preset of
+:mod:`visiodometry.datasets.simulator.run`.
 
-- tape marks: Gaussian mark localisation noise in pixels and, optionally, misread
-  graduations (a reading one pitch off, the typical blunder);
-- drives: wheel angles from quantised encoder counts (ticks, not angles, are what a real
-  robot reports), V-frame motions estimated by least squares from the two cameras' shifts
-  with Gaussian shift noise (the noise and covariance a visiodometry motion solve produces,
-  to first order), a few intervals with a failed shift (phase-correlation mis-peak) and a
-  few with wheel slip.
+The true robot is the simulator's (:class:`~visiodometry.datasets.simulator.robot.RigErrors`
+applied by :func:`~visiodometry.datasets.simulator.robot.true_rig`), with errors drawn at
+random by :func:`perturbed_rig`. The speed profile is not the simulator's per-millisecond
+one (:mod:`visiodometry.datasets.simulator.robot`): a drive here is sampled per frame
+interval, each increment the exact difference of the trapezoid's positions.
 """
 
 from __future__ import annotations
@@ -25,13 +28,10 @@ import numpy.typing as npt
 
 from visiodometry.core.errors import InputError
 from visiodometry.core.rig import Camera, Rig, Wheels
-from visiodometry.core.tape_marks import TapeMarks
+from visiodometry.datasets.simulator.robot import RigErrors, true_rig
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
-
-#: Tape graduation pitch (1 mm), as on any metric measuring tape.
-TAPE_PITCH_M = 1e-3
 
 
 # --------------------------------------------------------------------------- truth
@@ -50,165 +50,38 @@ def perturbed_rig(
 ) -> Rig:
     """A "true" rig near ``nominal``: each value off by a uniform random amount up to the
     given bounds (radii and wheelbase in percent, ``T_robot_vis`` in metres and degrees,
-    cameras' scale, yaw and origin). Camera 1 keeps yaw 0 and origin 0: it defines V."""
-    w = nominal.wheels
+    cameras' scale, yaw and origin). Camera 1 keeps its yaw and origin: it defines V.
 
-    def pct(value: float) -> float:
-        return value * (1.0 + rng.uniform(-1.0, 1.0) * wheel_pct / 100.0)
-
-    wheels = Wheels(
-        radius_left_m=pct(w.radius_left_m),
-        radius_right_m=pct(w.radius_right_m),
-        wheelbase_m=pct(w.wheelbase_m),
-        ticks_per_rev=w.ticks_per_rev,
-        counter_bits=w.counter_bits,
-    )
-    T = np.array(nominal.T_robot_vis, dtype=float)
-    T[:2] += rng.uniform(-1.0, 1.0, 2) * offset_m
-    T[2] += math.radians(rng.uniform(-1.0, 1.0) * yaw_deg)
-    cams = []
-    for i, cam in enumerate(nominal.cameras):
-        p = cam.parameters()
-        yaw = (
-            0.0
-            if i == 0
-            else float(p["yaw_rad"]) + math.radians(rng.uniform(-1.0, 1.0) * camera_yaw_deg)
-        )
-        origin = np.zeros(2) if i == 0 else cam.origin_m + rng.uniform(-1, 1, 2) * camera_offset_m
-        cams.append(
-            Camera.from_parameters(
-                cam.name,
-                width_px=cam.width_px,
-                height_px=cam.height_px,
-                scale_m_per_px=float(p["scale_m_per_px"])
-                * (1.0 + rng.uniform(-1.0, 1.0) * camera_scale_pct / 100.0),
-                aspect=float(p["aspect"]),
-                shear=float(p["shear"]),
-                yaw_rad=yaw,
-                mirrored=bool(p["mirrored"]),
-                origin_m=(float(origin[0]), float(origin[1])),
-            )
-        )
-    return nominal.with_values(cameras=tuple(cams), T_robot_vis=T, wheels=wheels)
-
-
-# --------------------------------------------------------------------------- tape
-
-
-@dataclass(frozen=True, eq=False)
-class SyntheticTape:
-    """Tape marks with their truth.
-
-    ``lines`` holds each placement's ``(x_m, y_m, angle_rad)`` in V: the point at reading
-    ``anchor_reading_m`` and the direction of increasing readings. ``misread`` lists the
-    rows of ``marks`` whose reading was corrupted (one pitch off).
+    The errors are drawn as :class:`RigErrors` (radii and wheelbase, ``T_robot_vis``, then
+    per camera its yaw, origin and scale) and applied by :func:`true_rig`; the rig's other
+    fields (its uncertainty, residuals) are those of ``nominal``.
     """
-
-    marks: TapeMarks
-    cameras: tuple[Camera, ...]
-    lines: Array
-    anchor_reading_m: Array
-    misread: IntArray
-
-
-def tape_lines(
-    cameras: Sequence[Camera],
-    rng: np.random.Generator,
-    *,
-    n_across: int = 4,
-    single_angles_deg: Sequence[float] = (45.0, 90.0),
-) -> Array:
-    """Tape placements ``(x_m, y_m, angle_rad)`` in V that a person would lay.
-
-    ``n_across`` placements per further camera run from camera 1's view to that camera's
-    (they can differ in angle only by the views' width over the baseline, a few degrees);
-    for every camera, one placement per ``single_angles_deg`` crosses only its view, at
-    that angle to the across direction, which is what makes the pixel aspect observable.
-    """
-    out = []
-    o0 = cameras[0].origin_m
-    half_view = 0.5 * min(
-        cameras[0].width_px * abs(cameras[0].pixel_to_ground[0, 0]),
-        cameras[0].height_px * abs(cameras[0].pixel_to_ground[1, 1]),
-    )
-    for cam in cameras[1:]:
-        base = cam.origin_m - o0
-        ang = math.atan2(base[1], base[0])
-        normal = np.array([-math.sin(ang), math.cos(ang)])
-        for _ in range(n_across):
-            a = o0 + normal * rng.uniform(-0.5, 0.5) * half_view
-            b = cam.origin_m + normal * rng.uniform(-0.5, 0.5) * half_view
-            d = b - a
-            theta = math.atan2(d[1], d[0]) + (math.pi if rng.uniform() < 0.5 else 0.0)
-            out.append((*(0.5 * (a + b)), theta))
-    for cam in cameras:
-        if len(cameras) > 1:
-            other = cameras[1] if cam is cameras[0] else cameras[0]
-            base = other.origin_m - cam.origin_m
-            ang = math.atan2(base[1], base[0])
+    rel = [rng.uniform(-1.0, 1.0) * wheel_pct / 100.0 for _ in range(3)]
+    offset = rng.uniform(-1.0, 1.0, 2) * offset_m
+    dyaw = math.radians(rng.uniform(-1.0, 1.0) * yaw_deg)
+    yaws, origins, scales = [], [], []
+    for i in range(len(nominal.cameras)):
+        if i == 0:
+            yaws.append(0.0)
+            origins.append((0.0, 0.0))
         else:
-            ang = 0.0
-        for extra in single_angles_deg:
-            p = cam.origin_m + rng.uniform(-0.3, 0.3, 2) * half_view
-            out.append((*p, ang + math.radians(extra)))
-    return np.array(out, dtype=float)
-
-
-def synthetic_tape(
-    cameras: Sequence[Camera],
-    lines: npt.ArrayLike,
-    rng: np.random.Generator,
-    *,
-    mark_sigma_px: float = 0.15,
-    pitch_m: float = TAPE_PITCH_M,
-    n_misread: int = 0,
-    margin_px: float = 3.0,
-) -> SyntheticTape:
-    """The marks every camera sees of every placement, with localisation noise.
-
-    Each mark is where a graduation (every ``pitch_m``) meets the tape's edge, projected
-    through the true camera (``Camera.vis_to_pixel``), kept when at least ``margin_px``
-    inside the image, plus isotropic Gaussian noise of ``mark_sigma_px``. ``n_misread``
-    marks get a reading one pitch off.
-    """
-    L = np.asarray(lines, dtype=float).reshape(-1, 3)
-    cols: dict[str, list[npt.NDArray[np.generic]]] = {k: [] for k in ("p", "c", "u", "v", "r")}
-    anchors = np.round(rng.uniform(0.2, 1.5, len(L)) / pitch_m) * pitch_m
-    for j, (x, y, th) in enumerate(L):
-        d = np.array([math.cos(th), math.sin(th)])
-        k = np.arange(-1500, 1501)
-        r = anchors[j] + k * pitch_m
-        pts = np.array([x, y]) + np.outer(k * pitch_m, d)
-        for cam in cameras:
-            uv = cam.vis_to_pixel(pts)
-            ok = (
-                (uv[:, 0] >= margin_px)
-                & (uv[:, 0] <= cam.width_px - 1 - margin_px)
-                & (uv[:, 1] >= margin_px)
-                & (uv[:, 1] <= cam.height_px - 1 - margin_px)
-            )
-            n = int(np.count_nonzero(ok))
-            if n == 0:
-                continue
-            noisy = uv[ok] + rng.normal(0.0, mark_sigma_px, (n, 2))
-            cols["p"].append(np.full(n, f"p{j + 1}"))
-            cols["c"].append(np.full(n, cam.name))
-            cols["u"].append(noisy[:, 0])
-            cols["v"].append(noisy[:, 1])
-            cols["r"].append(r[ok])
-    if not cols["u"]:
-        raise InputError("synthetic tape: no placement crosses any camera's view")
-    reading = np.concatenate(cols["r"]).astype(float)
-    misread = np.sort(rng.choice(len(reading), size=n_misread, replace=False)).astype(np.int64)
-    reading[misread] += pitch_m * rng.choice([-1.0, 1.0], size=n_misread)
-    marks = TapeMarks(
-        placement=np.concatenate(cols["p"]),
-        camera=np.concatenate(cols["c"]),
-        u_px=np.concatenate(cols["u"]).astype(float),
-        v_px=np.concatenate(cols["v"]).astype(float),
-        reading_m=reading,
+            yaws.append(math.radians(rng.uniform(-1.0, 1.0) * camera_yaw_deg))
+            o = rng.uniform(-1, 1, 2) * camera_offset_m
+            origins.append((float(o[0]), float(o[1])))
+        scales.append(rng.uniform(-1.0, 1.0) * camera_scale_pct / 100.0)
+    errors = RigErrors(
+        radius_left_rel=rel[0],
+        radius_right_rel=rel[1],
+        wheelbase_rel=rel[2],
+        scale_rel=tuple(scales),
+        yaw_rad=tuple(yaws),
+        origin_offset_m=tuple(origins),
+        T_robot_vis_offset=(float(offset[0]), float(offset[1]), dyaw),
     )
-    return SyntheticTape(marks, tuple(cameras), L, anchors, misread)
+    truth = true_rig(nominal, errors)
+    return nominal.with_values(
+        cameras=truth.cameras, T_robot_vis=truth.T_robot_vis, wheels=truth.wheels
+    )
 
 
 # --------------------------------------------------------------------------- drives
