@@ -55,11 +55,6 @@ class CalibrationWarning(UserWarning):
     """
 
 
-def one_line(message: str) -> str:
-    """Collapse whitespace so that an error message stays on one line."""
-    return " ".join(message.split())
-
-
 _OPTION_NAMES: ContextVar[Mapping[str, str] | None] = ContextVar(
     "visiodometry_option_names", default=None
 )

@@ -274,13 +274,6 @@ class Rig:
             f"rig has no camera {name!r}; cameras are {[c.name for c in self.cameras]}"
         )
 
-    @property
-    def T_robot_vis_pose2(self) -> Any:
-        """``T_robot_vis`` as a ``gtsam.Pose2``."""
-        import gtsam
-
-        return gtsam.Pose2(*self.T_robot_vis)
-
     def vis_to_robot_motion(self, vis_motion: npt.ArrayLike) -> Array:
         """Robot motion ``T_robot_vis * V * T_robot_vis^-1`` of V-frame motions (paper eq. 5)."""
         return se2.conjugate(self.T_robot_vis, vis_motion)
