@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from tests.calibration.synthetic_tape import synthetic_tape, tape_lines
-from visiodometry.calibration.tape import TapeMarks, _Layout, _Problem, calibrate_tape
+from visiodometry.calibration.tape import TapeMarks, calibrate_tape
+from visiodometry.calibration.tape_model import _Fixed, _Layout, _Problem
 from visiodometry.core.errors import CalibrationError, CalibrationWarning, InputError
 from visiodometry.core.rig import PAL_ASPECT, Camera, default_rig
 from visiodometry.datasets.simulator.calibration_drive import perturbed_rig
@@ -108,8 +109,6 @@ def test_jacobian_matches_finite_differences() -> None:
     tape = synthetic_tape(truth, tape_lines(truth, rng), rng)
     res = _quiet(tape.marks, default_rig().cameras, estimate_aspect=True)
     # rebuild the problem at the solution, perturb every parameter
-    from visiodometry.calibration import tape as tape_mod
-
     cams = default_rig().cameras
     marks = tape.marks
     names = [c.name for c in cams]
@@ -117,7 +116,7 @@ def test_jacobian_matches_finite_differences() -> None:
     cam = np.array([names.index(c) for c in marks.camera])
     plc = np.array([placements.index(p) for p in marks.placement])
     params = [c.parameters() for c in cams]
-    fixed = tape_mod._Fixed(
+    fixed = _Fixed(
         mirror=np.stack([np.diag([1.0, -1.0]) for _ in params]),
         shear=np.array([0.01, -0.02]),  # a non-zero shear exercises every term
         aspect=np.array([float(p["aspect"]) for p in params]),
