@@ -20,12 +20,8 @@ import numpy as np
 import pytest
 
 from visiodometry.calibration.tape import calibrate_tape
-from visiodometry.calibration.tape_detect import (
-    _levenberg_marquardt_batch,
-    _solve_small,
-    detect_marks,
-    detect_tape,
-)
+from visiodometry.calibration.tape_detect import detect_marks, detect_tape
+from visiodometry.calibration.tape_profiles import _levenberg_marquardt_batch, _solve_small
 from visiodometry.core.errors import CalibrationError, InputError
 from visiodometry.core.rig import Camera, Rig, default_rig
 from visiodometry.datasets.simulator.calibration_drive import perturbed_rig
