@@ -1993,6 +1993,8 @@ def open_recording(
         The rig to process with (e.g. from a calibration), in place of any stored one: its
         camera names and order choose the image topics.
 
+    Notes
+    -----
     When a role cannot be detected (ambiguous or missing), using it raises a one-line
     :class:`DataError` listing the topics there are, with types and counts.
     """

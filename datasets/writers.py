@@ -112,6 +112,8 @@ class RecordingWriter:
         :func:`visiodometry.core.atomic.claim_output` allows: never a folder with a rosbag1 file, a
         file with a folder, the working directory or a folder holding it.
 
+    Notes
+    -----
     Use as a context manager: on an exception the partial output is removed.
     :attr:`metadata` may be completed (labels, notes, survey, extra) until :meth:`close`.
     """

@@ -156,6 +156,8 @@ class CameraRenderer:
         (focal length in pixels = height / pixel size, the pixel size being
         ``sqrt(|det pixel_to_ground|)``).
 
+    Notes
+    -----
     A renderer keeps the ground window of its last frame (and ``ground`` its tiles): one
     renderer, with its own ground, serves one thread, which renders its frames in order.
     """

@@ -219,6 +219,8 @@ class GroundTexture:
     cache_tiles
         Number of tiles kept in memory (each ``tile_texels**2`` float32).
 
+    Notes
+    -----
     One texture serves one thread: the simulator gives each camera its own (they share
     the read-only sources).
     """
