@@ -1,6 +1,6 @@
-"""The documents: the README's size and links, and an API page for every public module
-(skipped where the ``docs`` extra is not installed; ``.ci/run`` installs it, runs this file
-and builds the site with ``mkdocs build --strict``)."""
+"""The documents: the README's size and links, an API page for every public module, and the
+page the benchmarks write (skipped where the ``docs`` extra is not installed; ``.ci/run``
+installs it, runs this file and builds the site with ``mkdocs build --strict``)."""
 
 from __future__ import annotations
 
@@ -141,3 +141,71 @@ def test_readme_links_every_page_of_the_docs() -> None:
     linked = {(ROOT / t.partition("#")[0]).resolve() for t in _LINK.findall(text)}
     pages = {p.resolve() for p in PAGES.glob("*.md")} | {(PAGES / "api" / "index.md").resolve()}
     assert not sorted(str(p.relative_to(ROOT)) for p in pages - linked)
+
+
+# -- the benchmarks' page -------------------------------------------------------------------
+
+_report = _load(ROOT / "tests" / "bench" / "_report.py", "visiodometry_bench_report")
+
+
+def test_benchmarks_page_has_one_section_per_benchmark() -> None:
+    page = (PAGES / "benchmarks.md").read_text(encoding="utf-8")
+    names = [m["name"] for m in _report._SECTION.finditer(page)]
+    assert names == list(_report.ORDER)
+    scripts = sorted(
+        p.stem.removeprefix("bench_") for p in (ROOT / "tests" / "bench").glob("bench_*.py")
+    )
+    assert sorted(names) == scripts
+
+
+def test_a_run_replaces_only_its_own_section(tmp_path: Path) -> None:
+    page = tmp_path / "benchmarks.md"
+    page.write_text((PAGES / "benchmarks.md").read_text(encoding="utf-8"), encoding="utf-8")
+    before = {m["name"]: m.group(0) for m in _report._SECTION.finditer(page.read_text())}
+    _report.record("fusion", "a table\n\nfusion: poses=3 poses_per_s_first10k=1.0\n", page)
+    text = page.read_text(encoding="utf-8")
+    after = {m["name"]: m.group(0) for m in _report._SECTION.finditer(text)}
+    assert list(after) == list(_report.ORDER)
+    assert {n: s for n, s in after.items() if n != "fusion"} == {
+        n: s for n, s in before.items() if n != "fusion"
+    }
+    assert "Last line:\n\n```text\nfusion: poses=3 poses_per_s_first10k=1.0\n```" in after["fusion"]
+    assert "a table" in after["fusion"] and "Seeded" not in after["fusion"]
+    assert text.startswith("# Benchmarks\n")
+    _report.record("fusion", "again\nfusion: poses=4\n", page)
+    again = page.read_text(encoding="utf-8")
+    assert again.count("<!-- bench:fusion -->") == 1 and "poses=3" not in again
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_first_run_makes_the_page(tmp_path: Path) -> None:
+    page = tmp_path / "benchmarks.md"
+    _report.record("zeta", "only line\n", page)
+    _report.record("shifts", "shifts: textured_rms_px=0.01\n", page)
+    text = page.read_text(encoding="utf-8")
+    assert text.startswith(_report.HEADER)
+    assert text.index("<!-- bench:shifts -->") < text.index("<!-- bench:zeta -->")
+
+
+def test_run_prints_as_before_and_records_only_a_success(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    page = tmp_path / "benchmarks.md"
+    monkeypatch.setattr(_report, "PAGE", page)
+
+    def failing() -> int:
+        print("half a table")
+        return 1
+
+    assert _report.run(failing, "shifts") == 1
+    assert not page.exists()
+    assert capsys.readouterr().out == "half a table\n"
+
+    def passing() -> int:
+        print("table")
+        print("shifts: textured_rms_px=0.0100")
+        return 0
+
+    assert _report.run(passing, "shifts") == 0
+    assert capsys.readouterr().out.startswith("table\nshifts: textured_rms_px=0.0100\n")
+    assert "```text\nshifts: textured_rms_px=0.0100\n```" in page.read_text(encoding="utf-8")

@@ -70,4 +70,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import _report  # tests/bench/_report.py: the figures go to docs/pages/benchmarks.md
+
+    sys.exit(_report.run(main, "shifts"))
