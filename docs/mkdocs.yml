@@ -33,6 +33,9 @@ plugins:
           # paths: set by namespace.py to a view of the checkout as the installed namespace
           options:
             docstring_style: numpy
+            extensions:
+              - sphinx_roles.py:SphinxRoles
+            scoped_crossrefs: true
             show_source: false
             show_root_heading: true
             show_root_full_path: true

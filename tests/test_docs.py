@@ -209,3 +209,37 @@ def test_run_prints_as_before_and_records_only_a_success(
     assert _report.run(passing, "shifts") == 0
     assert capsys.readouterr().out.startswith("table\nshifts: textured_rms_px=0.0100\n")
     assert "```text\nshifts: textured_rms_px=0.0100\n```" in page.read_text(encoding="utf-8")
+
+
+# -- Sphinx roles in docstrings -------------------------------------------------------------
+
+
+def test_sphinx_roles_become_links_code_or_a_reference_autorefs_rejects(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    griffe = pytest.importorskip("griffe")
+    roles = _load(ROOT / "docs" / "sphinx_roles.py", "visiodometry_docs_sphinx_roles")
+    monkeypatch.setattr(roles, "TOP", "probe")  # a package of its own, not the checkout's
+    modules = {
+        "a.py": (
+            "import warnings\n"
+            "from probe.b import Shown\n\n"
+            "def f():\n"
+            '    """See :func:`g`, :class:`~probe.b.Shown`, :class:`Shown`,\n'
+            "    :func:`_private`, :func:`warnings.warn` and :func:`nowhere`.\n"
+            '    """\n\n'
+            "def g():\n"
+            '    """Documented."""\n\n'
+            "def _private():\n"
+            '    """Not shown."""\n'
+        ),
+        "b.py": 'class Shown:\n    """Documented."""\n',
+    }
+    with griffe.temporary_visited_package(
+        "probe", modules, extensions=griffe.load_extensions(roles.SphinxRoles)
+    ) as package:
+        text = package["a.f"].docstring.value
+    assert text.split("\n")[0] == (
+        "See [`g`][probe.a.g], [`Shown`][probe.b.Shown], [`Shown`][probe.b.Shown],"
+    )
+    assert "`_private`, `warnings.warn` and [`nowhere`][" in text

@@ -726,7 +726,8 @@ def _plain(path: str | os.PathLike[str], *, folder: bool) -> _Staging:
 def atomic_file(path: str | os.PathLike[str], *, suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path for the file ``path``; on success it replaces ``path``.
 
-    The library's plain writer (:func:`save_rig`, :func:`write_tum`, ...): an existing file
+    The library's plain writer (:func:`~visiodometry.core.rig.save_rig`,
+    :func:`~visiodometry.datasets.trajectory.write_tum`, ...): an existing file
     is replaced, a folder or a path :func:`forbidden_reason` names is refused. Commands
     claim their outputs with :func:`claim_output` instead. ``suffix`` is appended to the
     temporary's name (some writers choose their format by it). On error nothing changes.
