@@ -6,6 +6,8 @@ site_description: >-
   Dual ground-camera visiodometry fused with wheel odometry in GTSAM: trajectory smoothing,
   slip reports, joint kinematic-extrinsic calibration
 docs_dir: pages
+# Without -d the site goes to build/site/ (ignored by git), never among the sources.
+site_dir: ../build/site
 strict: true
 theme:
   name: mkdocs
