@@ -11,6 +11,10 @@ cov_thetatheta`` and one row per pose; the six entries are the upper triangle of
 3x3 covariance in its tangent space, ordered ``(x, y, theta)`` as ``gtsam.Pose2``'s
 (perturbations in the pose's own frame: ``pose * Expmap(delta)``). Empty covariance
 entries mean "no covariance".
+
+The :class:`~visiodometry.core.trajectory.Trajectory` type itself lives in the core (fusion
+makes trajectories without reading files); it is re-exported here, where it was defined
+before, so ``from visiodometry.datasets.trajectory import Trajectory`` keeps working.
 """
 
 from __future__ import annotations
@@ -18,7 +22,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
@@ -26,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from visiodometry.core.atomic import write_text_atomic
-from visiodometry.core.errors import InputError
+from visiodometry.core.trajectory import Trajectory as Trajectory  # re-exported
 from visiodometry.datasets.errors import DataError
 from visiodometry.datasets.textio import csv_float, csv_int, read_text
 
@@ -59,44 +62,6 @@ def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
 def quaternion_from_yaw(theta_rad: float) -> tuple[float, float, float, float]:
     """``(qx, qy, qz, qw)`` of a rotation by ``theta_rad`` about z."""
     return 0.0, 0.0, math.sin(theta_rad / 2.0), math.cos(theta_rad / 2.0)
-
-
-@dataclass(frozen=True, eq=False)
-class Trajectory:
-    """Stamped planar poses ``(x_m, y_m, theta_rad)`` with optional ``(n, 3, 3)`` covariances."""
-
-    stamps_ns: npt.NDArray[np.int64]
-    poses: Array
-    cov: Array | None = None
-
-    def __post_init__(self) -> None:
-        stamps = np.asarray(self.stamps_ns, dtype=np.int64).reshape(-1)
-        poses = np.asarray(self.poses, dtype=float).reshape(-1, 3)
-        if poses.shape[0] != stamps.size:
-            raise InputError(f"trajectory: {stamps.size} stamps but {poses.shape[0]} poses")
-        if not np.all(np.isfinite(poses)):
-            raise InputError("trajectory: poses hold NaN or infinite values")
-        if np.any(np.diff(stamps) <= 0):
-            i = int(np.flatnonzero(np.diff(stamps) <= 0)[0]) + 1
-            raise InputError(
-                f"trajectory: stamps must increase; pose {i} is not after pose {i - 1}"
-            )
-        cov = None
-        if self.cov is not None:
-            cov = np.asarray(self.cov, dtype=float)
-            if cov.shape != (stamps.size, 3, 3):
-                raise InputError(
-                    f"trajectory: cov must have shape ({stamps.size}, 3, 3), got {cov.shape}"
-                )
-            cov.setflags(write=False)
-        stamps.setflags(write=False)
-        poses.setflags(write=False)
-        object.__setattr__(self, "stamps_ns", stamps)
-        object.__setattr__(self, "poses", poses)
-        object.__setattr__(self, "cov", cov)
-
-    def __len__(self) -> int:
-        return int(self.stamps_ns.size)
 
 
 def format_stamp(stamp_ns: int) -> str:

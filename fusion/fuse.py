@@ -50,7 +50,7 @@ from visiodometry.core.columns import Columns
 from visiodometry.core.errors import InputError
 from visiodometry.core.rig import Wheels
 from visiodometry.core.spool import Spool, SpoolColumns
-from visiodometry.datasets.trajectory import Trajectory
+from visiodometry.core.trajectory import Trajectory
 from visiodometry.fusion.slip import SlipConfig, SlipDetector, SlipInterval, measure
 from visiodometry.fusion.smoother import Smoother
 from visiodometry.fusion.steps import (

@@ -60,7 +60,7 @@ from gtsam.symbol_shorthand import X
 from visiodometry.core import se2
 from visiodometry.core.errors import InputError, VisiodometryError
 from visiodometry.core.spool import Spool, SpoolColumns, release, row_blocks
-from visiodometry.datasets.trajectory import Trajectory
+from visiodometry.core.trajectory import Trajectory
 from visiodometry.fusion.steps import covariance_problem, covariances_ok
 
 Array = npt.NDArray[np.float64]

@@ -41,7 +41,7 @@ from visiodometry.core.errors import InputError
 from visiodometry.core.rig import Wheels, default_rig
 from visiodometry.datasets.model import SlipLabel
 from visiodometry.fusion.steps import MotionSteps
-from visiodometry.fusion.wheels import WheelNoise, WheelSamples
+from visiodometry.fusion.wheels import WheelAngles, WheelNoise
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -60,7 +60,7 @@ class LabelledRun:
     """
 
     steps: MotionSteps
-    samples: WheelSamples
+    samples: WheelAngles
     left_ticks: IntArray
     right_ticks: IntArray
     encoder_stamps_ns: IntArray
@@ -292,7 +292,7 @@ def generate_run(
     if 0 < wheels.counter_bits < 63:
         ticks = ticks % (np.int64(1) << np.int64(wheels.counter_bits))
     enc_stamps = start_ns + t_enc_ns
-    samples = WheelSamples.from_ticks(enc_stamps, ticks[0], ticks[1], wheels=wheels)
+    samples = WheelAngles.from_ticks(enc_stamps, ticks[0], ticks[1], wheels=wheels)
 
     # Camera frames on the internal grid, after the start padding, minus dropped frames.
     per = round(internal_hz / step_hz)

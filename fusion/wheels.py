@@ -108,8 +108,27 @@ class WheelNoise:
 
 
 @dataclass(frozen=True, eq=False)
-class WheelSamples:
-    """Encoder readings: int64 stamps and unwrapped wheel angles (rad), strictly increasing."""
+class WheelAngles:
+    """Cleaned encoder readings: int64 stamps and unwrapped wheel angles (rad).
+
+    What wheel odometry works on: the stamps strictly increasing, the angles finite and
+    unwrapped (a counter's wrap-around undone), in radians of each wheel's rotation.
+
+    Not to be confused with :class:`visiodometry.datasets.model.WheelSamples`, the readings
+    as a recording holds them: raw counters that wrap (``units="ticks"``) or angles
+    (``units="rad"``), with the topic and the joint names, neither checked for order nor
+    cleaned. :meth:`visiodometry.datasets.model.WheelSamples.angles` turns a recording's
+    readings into angles, :func:`clean_samples` checks them into this type. The two were
+    both called ``WheelSamples``; they are two stages of the data (as recorded, as used),
+    so the names say which.
+
+    Attributes
+    ----------
+    stamps_ns
+        ``(n,)`` int64 stamps (ns).
+    left_rad, right_rad
+        ``(n,)`` unwrapped angles (rad) of the left and right wheel.
+    """
 
     stamps_ns: IntArray
     left_rad: Array
@@ -123,7 +142,7 @@ class WheelSamples:
         right_ticks: npt.ArrayLike,
         *,
         wheels: Wheels,
-    ) -> WheelSamples:
+    ) -> WheelAngles:
         """Wheel angles from raw (possibly wrapping) counter readings.
 
         Uses :func:`visiodometry.core.kinematics.ticks_to_angle` with the rig's ticks per
@@ -147,7 +166,7 @@ def clean_samples(
     after_ns: int | None = None,
     problems: InputProblems | None = None,
     first_index: int = 0,
-) -> WheelSamples:
+) -> WheelAngles:
     """Validate encoder readings; drop (and count) NaN and out-of-order ones.
 
     Shapes must agree (else :class:`InputError`). A reading with a NaN or infinite angle, or
@@ -188,7 +207,7 @@ def clean_samples(
                 f"wheel sample {first_index + int(i)} (stamp {int(t[i])} ns): stamp not after "
                 "the previous sample's, sample skipped",
             )
-    return WheelSamples(t[keep], left[keep], right[keep])
+    return WheelAngles(t[keep], left[keep], right[keep])
 
 
 @dataclass(frozen=True, eq=False)
@@ -303,9 +322,9 @@ class WheelOdometry:
         self._tick_angle = (0.0, 0.0)
 
     @property
-    def samples(self) -> WheelSamples:
+    def samples(self) -> WheelAngles:
         """The readings currently held."""
-        return WheelSamples(self._t, self._left, self._right)
+        return WheelAngles(self._t, self._left, self._right)
 
     def add_samples(
         self, stamps_ns: npt.ArrayLike, left_rad: npt.ArrayLike, right_rad: npt.ArrayLike
@@ -499,7 +518,7 @@ class WheelOdometry:
 
 
 def wheel_steps(
-    samples: WheelSamples,
+    samples: WheelAngles,
     stamp_ns_start: npt.ArrayLike,
     stamp_ns_end: npt.ArrayLike,
     wheels: Wheels,
@@ -514,9 +533,9 @@ def wheel_steps(
 
 __all__ = [
     "WHEEL_NAMES",
+    "WheelAngles",
     "WheelNoise",
     "WheelOdometry",
-    "WheelSamples",
     "WheelSteps",
     "clean_samples",
     "scaled_wheel_covariance",

@@ -16,7 +16,7 @@ from visiodometry.datasets import open_recording, write_marks
 from visiodometry.datasets.simulator.presets import SimConfig
 from visiodometry.datasets.simulator.robot import still, straight, turn
 from visiodometry.datasets.simulator.run import simulate
-from visiodometry.fusion.wheels import WheelSamples
+from visiodometry.fusion.wheels import WheelAngles
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +155,7 @@ def test_wheel_increments_leave_out_only_steps_just_outside_the_readings() -> No
     angle = 2.0 * t * 1e-9
 
     def increments(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, slice]:
-        return wheel_increments(WheelSamples(t[keep], angle[keep], angle[keep]), wheels, stamps)
+        return wheel_increments(WheelAngles(t[keep], angle[keep], angle[keep]), wheels, stamps)
 
     dphi, covered, use = increments(np.ones(t.size, dtype=bool))
     assert use == slice(1, 100) and covered[use].all() and not covered[0]

@@ -11,9 +11,9 @@ from visiodometry.core import kinematics, se2
 from visiodometry.core.errors import InputError
 from visiodometry.core.rig import default_rig
 from visiodometry.fusion.wheels import (
+    WheelAngles,
     WheelNoise,
     WheelOdometry,
-    WheelSamples,
     wheel_motion_covariance,
 )
 
@@ -89,7 +89,7 @@ def test_ticks_with_wraparound_streamed_in_chunks() -> None:
     expect = (true - true[0]) * 2 * math.pi / WHEELS.ticks_per_rev
     np.testing.assert_allclose(whole.samples.left_rad, expect)
     np.testing.assert_allclose(chunked.samples.left_rad, expect)
-    s = WheelSamples.from_ticks(t, raw, raw, wheels=WHEELS)
+    s = WheelAngles.from_ticks(t, raw, raw, wheels=WHEELS)
     np.testing.assert_allclose(s.right_rad, expect)
 
 

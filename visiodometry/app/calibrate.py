@@ -35,7 +35,7 @@ from visiodometry.calibration.tape_detect import detect_marks
 from visiodometry.core.errors import CalibrationError, CalibrationWarning, option_name
 from visiodometry.core.rig import Rig, Wheels
 from visiodometry.datasets.recording import Recording
-from visiodometry.fusion.wheels import WheelOdometry, WheelSamples
+from visiodometry.fusion.wheels import WheelAngles, WheelOdometry
 
 Array = npt.NDArray[np.float64]
 
@@ -139,7 +139,7 @@ def joint_inputs(
     steps = run_pipeline(rec, rig, options=PipelineOptions(fuse=False, progress=progress)).steps
     left, right = wheels.angles(rig.wheels)
     dphi, covered, use = wheel_increments(
-        WheelSamples(wheels.stamps_ns, left, right), rig.wheels, steps.stamps_ns
+        WheelAngles(wheels.stamps_ns, left, right), rig.wheels, steps.stamps_ns
     )
     ok = steps.valid & covered
     # Steps without wheel readings or a visiodometry estimate are skipped by the solver
@@ -151,7 +151,7 @@ def joint_inputs(
 
 
 def wheel_increments(
-    samples: WheelSamples, wheels: Wheels, stamps_ns: npt.ArrayLike
+    samples: WheelAngles, wheels: Wheels, stamps_ns: npt.ArrayLike
 ) -> tuple[Array, npt.NDArray[np.bool_], slice]:
     """Wheel angle increments between consecutive stamps, and which steps readings reach.
 
