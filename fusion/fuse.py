@@ -38,8 +38,7 @@ invalid step has no exteroceptive factor and no slip test, so no slip is inferre
 
 from __future__ import annotations
 
-import sys
-from collections.abc import Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -185,7 +184,10 @@ class Fuser:
     start_pose, start_cov
         Prior on the first pose (default: the origin, almost exactly).
     progress
-        Show a progress bar (stderr) for large blocks of steps.
+        Called as ``progress(done, total)`` while a large block of steps (over 2,000) goes
+        into the smoother, in pieces of 1,000: ``done`` of the block's ``total`` steps are
+        in. The library itself never prints; an application draws a bar from the calls.
+        ``None`` (default): the block goes in at once.
     block_steps
         :meth:`add_step` collects this many steps before processing them together (the
         vectorised wheel and slip computations and a smoother update cost about the same
@@ -215,7 +217,7 @@ class Fuser:
         strict: bool = False,
         start_pose: npt.ArrayLike = (0.0, 0.0, 0.0),
         start_cov: npt.ArrayLike | None = None,
-        progress: bool = False,
+        progress: Callable[[int, int], None] | None = None,
         block_steps: int = 32,
         spool: Spool | None = None,
     ) -> None:
@@ -477,15 +479,10 @@ class Fuser:
             chans=chans,
             has=has,
         )
-        # one call for the block (the smoother splits it into updates); in pieces behind a
-        # progress bar for large batch runs
-        piece = 1000 if self.progress and n > 2000 else n
-        starts: Iterable[int] = range(0, n, piece)
-        if piece < n:
-            from tqdm import tqdm
-
-            starts = tqdm(starts, desc="fusion", unit="kstep", file=sys.stderr)
-        for i0 in starts:
+        # one call for the block (the smoother splits it into updates); in pieces, each
+        # reported, for large batch runs with a progress callback
+        piece = 1000 if self.progress is not None and n > 2000 else n
+        for i0 in range(0, n, piece):
             sl = slice(i0, min(n, i0 + piece))
             self.smoother.add_steps(
                 block.stamp_ns_end[sl],
@@ -497,6 +494,8 @@ class Fuser:
                 wheel_valid=has[sl],
                 validated=True,
             )
+            if piece < n and self.progress is not None:
+                self.progress(sl.stop, n)
         self._rows.add(
             input_index=self._block_index,
             wheel_motion=wheel.motion,

@@ -170,6 +170,20 @@ def test_a_spooled_fuser_gives_the_same_numbers_mapped_from_disk(tmp_path: Path)
         np.testing.assert_array_equal(x, y)
 
 
+def test_progress_is_reported_through_the_callback(capsys: pytest.CaptureFixture[str]) -> None:
+    # The library reports progress to a callback and prints nothing itself: a large block
+    # goes into the smoother in pieces of 1,000 steps, each reported as (done, total).
+    run = generate_run(duration_s=90, seed=3)
+    n = len(run.steps)
+    assert n > 2000
+    calls: list[tuple[int, int]] = []
+    res = _fuse(run, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(k, n) for k in range(1000, n, 1000)] + [(n, n)]
+    assert len(res.trajectory) == n + 1
+    out = capsys.readouterr()
+    assert out.out == out.err == ""
+
+
 @lru_cache(maxsize=1)
 def _slippery_run() -> LabelledRun:
     return generate_run(duration_s=60, seed=2, events_per_minute=12)

@@ -871,7 +871,7 @@ def _fuser(recording: Recording, rig: Rig, opts: PipelineOptions, spool: Spool) 
         from visiodometry.fusion.fuse import Fuser
 
         left, right = wheels.angles(rig.wheels)
-        fuser = Fuser(rig.wheels, mode=opts.mode, progress=False, spool=spool)
+        fuser = Fuser(rig.wheels, mode=opts.mode, spool=spool)
         fuser.add_wheel_samples(wheels.stamps_ns, left, right)
         return fuser
     if opts.fuse:
