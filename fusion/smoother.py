@@ -7,10 +7,14 @@ pose, a relative pose between any two such as the paper's surveyed start-to-end 
 return-to-start constraint). Noise models are the steps' covariances in GTSAM's local
 coordinates, given to GTSAM as their information (:func:`covariance_model`).
 
-Poses come one at a time (:meth:`Smoother.add_step`, one iSAM2 update each) or in blocks
-(:meth:`Smoother.add_steps`, one update per stretch: what the applications use; the same
-chain to iSAM2's relinearisation noise, measured 4e-10 m and 1e-9 relative in the
-covariances).
+Poses come in blocks (:meth:`Smoother.add_steps`, one iSAM2 update per stretch of poses; a
+block of one step is one update of one pose: the same chain to iSAM2's relinearisation
+noise, measured 4e-10 m and 1e-9 relative in the covariances).
+
+The module is the smoother itself; the algebra of the chain beside iSAM2 is in
+:mod:`visiodometry.fusion.chain` (re-exported here: :func:`covariance_model`,
+:func:`chain_covariances`, :func:`local_jacobian`), the ``full`` mode's graph and batch solve
+in :mod:`visiodometry.fusion.full_graph`, the per-pose rows in :mod:`visiodometry.fusion._rows`.
 
 Two modes:
 
@@ -57,10 +61,19 @@ import numpy as np
 import numpy.typing as npt
 from gtsam.symbol_shorthand import X
 
-from visiodometry.core import se2
 from visiodometry.core.errors import InputError, VisiodometryError
 from visiodometry.core.spool import Spool, SpoolColumns, release, row_blocks
 from visiodometry.core.trajectory import Trajectory
+from visiodometry.fusion._rows import Growable, Recent
+from visiodometry.fusion.chain import (
+    chain_covariances,
+    covariance_model,
+    fused_steps,
+    gaussian_model,
+    local_jacobian,
+    window_poses,
+)
+from visiodometry.fusion.full_graph import FullGraph
 from visiodometry.fusion.steps import covariance_problem, covariances_ok
 
 Array = npt.NDArray[np.float64]
@@ -70,211 +83,20 @@ MODES = ("fixed_lag", "full")
 FACTORIZATIONS = ("QR", "CHOLESKY")
 
 
+__all__ = [
+    "FACTORIZATIONS",
+    "MODES",
+    "BatchSolution",
+    "Smoother",
+    "SmootherError",
+    "chain_covariances",
+    "covariance_model",
+    "local_jacobian",
+]
+
+
 class SmootherError(VisiodometryError):
     """The smoother could not solve the graph (for example Cholesky on an ill-posed chain)."""
-
-
-class _Growable:
-    """Amortised append/overwrite of per-pose rows ``first .. n - 1`` (the rows before
-    ``first`` were taken away with :meth:`take_before`)."""
-
-    def __init__(self, shape: tuple[int, ...], dtype: Any = float) -> None:
-        self.data = np.empty((1024, *shape), dtype=dtype)
-        self.first = 0
-        self.n = 0
-
-    def _fit(self, end: int) -> None:
-        if end - self.first > self.data.shape[0]:
-            new = np.empty((2 * (end - self.first), *self.data.shape[1:]), dtype=self.data.dtype)
-            held = self.n - self.first
-            new[:held] = self.data[:held]
-            self.data = new
-
-    def set(self, i: int, value: Any) -> None:
-        self._fit(i + 1)
-        self.data[i - self.first] = value
-        self.n = max(self.n, i + 1)
-
-    def set_rows(self, i: int, rows: npt.NDArray[Any]) -> None:
-        end = i + rows.shape[0]
-        self._fit(end)
-        self.data[i - self.first : end - self.first] = rows
-        self.n = max(self.n, end)
-
-    def row(self, i: int) -> Any:
-        return self.data[i - self.first]
-
-    def rows(self, i0: int, i1: int) -> npt.NDArray[Any]:
-        return self.data[i0 - self.first : i1 - self.first]
-
-    def view(self) -> npt.NDArray[Any]:
-        """The rows held (all of them unless some were taken)."""
-        return self.data[: self.n - self.first]
-
-    def take_before(self, i: int) -> npt.NDArray[Any]:
-        """Remove rows ``first .. i - 1`` and return them."""
-        taken: npt.NDArray[Any] = self.data[: i - self.first].copy()
-        held = self.n - i
-        self.data[:held] = self.data[i - self.first : self.n - self.first].copy()
-        self.first = i
-        return taken
-
-
-class _Recent:
-    """Rows of consecutive indices ``first .. end - 1``; old rows are dropped in bulk."""
-
-    def __init__(self, shape: tuple[int, ...]) -> None:
-        self.first = 0
-        self.end = 0
-        self.buf = np.zeros((256, *shape))
-
-    def put(self, i: int, rows: Array) -> None:
-        """Rows from index ``i`` on (anything held from ``i`` on is replaced)."""
-        lo = max(0, i - self.first)
-        hi = lo + rows.shape[0]
-        if hi > self.buf.shape[0]:
-            new = np.zeros((2 * hi, *self.buf.shape[1:]))
-            new[:lo] = self.buf[:lo]
-            self.buf = new
-        self.buf[lo:hi] = rows
-        self.end = self.first + hi
-
-    def get(self, i0: int, i1: int) -> Array:
-        return self.buf[i0 - self.first : i1 - self.first]
-
-    def set(self, i: int, row: Array) -> None:
-        self.buf[i - self.first] = row
-
-    def drop_before(self, i: int) -> None:
-        n = self.end - i
-        if i - self.first >= 512 and n >= 0:
-            self.buf[:n] = self.buf[i - self.first : self.end - self.first].copy()
-            self.first = i
-
-
-def _gaussian(cov: Array, what: str, *, check: bool = True) -> Any:
-    c = np.asarray(cov, dtype=float)
-    if check:
-        problem = covariance_problem(c)
-        if problem is not None:
-            raise InputError(f"{what}: {problem}")
-    return covariance_model(c)
-
-
-def covariance_model(cov: Array) -> Any:
-    """The Gaussian noise model of ``cov`` exactly as given.
-
-    Not GTSAM's "smart" default, which takes a covariance whose off-diagonal entries are
-    all below 1e-9 in magnitude for a diagonal one: visiodometry-grade covariances (entries
-    of 1e-13 to 1e-11) would lose their correlations there. And made from the information
-    (NumPy's inverse, symmetrised), not with ``Gaussian.Covariance``: for a covariance of
-    condition number 1e12 (a one-camera step, whose rotation variance is a million times
-    its translation variances, :func:`visiodometry.vision.motion.solve_one_camera_batch`) GTSAM's
-    own inversion gives 4,000 times the information along its loose direction (measured),
-    NumPy's within 1e-6 of it.
-    """
-    info = np.linalg.inv(np.asarray(cov, dtype=float))
-    return gtsam.noiseModel.Gaussian.Information(0.5 * (info + info.T), False)
-
-
-def _window_poses(values: Any, i0: int, i1: int) -> Array:
-    """Poses ``X(i0) .. X(i1 - 1)`` of ``values`` as ``(n, 3)``.
-
-    One bulk read when ``values`` holds exactly the poses ``X(first) .. X(last)`` for some
-    range (the fixed-lag window: iSAM2 keeps them in key order), else one read per pose.
-    """
-    n = int(values.size())
-    if n:
-        first = gtsam.Symbol(values.keys()[0]).index()
-        last = first + n - 1
-        if first <= i0 and i1 - 1 <= last and values.exists(X(last)):
-            rows: Array = gtsam.utilities.extractPose2(values)
-            return np.array(rows[i0 - first : i1 - first])
-    return np.array(
-        [[p.x(), p.y(), p.theta()] for p in (values.atPose2(X(i)) for i in range(i0, i1))]
-    )
-
-
-def _fused_steps(
-    em: Array,
-    info_e: Array,
-    ev: npt.NDArray[np.bool_],
-    wm: Array,
-    info_w: Array,
-    wv: npt.NDArray[np.bool_],
-) -> Array:
-    """``(n, 3)`` relative motions that best fit both factors of each step (one Gauss-Newton
-    step from the exteroceptive motion ``e``: ``e * Exp(-(W_e + W_w)^-1 W_w Log(w^-1 e))``);
-    a step's only motion where it has one."""
-    out = np.where(ev[:, None], em, wm)
-    both = np.flatnonzero(ev & wv)
-    if both.size:
-        e, w = em[both], wm[both]
-        r = se2.logmap(se2.between(w, e))
-        xi = -np.linalg.solve(info_e[both] + info_w[both], (info_w[both] @ r[:, :, None]))
-        out[both] = se2.compose(e, se2.expmap(xi[:, :, 0]))
-    fused: Array = out
-    return fused
-
-
-_H = 1e-6
-# Exp(+h e_i) then Exp(-h e_i), i = x, y, theta: the steps of local_jacobian's differences
-_PROBES = se2.expmap(np.concatenate([_H * np.eye(3), -_H * np.eye(3)]))
-
-
-def local_jacobian(error_pose: Array) -> Array:
-    """``(n, 3, 3)`` derivative of ``Log(E Exp(d))`` in ``d`` at ``d = 0``, for ``E =
-    Exp(e)`` given as poses ``(n, 3)``.
-
-    The Jacobian of ``BetweenFactorPose2``'s error ``e = Log(z^-1 x_i^-1 x_j)`` in the local
-    coordinates of ``x_j`` (GTSAM includes it; it is the identity only at zero error).
-    Central differences of :mod:`visiodometry.core.se2`'s exact maps (accurate to about 1e-10),
-    all six evaluations in one vectorised pass.
-    """
-    n = error_pose.shape[0]
-    E = np.broadcast_to(error_pose[None], (6, n, 3)).reshape(-1, 3)
-    D = np.broadcast_to(_PROBES[:, None], (6, n, 3)).reshape(-1, 3)
-    log = se2.logmap(se2.compose(E, D)).reshape(6, n, 3)
-    out: Array = np.transpose((log[:3] - log[3:]) / (2.0 * _H), (1, 2, 0))
-    return out
-
-
-def chain_covariances(
-    base_cov: Array, lin_poses: Array, factors: list[tuple[Array, Array]]
-) -> Array:
-    """Marginal covariances along a chain of relative factors, from the first pose's.
-
-    ``lin_poses`` ``(m + 1, 3)`` are the linearisation points of poses ``0 .. m`` and
-    ``base_cov`` the marginal covariance of pose 0, in GTSAM's local coordinates;
-    ``factors`` holds, per kind of ``BetweenFactorPose2`` between consecutive poses, the
-    measurements ``(m, 3)`` (NaN where a step has none) and their information ``(m, 3, 3)``
-    (zero where none) as the factors' noise models hold it (``model.information()``).
-
-    Linearised at ``x``, a factor with error ``e = Log(z^-1 h)``, ``h = between(x_k, x_k+1)``,
-    constrains ``J (d_k+1 - A_k d_k)`` with ``A_k = Ad(h^-1)`` and ``J`` =
-    :func:`local_jacobian` at ``e``. Later factors carry no information about earlier poses,
-    so ``S_k+1 = A_k S_k A_k^T + Q_k`` with ``Q_k^-1 = sum_f J_f^T W_f J_f``: iSAM2's
-    ``marginalCovariance`` of the same linear system, in closed form. Vectorised in the frame
-    of pose 0: with ``G_k = Ad(between(x_0, x_k))`` (so ``A_k = G_k+1^-1 G_k``),
-    ``S_k = G_k^-1 (S_0 + sum_{j < k} G_j+1 Q_j G_j+1^T) G_k^-T``. Returns ``(m, 3, 3)`` for
-    poses ``1 .. m``.
-    """
-    step = se2.between(lin_poses[:-1], lin_poses[1:])
-    m = step.shape[0]
-    z = np.concatenate([f[0] for f in factors])
-    w = np.concatenate([f[1] for f in factors])
-    used = np.asarray(np.isfinite(z).all(axis=1))
-    hx = np.tile(step, (len(factors), 1))
-    J = local_jacobian(se2.between(np.where(used[:, None], z, hx), hx))
-    info = (np.transpose(J, (0, 2, 1)) @ w @ J).reshape(len(factors), m, 3, 3).sum(axis=0)
-    Q = np.linalg.inv(info)
-    rel = se2.between(lin_poses[:1], lin_poses[1:])
-    G = se2.adjoint(rel)
-    acc = base_cov[None] + np.cumsum(G @ Q @ np.transpose(G, (0, 2, 1)), axis=0)
-    Gi = se2.adjoint(se2.inverse(rel))
-    cov = Gi @ acc @ np.transpose(Gi, (0, 2, 1))
-    out: Array = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
-    return out
 
 
 @dataclass(frozen=True)
@@ -343,18 +165,15 @@ class Smoother:
             # reuse the slots of marginalised factors: without it iSAM2's factor list grows
             # by two entries per step for ever, and so does the cost of some of its scans
             params.findUnusedFactorSlots = True
-        self._params = params
+        self._full: FullGraph | None = None
+        self._lag: Any = None
         if mode == "full":
-            self._isam: Any = gtsam.ISAM2(params)
-            self._lag: Any = None
-            self._graph = gtsam.NonlinearFactorGraph()
-            self._initial = gtsam.Values()
+            self._full = FullGraph(params, factorization)
         else:
-            self._isam = None
             self._lag = gtsam.IncrementalFixedLagSmoother(self.lag_s, params)
-        self._stamps = _Growable((), np.int64)
-        self._poses = _Growable((3,))
-        self._covs = _Growable((3, 3))
+        self._stamps = Growable((), np.int64)
+        self._poses = Growable((3,))
+        self._covs = Growable((3, 3))
         self._spool = spool if mode == "fixed_lag" else None
         # fixed_lag with a spool: the recorded poses that have left the window
         self._done: SpoolColumns | None = (
@@ -365,10 +184,10 @@ class Smoother:
         self._last_pose = gtsam.Pose2()
         self._wheel_factor: dict[int, int] = {}  # step -> factor index
         # fixed_lag: information of each step's factors, for the covariances of new poses
-        self._ext_z = _Recent((3,))
-        self._ext_info = _Recent((3, 3))
-        self._wheel_z = _Recent((3,))
-        self._wheel_info = _Recent((3, 3))
+        self._ext_z = Recent((3,))
+        self._ext_info = Recent((3, 3))
+        self._wheel_z = Recent((3,))
+        self._wheel_info = Recent((3, 3))
         self._oldest_kept = 0
         self.replaced = 0
 
@@ -384,11 +203,6 @@ class Smoother:
         """``fixed_lag``: the oldest pose whose factors can still be replaced (0 in ``full``)."""
         return self._oldest_kept
 
-    @property
-    def last_stamp_ns(self) -> int | None:
-        """Stamp of the newest pose."""
-        return int(self._stamps.row(self._n_poses - 1)) if self._n_poses else None
-
     def start(
         self,
         stamp_ns: int,
@@ -401,7 +215,7 @@ class Smoother:
         p = np.asarray(pose, dtype=float).reshape(3)
         c = np.diag([1e-6, 1e-6, 1e-6]) ** 2 if cov is None else np.asarray(cov, dtype=float)
         g = gtsam.NonlinearFactorGraph()
-        g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*p), _gaussian(c, "start pose prior")))
+        g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(*p), gaussian_model(c, "start pose prior")))
         v = gtsam.Values()
         v.insert(X(0), gtsam.Pose2(*p))
         self._t0_ns = int(stamp_ns)
@@ -423,74 +237,6 @@ class Smoother:
         )
         return gtsam.noiseModel.Robust.Create(est, model)
 
-    def add_step(
-        self,
-        stamp_ns_end: int,
-        *,
-        ext_motion: npt.ArrayLike | None = None,
-        ext_cov: npt.ArrayLike | None = None,
-        wheel_motion: npt.ArrayLike | None = None,
-        wheel_cov: npt.ArrayLike | None = None,
-        validated: bool = False,
-    ) -> int:
-        """Add a pose at ``stamp_ns_end`` linked to the newest one; returns the step index.
-
-        At least one of the exteroceptive and wheel factors must be given. The new pose is
-        initialised by composing the newest estimate with the exteroceptive motion (or the
-        wheel motion without one). ``validated=True`` skips the covariance checks (for
-        callers that screened their input already).
-        """
-        # One pose: :meth:`add_steps`'s work without its array handling (a single step is
-        # latency-bound).
-        if not self._n_poses:
-            raise InputError("smoother: call start() before add_step()")
-        k = self._n_poses - 1  # step index, from pose k to pose k + 1
-        last = int(self._stamps.row(k))
-        if stamp_ns_end <= last:
-            raise InputError(
-                f"smoother: step {k} ends at {stamp_ns_end} ns, not after the previous pose "
-                f"at {last} ns"
-            )
-        if ext_motion is None and wheel_motion is None:
-            raise InputError(f"step {k}: neither an exteroceptive motion nor wheel data")
-        g = gtsam.NonlinearFactorGraph()
-        nan3, zero = np.full((1, 3), np.nan), np.zeros((1, 3, 3))
-        ez, ei, wz, wi = nan3, zero, nan3, zero
-        ext = wheel = None
-        check = not validated
-        if ext_motion is not None:
-            ez = np.asarray(ext_motion, dtype=float).reshape(1, 3)
-            model = _gaussian(np.asarray(ext_cov, dtype=float), f"step {k} covariance", check=check)
-            ext = gtsam.Pose2(*ez[0])
-            g.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), ext, model))
-            ei = np.asarray(model.information())[None]
-        if wheel_motion is not None:
-            wz = np.asarray(wheel_motion, dtype=float).reshape(1, 3)
-            what = f"step {k} wheel covariance"
-            model = _gaussian(np.asarray(wheel_cov, dtype=float), what, check=check)
-            wheel = gtsam.Pose2(*wz[0])
-            g.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), wheel, self._kernel(model)))
-            wi = np.asarray(model.information())[None]
-        guess = ext if ext is not None else wheel
-        if guess is None:  # pragma: no cover - checked above
-            raise InputError(f"step {k}: neither an exteroceptive motion nor wheel data")
-        v = gtsam.Values()
-        v.insert(X(k + 1), pose2=self._last_pose.compose(guess))
-        if self._lag is not None:
-            self._ext_z.put(k, ez)
-            self._ext_info.put(k, ei)
-            self._wheel_z.put(k, wz)
-            self._wheel_info.put(k, wi)
-        t = (int(stamp_ns_end) - int(self._t0_ns or 0)) * 1e-9
-        result = self._update(g, v, {X(k + 1): t}, [])
-        if wheel is not None:
-            self._wheel_factor[k] = int(result.getNewFactorsIndices()[g.size() - 1])
-        self._stamps.set(k + 1, int(stamp_ns_end))
-        self._n_poses += 1
-        self._record_from(k)
-        self._prune()
-        return k
-
     def add_steps(
         self,
         stamps_ns_end: npt.ArrayLike,
@@ -503,8 +249,8 @@ class Smoother:
         wheel_valid: npt.ArrayLike,
         validated: bool = False,
     ) -> int:
-        """Add ``n`` poses in a row, as ``n`` calls of :meth:`add_step` would, but with one
-        smoother update per stretch of poses; returns the index of the first new step.
+        """Add ``n`` poses in a row, with one smoother update per stretch of poses; returns
+        the index of the first new step (the step from the newest pose to the first new one).
 
         Step ``k`` of the block ends at ``stamps_ns_end[k]``; its exteroceptive factor is
         ``(ext_motion[k], ext_cov[k])`` where ``ext_valid[k]``, its wheel factor
@@ -514,9 +260,10 @@ class Smoother:
         update per stretch of at most ``0.95 lag_s`` (so that none of its poses is
         marginalised before it is recorded); ``full``: one update.
 
-        The result differs from single steps only by iSAM2's relinearisation noise (each
-        update takes one Gauss-Newton step from different linearisation points): measured
-        about 1e-10 m and a relative 1e-6 in the covariances.
+        The result differs from blocks of one step (one update per pose) only by iSAM2's
+        relinearisation noise (each update takes one Gauss-Newton step from different
+        linearisation points): measured about 1e-10 m and a relative 1e-6 in the
+        covariances.
         """
         t = np.asarray(stamps_ns_end)
         if t.ndim != 1 or not (t.dtype.kind in "iu" or t.size == 0):
@@ -540,7 +287,7 @@ class Smoother:
                 f"{wv.shape}"
             )
         if not self._n_poses:
-            raise InputError("smoother: call start() before add_step()")
+            raise InputError("smoother: call start() before add_steps()")
         k0 = self._n_poses - 1  # step index of the first new step, from pose k0 to k0 + 1
         if n == 0:
             return k0
@@ -596,12 +343,11 @@ class Smoother:
     ) -> None:
         """One update adding the poses at ``t`` (``add_steps`` checked everything).
 
-        Pose ``k + 1`` is initialised as :meth:`add_step` would, at the estimate of pose ``k``
-        composed with the step's exteroceptive motion (else its wheel motion), where the
-        estimate of pose ``k`` is predicted by composing the steps' fused motions (the
-        information-weighted mean of the two: what iSAM2 finds for a pose that nothing
-        follows yet). So the linearisation points are those of single steps but for
-        second-order terms.
+        Pose ``k + 1`` is initialised at the estimate of pose ``k`` composed with the step's
+        exteroceptive motion (else its wheel motion), where the estimate of pose ``k`` is
+        predicted by composing the steps' fused motions (the information-weighted mean of
+        the two: what iSAM2 finds for a pose that nothing follows yet). So the linearisation
+        points are those of stretches of one pose but for second-order terms.
         """
         base = self._n_poses - 1
         n = t.size
@@ -620,7 +366,7 @@ class Smoother:
         # (the last step's fused motion would only serve a pose after the stretch)
         last = slice(0, n - 1)
         fused = (
-            _fused_steps(em[last], info_e[last], ev[last], wm[last], info_w[last], wv[last])
+            fused_steps(em[last], info_e[last], ev[last], wm[last], info_w[last], wv[last])
             if n > 1
             else em[:0]
         )
@@ -696,7 +442,7 @@ class Smoother:
             old = self._wheel_factor.get(step)
             if old is None or (self.mode == "fixed_lag" and step < self._oldest_kept):
                 continue
-            model = _gaussian(c[r], f"step {step} wheel covariance")
+            model = gaussian_model(c[r], f"step {step} wheel covariance")
             infos.append(np.asarray(model.information()))
             g.add(
                 gtsam.BetweenFactorPose2(
@@ -724,14 +470,8 @@ class Smoother:
             if self._lag is not None:
                 self._lag.update(g, v, stamps, remove)
                 return self._lag.getISAM2Result()
-            result = self._isam.update(g, v, remove)
-            for i in range(g.size()):
-                self._graph.add(g.at(i))
-            for idx in remove:
-                self._graph.remove(idx)
-            if v.size():
-                self._initial.insert(v)
-            return result
+            assert self._full is not None
+            return self._full.update(g, v, remove)
         except RuntimeError as err:
             msg = str(err).split("\n\n")[0].strip().replace("\n", " ")
             raise SmootherError(
@@ -795,7 +535,7 @@ class Smoother:
                 p = self._lag.calculateEstimatePose2(X(last))
                 poses = np.array([[p.x(), p.y(), p.theta()]])
             else:
-                poses = _window_poses(self._lag.calculateEstimate(), anchor + 1, last + 1)
+                poses = window_poses(self._lag.calculateEstimate(), anchor + 1, last + 1)
             if m == 1 or self.wheel_kernel is not None:
                 covs = np.array(
                     [self._lag.marginalCovariance(X(i)) for i in range(anchor + 1, last + 1)]
@@ -803,7 +543,7 @@ class Smoother:
             else:
                 covs = chain_covariances(
                     self._covs.row(anchor),
-                    _window_poses(self._lag.getLinearizationPoint(), anchor, last + 1),
+                    window_poses(self._lag.getLinearizationPoint(), anchor, last + 1),
                     [
                         (self._ext_z.get(anchor, last), self._ext_info.get(anchor, last)),
                         (self._wheel_z.get(anchor, last), self._wheel_info.get(anchor, last)),
@@ -818,22 +558,21 @@ class Smoother:
     def estimate(self, index: int | None = None) -> Array:
         """Current estimate of pose ``index`` (default the newest) as ``(x, y, theta)``."""
         i = self._n_poses - 1 if index is None else int(index)
-        if self._lag is not None:
-            if i < self._oldest_kept and i < self._poses.n:
-                return self._recorded("poses", self._poses, i)
-            p = self._lag.calculateEstimatePose2(X(i))
-        else:
-            p = self._isam.calculateEstimatePose2(X(i))
+        if self._full is not None:
+            return self._full.estimate(i)
+        if i < self._oldest_kept and i < self._poses.n:
+            return self._recorded("poses", self._poses, i)
+        p = self._lag.calculateEstimatePose2(X(i))
         return np.array([p.x(), p.y(), p.theta()])
 
     def marginal_covariance(self, index: int | None = None) -> Array:
         """Current marginal covariance of pose ``index`` (default the newest), local coordinates."""
         i = self._n_poses - 1 if index is None else int(index)
-        if self._lag is not None:
-            if i < self._oldest_kept and i < self._covs.n:
-                return self._recorded("covs", self._covs, i)
-            return np.asarray(self._lag.marginalCovariance(X(i)))
-        return np.asarray(self._isam.marginalCovariance(X(i)))
+        if self._full is not None:
+            return self._full.marginal_covariance(i)
+        if i < self._oldest_kept and i < self._covs.n:
+            return self._recorded("covs", self._covs, i)
+        return np.asarray(self._lag.marginalCovariance(X(i)))
 
     def trajectory(self) -> Trajectory:
         """All poses so far with their covariances.
@@ -845,18 +584,14 @@ class Smoother:
         n = self._n_poses
         if self._spool is not None and self._done is not None:
             return self._spooled_trajectory(self._spool, self._done)
-        if self._lag is not None or n == 0:
+        if self._full is None or n == 0:
             return Trajectory(
                 self._stamps.view().copy(), self._poses.view().copy(), self._covs.view().copy()
             )
-        est = self._isam.calculateBestEstimate()
-        graph = self._active_graph()
-        marg = self._marginals(graph, est)
-        poses = np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(X(i)) for i in range(n))])
-        covs = np.array([marg.marginalCovariance(X(i)) for i in range(n)])
+        poses, covs = self._full.poses_and_marginals(n)
         return Trajectory(self._stamps.view().copy(), poses, covs)
 
-    def _recorded(self, key: str, rows: _Growable, i: int) -> Array:
+    def _recorded(self, key: str, rows: Growable, i: int) -> Array:
         """The recorded row ``i`` of ``rows`` (from the spool once it has gone there)."""
         if i < rows.first and self._done is not None:
             return np.array(self._done.read(key, i, i + 1)[0])
@@ -895,7 +630,7 @@ class Smoother:
             gtsam.PriorFactorPose2(
                 X(int(index)),
                 gtsam.Pose2(*np.asarray(pose, dtype=float)),
-                _gaussian(np.asarray(cov, dtype=float), "pose prior"),
+                gaussian_model(np.asarray(cov, dtype=float), "pose prior"),
             )
         )
         self._update(g, gtsam.Values(), {}, [])
@@ -913,7 +648,7 @@ class Smoother:
                 X(int(i)),
                 X(int(j)),
                 gtsam.Pose2(*np.asarray(motion, dtype=float)),
-                _gaussian(np.asarray(cov, dtype=float), "relative pose constraint"),
+                gaussian_model(np.asarray(cov, dtype=float), "relative pose constraint"),
             )
         )
         self._update(g, gtsam.Values(), {}, [])
@@ -929,12 +664,9 @@ class Smoother:
     def refine(self, iterations: int = 3) -> None:
         """Extra iSAM2 updates without new factors (relinearise after absolute factors)."""
         for _ in range(int(iterations)):
-            if self._isam is not None:
-                # relinearise every variable past the threshold now, whatever relinearizeSkip
-                up = gtsam.ISAM2UpdateParams()
-                up.force_relinearize = True
+            if self._full is not None:
                 try:
-                    self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), up)
+                    self._full.relinearize()
                 except RuntimeError as err:
                     raise SmootherError(f"iSAM2 refinement failed: {err}") from err
             else:
@@ -946,53 +678,23 @@ class Smoother:
 
     # ------------------------------------------------------------------ batch
 
-    def _active_graph(self) -> Any:
-        graph = gtsam.NonlinearFactorGraph()
-        for i in range(self._graph.size()):
-            f = self._graph.at(i)
-            if f is not None:
-                graph.add(f)
-        return graph
-
-    def _marginals(self, graph: Any, values: Any) -> Any:
-        """Marginals of ``graph`` at ``values``: ``gtsam.Marginals`` or, where its Cholesky
-        fails (long chains), one batch QR elimination by iSAM2 at the same point."""
-        if self.factorization == "CHOLESKY":
-            return gtsam.Marginals(graph, values)
-        params = gtsam.ISAM2Params()
-        params.setFactorization("QR")
-        isam = gtsam.ISAM2(params)
-        isam.update(graph, values)
-        return isam
-
     def solve_batch(
         self, *, max_iterations: int = 100, relative_tolerance: float = 1e-14
     ) -> BatchSolution:
         """Levenberg-Marquardt on the same graph, from the same initial values, with marginals.
 
-        Uses the same factorisation as iSAM2 (``MULTIFRONTAL_QR`` or ``MULTIFRONTAL_CHOLESKY``).
+        Uses the same factorisation as iSAM2 (``MULTIFRONTAL_QR`` or ``MULTIFRONTAL_CHOLESKY``;
+        :meth:`visiodometry.fusion.full_graph.FullGraph.solve_batch`).
         """
         self._require_full("the batch solve")
-        graph = self._active_graph()
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(int(max_iterations))
-        params.setRelativeErrorTol(relative_tolerance)
-        params.setAbsoluteErrorTol(0.0)
-        params.setLinearSolverType(
-            "MULTIFRONTAL_QR" if self.factorization == "QR" else "MULTIFRONTAL_CHOLESKY"
-        )
+        assert self._full is not None
         try:
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, self._initial, params)
-            est = opt.optimize()
-            marg = self._marginals(graph, est)
+            poses, covs, iterations, error = self._full.solve_batch(
+                self._n_poses,
+                max_iterations=max_iterations,
+                relative_tolerance=relative_tolerance,
+            )
         except RuntimeError as err:
             msg = str(err).split("\n\n")[0].strip().replace("\n", " ")
             raise SmootherError(f"batch Levenberg-Marquardt failed: {msg}") from err
-        n = self._n_poses
-        poses = np.array([[p.x(), p.y(), p.theta()] for p in (est.atPose2(X(i)) for i in range(n))])
-        covs = np.array([marg.marginalCovariance(X(i)) for i in range(n)])
-        return BatchSolution(
-            Trajectory(self._stamps.view().copy(), poses, covs),
-            int(opt.iterations()),
-            float(graph.error(est)),
-        )
+        return BatchSolution(Trajectory(self._stamps.view().copy(), poses, covs), iterations, error)

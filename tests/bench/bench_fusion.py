@@ -61,7 +61,15 @@ def cholesky_failure_pose(n: int = 8000) -> int | None:
     try:
         for k in range(n):
             m = np.array([0.012, 0.0, 0.0]) + rng.normal(size=3) * np.sqrt(np.diag(cov))
-            sm.add_step((k + 1) * 40_000_000, ext_motion=m, ext_cov=cov)
+            sm.add_steps(
+                np.array([(k + 1) * 40_000_000]),
+                ext_motion=m[None],
+                ext_cov=cov[None],
+                ext_valid=[True],
+                wheel_motion=np.zeros((1, 3)),
+                wheel_cov=np.eye(3)[None],
+                wheel_valid=[False],
+            )
     except SmootherError:
         return sm.n_poses
     return None

@@ -19,6 +19,28 @@ from visiodometry.fusion.synthetic import LabelledRun, generate_run
 from visiodometry.fusion.wheels import WheelOdometry, WheelSteps
 
 
+def _add_one(
+    sm: Smoother,
+    stamp_ns_end: int,
+    *,
+    ext_motion: Any = None,
+    ext_cov: Any = None,
+    wheel_motion: Any = None,
+    wheel_cov: Any = None,
+) -> int:
+    """One step through ``add_steps`` (a block of one: one iSAM2 update for one pose)."""
+    unused_motion, unused_cov = np.zeros(3), np.eye(3)
+    return sm.add_steps(
+        np.array([stamp_ns_end], dtype=np.int64),
+        ext_motion=[unused_motion if ext_motion is None else ext_motion],
+        ext_cov=[unused_cov if ext_cov is None else ext_cov],
+        ext_valid=[ext_motion is not None],
+        wheel_motion=[unused_motion if wheel_motion is None else wheel_motion],
+        wheel_cov=[unused_cov if wheel_cov is None else wheel_cov],
+        wheel_valid=[wheel_motion is not None],
+    )
+
+
 @lru_cache(maxsize=2)
 def _run(seconds: float = 16.0) -> tuple[LabelledRun, WheelSteps]:
     run = generate_run(duration_s=seconds, seed=5, slip=False)
@@ -31,7 +53,8 @@ def _fill(sm: Smoother, run: LabelledRun, wheel: WheelSteps) -> None:
     st = run.steps
     sm.start(int(st.stamp_ns_start[0]))
     for k in range(len(st)):
-        sm.add_step(
+        _add_one(
+            sm,
             int(st.stamp_ns_end[k]),
             ext_motion=st.motion[k] if st.valid[k] else None,
             ext_cov=st.cov[k] if st.valid[k] else None,
@@ -58,9 +81,10 @@ def test_isam2_agrees_with_batch_levenberg_marquardt() -> None:
     np.testing.assert_allclose(inc.poses[:, 2], batch.trajectory.poses[:, 2], atol=1e-8)
     # marginals: iSAM2's own against gtsam.Marginals of the LM solution, 1e-6 relative
     graph = gtsam.NonlinearFactorGraph()
-    for i in range(sm._graph.size()):
-        if sm._graph.at(i) is not None:
-            graph.add(sm._graph.at(i))
+    assert sm._full is not None
+    for i in range(sm._full.graph.size()):
+        if sm._full.graph.at(i) is not None:
+            graph.add(sm._full.graph.at(i))
     values = gtsam.Values()
     for i in range(n):
         values.insert(X(i), gtsam.Pose2(*batch.trajectory.poses[i]))
@@ -98,7 +122,7 @@ def _straight_chain(sm: Smoother, n: int) -> None:
     sm.start(0)
     for k in range(n):
         m = np.array([0.012, 0.0, 0.0]) + rng.normal(size=3) * np.sqrt(np.diag(cov))
-        sm.add_step((k + 1) * 40_000_000, ext_motion=m, ext_cov=cov)
+        _add_one(sm, (k + 1) * 40_000_000, ext_motion=m, ext_cov=cov)
 
 
 def test_cholesky_fails_on_a_long_chain_and_qr_does_not() -> None:
@@ -115,7 +139,7 @@ def test_replacing_a_wheel_factor_moves_the_estimate() -> None:
     sm = Smoother(mode="full")
     sm.start(0)
     cov = np.diag([1e-3, 1e-3, 1e-3]) ** 2
-    sm.add_step(10, wheel_motion=[0.1, 0.0, 0.0], wheel_cov=cov)
+    _add_one(sm, 10, wheel_motion=[0.1, 0.0, 0.0], wheel_cov=cov)
     assert sm.estimate()[0] == pytest.approx(0.1, abs=1e-9)
     assert sm.replace_wheel_factor(0, [0.1, 0.0, 0.0], cov * 1e6)
     sm.add_pose_prior(1, [0.2, 0.0, 0.0], cov)
@@ -127,16 +151,16 @@ def test_replacing_a_wheel_factor_moves_the_estimate() -> None:
 def test_bad_input_to_the_smoother() -> None:
     sm = Smoother(mode="fixed_lag")
     with pytest.raises(InputError, match="start"):
-        sm.add_step(10, wheel_motion=[0, 0, 0], wheel_cov=np.eye(3))
+        _add_one(sm, 10, wheel_motion=[0, 0, 0], wheel_cov=np.eye(3))
     sm.start(100)
     with pytest.raises(InputError, match="not after"):
-        sm.add_step(100, wheel_motion=[0, 0, 0], wheel_cov=np.eye(3))
+        _add_one(sm, 100, wheel_motion=[0, 0, 0], wheel_cov=np.eye(3))
     with pytest.raises(InputError, match="neither"):
-        sm.add_step(200)
+        _add_one(sm, 200)
     with pytest.raises(InputError, match="step 0 covariance: covariance has NaN"):
-        sm.add_step(200, ext_motion=[0, 0, 0], ext_cov=np.full((3, 3), np.nan))
+        _add_one(sm, 200, ext_motion=[0, 0, 0], ext_cov=np.full((3, 3), np.nan))
     with pytest.raises(InputError, match="not symmetric positive definite"):
-        sm.add_step(200, ext_motion=[0, 0, 0], ext_cov=np.diag([1.0, -1.0, 1.0]))
+        _add_one(sm, 200, ext_motion=[0, 0, 0], ext_cov=np.diag([1.0, -1.0, 1.0]))
     with pytest.raises(InputError, match="mode='full'"):
         sm.add_return_to_start(np.eye(3))
     with pytest.raises(InputError, match="mode"):
@@ -156,7 +180,7 @@ def test_return_to_start_closes_a_loop() -> None:
     sm = Smoother(mode="full")
     sm.start(0)
     for k, m in enumerate(steps):
-        sm.add_step((k + 1) * 40_000_000, ext_motion=m, ext_cov=cov)
+        _add_one(sm, (k + 1) * 40_000_000, ext_motion=m, ext_cov=cov)
     gap = np.hypot(*sm.estimate()[:2])
     assert gap > 0.02
     sm.add_return_to_start(np.diag([1e-4, 1e-4, 1e-4]) ** 2)
@@ -186,9 +210,9 @@ def _fill_blocks(sm: Smoother, run: LabelledRun, wheel: WheelSteps, block: int) 
 
 
 @pytest.mark.parametrize("mode", ["fixed_lag", "full"])
-def test_blocks_of_steps_equal_single_steps(mode: str) -> None:
+def test_blocks_of_steps_equal_blocks_of_one_step(mode: str) -> None:
     # add_steps makes one iSAM2 update per stretch (at most 0.95 lag_s: 23 steps here, so a
-    # block of 37 is two) where add_step makes one per pose: the same chain, to iSAM2's
+    # block of 37 is two) where blocks of one step make one per pose: the same chain, to iSAM2's
     # relinearisation noise (steps of um and 10 urad; measured 4e-10 m and 1e-9 relative)
     run, wheel = _run()
     one, blocks = Smoother(mode=mode, lag_s=1.0), Smoother(mode=mode, lag_s=1.0)
@@ -222,7 +246,8 @@ def test_blocks_with_a_long_gap_and_robust_wheels(
     for sm in (one, blocks):
         sm.start(int(st.stamp_ns_start[0]))
     for k in range(len(st)):
-        one.add_step(
+        _add_one(
+            one,
             int(end[k]),
             ext_motion=st.motion[k] if st.valid[k] else None,
             ext_cov=st.cov[k] if st.valid[k] else None,
