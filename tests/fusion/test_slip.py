@@ -187,7 +187,7 @@ def test_vectorised_window_search_equals_the_step_by_step_one(
     import visiodometry.fusion.slip as slip_module
 
     run, res = _detect(2, 60.0, True)
-    monkeypatch.setattr(slip_module, "_window_starts", lambda *args: None)
+    monkeypatch.setattr(slip_module, "window_starts", lambda *args: None)
     slow = detect_slip(run.steps, _wheel_steps(run), B)
     assert len(res.intervals) > 0
     assert slow.intervals == res.intervals
