@@ -22,7 +22,7 @@ is one pose of the graph.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -134,18 +134,6 @@ class MotionSteps:
             self.cov[start:stop],
             self.valid[start:stop],
             None if self.problem is None else self.problem[start:stop],
-        )
-
-    @classmethod
-    def from_steps(cls, steps: Sequence[MotionStep]) -> MotionSteps:
-        """Stack single steps into arrays."""
-        return cls(
-            np.array([s.stamp_ns_start for s in steps], dtype=np.int64),
-            np.array([s.stamp_ns_end for s in steps], dtype=np.int64),
-            np.array([s.motion for s in steps], dtype=float).reshape(-1, 3),
-            np.array([s.cov for s in steps], dtype=float).reshape(-1, 3, 3),
-            np.array([s.valid for s in steps], dtype=bool),
-            tuple(s.problem for s in steps),
         )
 
 

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from tests._plots import data_under_legends
+from tests.fusion.synthetic import generate_run
 from visiodometry.app import demo_report
 from visiodometry.app.demo import DemoResults
 from visiodometry.core import se2
 from visiodometry.core.rig import default_rig, perturbed
 from visiodometry.fusion.fuse import fuse_run
 from visiodometry.fusion.metrics import trajectory_metrics
-from visiodometry.fusion.synthetic import generate_run
 
 
 def _run(seed: int, *, slip: bool) -> tuple[Any, Any]:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.fusion.synthetic import generate_run
 from visiodometry.app.slip_report import (
     ReportSection,
     SlipReport,
@@ -22,7 +23,6 @@ from visiodometry.app.slip_report import (
 )
 from visiodometry.fusion.fuse import FusionResult, fuse_run
 from visiodometry.fusion.steps import InputStretch
-from visiodometry.fusion.synthetic import generate_run
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -1,9 +1,10 @@
 """Benchmark of fusion (issue 4 §6): a 100,000-step run through the smoother and the slip
 detector, streamed step by step as an application would.
 
-Run from the repository root::
+Run from the repository root (the labelled run comes from the tests' generator,
+``tests/fusion/synthetic.py``)::
 
-    python tests/bench/bench_fusion.py [--steps N] [--quiet]
+    python -m tests.bench.bench_fusion [--steps N] [--quiet]
 
 A labelled run is generated first (untimed). Then its encoder readings and exteroceptive
 steps are streamed into :class:`visiodometry.fusion.fuse.Fuser` (fixed-lag iSAM2 with QR, slip
@@ -31,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from tests.fusion.synthetic import generate_run
 from visiodometry.core import se2
 from visiodometry.fusion.fuse import Fuser
 from visiodometry.fusion.metrics import nees, slip_scores, trajectory_metrics
 from visiodometry.fusion.smoother import Smoother, SmootherError
-from visiodometry.fusion.synthetic import generate_run
 
 
 def rss_mb() -> float:

@@ -9,13 +9,13 @@ from typing import Any
 import numpy as np
 import pytest
 
+from tests.fusion.synthetic import LabelledRun, generate_run
 from visiodometry.core import se2
 from visiodometry.core.errors import InputError
 from visiodometry.core.spool import Spool, is_mapped
 from visiodometry.fusion.fuse import Fuser, FusionResult, fuse_run
 from visiodometry.fusion.metrics import ate_rmse, nees
 from visiodometry.fusion.steps import MotionSteps
-from visiodometry.fusion.synthetic import LabelledRun, generate_run
 
 
 def _fuse(run: LabelledRun, **kw: Any) -> FusionResult:

@@ -9,6 +9,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
+from tests.fusion.synthetic import LabelledRun, generate_run
 from visiodometry.core import kinematics
 from visiodometry.core.errors import InputError
 from visiodometry.core.rig import default_rig
@@ -22,7 +23,6 @@ from visiodometry.fusion.slip import (
     measure,
 )
 from visiodometry.fusion.steps import MotionSteps
-from visiodometry.fusion.synthetic import LabelledRun, generate_run
 from visiodometry.fusion.wheels import WheelOdometry, WheelSteps
 
 WHEELS = default_rig().wheels

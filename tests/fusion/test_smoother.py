@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
+from tests.fusion.synthetic import LabelledRun, generate_run
 from visiodometry.core import se2
 from visiodometry.core.errors import InputError
 from visiodometry.fusion.smoother import Smoother, SmootherError, local_jacobian
-from visiodometry.fusion.synthetic import LabelledRun, generate_run
 from visiodometry.fusion.wheels import WheelOdometry, WheelSteps
 
 

@@ -1,8 +1,10 @@
 """Generated runs with labelled slip: motion steps, encoder readings and ground truth.
 
-A small, fast generator for tests and benchmarks of fusion and slip detection (the
-simulator in ``datasets`` renders full recordings; this one produces only what ``fusion``
-consumes). What it models, and why:
+A small, fast generator for the tests and the benchmark of fusion and slip detection (the
+simulator in ``visiodometry.datasets.simulator`` renders full recordings; this one produces
+only what ``fusion`` consumes, in fusion's own types, which the simulator's layer sits
+below). Only tests and ``tests/bench/bench_fusion.py`` use it, so it lives under ``tests/``.
+What it models, and why:
 
 * Motion: a random plan of drives (straight or arcs of radius >= 0.67 m, 0.5-3 m long,
   cruising at 0.15 m/s up to ``max_speed_mps`` with 0.4 m/s^2 ramps), spot rotations
