@@ -11,7 +11,9 @@ Poses come in blocks (:meth:`Smoother.add_steps`, one iSAM2 update per stretch o
 block of one step is one update of one pose: the same chain to iSAM2's relinearisation
 noise, measured 4e-10 m and 1e-9 relative in the covariances).
 
-The module is the smoother itself; the algebra of the chain beside iSAM2 is in
+The module is the smoother itself (over 500 lines: this docstring and :class:`Smoother`'s
+two modes, which share the chain's bookkeeping and recording); the algebra of the chain
+beside iSAM2 is in
 :mod:`visiodometry.fusion.chain` (re-exported here: :func:`covariance_model`,
 :func:`chain_covariances`, :func:`local_jacobian`), the ``full`` mode's graph and batch solve
 in :mod:`visiodometry.fusion.full_graph`, the per-pose rows in :mod:`visiodometry.fusion._rows`.
@@ -97,6 +99,43 @@ __all__ = [
 
 class SmootherError(VisiodometryError):
     """The smoother could not solve the graph (for example Cholesky on an ill-posed chain)."""
+
+
+def _check_block(
+    k0: int,
+    previous_ns: int,
+    t: IntArray,
+    ec: Array,
+    ev: npt.NDArray[np.bool_],
+    wc: Array,
+    wv: npt.NDArray[np.bool_],
+    *,
+    validated: bool,
+) -> None:
+    """Check a block of steps ``k0 ..`` ending at ``t`` (ns) after the newest pose's stamp
+    ``previous_ns``: stamps increasing, a factor per step and, unless ``validated``, every
+    used covariance symmetric positive definite. The first problem raises
+    :class:`visiodometry.core.errors.InputError` naming the step."""
+    prev = np.concatenate([[previous_ns], t[:-1]])
+    if not bool(np.all(t > prev)):
+        j = int(np.flatnonzero(t <= prev)[0])
+        raise InputError(
+            f"smoother: step {k0 + j} ends at {int(t[j])} ns, not after the previous pose "
+            f"at {int(prev[j])} ns"
+        )
+    if not bool(np.all(ev | wv)):
+        j = int(np.flatnonzero(~ev & ~wv)[0])
+        raise InputError(f"step {k0 + j}: neither an exteroceptive motion nor wheel data")
+    if validated:
+        return
+    for flags, cov, what in ((ev, ec, "covariance"), (wv, wc, "wheel covariance")):
+        rows = np.flatnonzero(flags)
+        if rows.size > 4:  # vectorised, then the first bad one named
+            rows = rows[~covariances_ok(cov[rows])]
+        for j in rows.tolist():
+            problem = covariance_problem(cov[j])
+            if problem is not None:
+                raise InputError(f"step {k0 + j} {what}: {problem}")
 
 
 @dataclass(frozen=True)
@@ -291,25 +330,7 @@ class Smoother:
         k0 = self._n_poses - 1  # step index of the first new step, from pose k0 to k0 + 1
         if n == 0:
             return k0
-        prev = np.concatenate([self._stamps.rows(k0, k0 + 1), t[:-1]])
-        if not bool(np.all(t > prev)):
-            j = int(np.flatnonzero(t <= prev)[0])
-            raise InputError(
-                f"smoother: step {k0 + j} ends at {int(t[j])} ns, not after the previous pose "
-                f"at {int(prev[j])} ns"
-            )
-        if not bool(np.all(ev | wv)):
-            j = int(np.flatnonzero(~ev & ~wv)[0])
-            raise InputError(f"step {k0 + j}: neither an exteroceptive motion nor wheel data")
-        if not validated:
-            for flags, cov, what in ((ev, ec, "covariance"), (wv, wc, "wheel covariance")):
-                rows = np.flatnonzero(flags)
-                if rows.size > 4:  # vectorised, then the first bad one named
-                    rows = rows[~covariances_ok(cov[rows])]
-                for j in rows.tolist():
-                    problem = covariance_problem(cov[j])
-                    if problem is not None:
-                        raise InputError(f"step {k0 + j} {what}: {problem}")
+        _check_block(k0, int(self._stamps.row(k0)), t, ec, ev, wc, wv, validated=validated)
         t0 = int(self._t0_ns or 0)
         t_s = (t - t0) * 1e-9
         if n == 1:
