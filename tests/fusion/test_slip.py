@@ -9,6 +9,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
+from tests.fusion.synthetic import LabelledRun, generate_run
 from visiodometry.core import kinematics
 from visiodometry.core.errors import InputError
 from visiodometry.core.rig import default_rig
@@ -22,7 +23,6 @@ from visiodometry.fusion.slip import (
     measure,
 )
 from visiodometry.fusion.steps import MotionSteps
-from visiodometry.fusion.synthetic import LabelledRun, generate_run
 from visiodometry.fusion.wheels import WheelOdometry, WheelSteps
 
 WHEELS = default_rig().wheels
@@ -187,7 +187,7 @@ def test_vectorised_window_search_equals_the_step_by_step_one(
     import visiodometry.fusion.slip as slip_module
 
     run, res = _detect(2, 60.0, True)
-    monkeypatch.setattr(slip_module, "_window_starts", lambda *args: None)
+    monkeypatch.setattr(slip_module, "window_starts", lambda *args: None)
     slow = detect_slip(run.steps, _wheel_steps(run), B)
     assert len(res.intervals) > 0
     assert slow.intervals == res.intervals

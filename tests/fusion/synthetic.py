@@ -1,8 +1,10 @@
 """Generated runs with labelled slip: motion steps, encoder readings and ground truth.
 
-A small, fast generator for tests and benchmarks of fusion and slip detection (the
-simulator in ``datasets`` renders full recordings; this one produces only what ``fusion``
-consumes). What it models, and why:
+A small, fast generator for the tests and the benchmark of fusion and slip detection (the
+simulator in ``visiodometry.datasets.simulator`` renders full recordings; this one produces
+only what ``fusion`` consumes, in fusion's own types, which the simulator's layer sits
+below). Only tests and ``tests/bench/bench_fusion.py`` use it, so it lives under ``tests/``.
+What it models, and why:
 
 * Motion: a random plan of drives (straight or arcs of radius >= 0.67 m, 0.5-3 m long,
   cruising at 0.15 m/s up to ``max_speed_mps`` with 0.4 m/s^2 ramps), spot rotations
@@ -41,7 +43,7 @@ from visiodometry.core.errors import InputError
 from visiodometry.core.rig import Wheels, default_rig
 from visiodometry.datasets.model import SlipLabel
 from visiodometry.fusion.steps import MotionSteps
-from visiodometry.fusion.wheels import WheelNoise, WheelSamples
+from visiodometry.fusion.wheels import WheelAngles, WheelNoise
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -60,7 +62,7 @@ class LabelledRun:
     """
 
     steps: MotionSteps
-    samples: WheelSamples
+    samples: WheelAngles
     left_ticks: IntArray
     right_ticks: IntArray
     encoder_stamps_ns: IntArray
@@ -292,7 +294,7 @@ def generate_run(
     if 0 < wheels.counter_bits < 63:
         ticks = ticks % (np.int64(1) << np.int64(wheels.counter_bits))
     enc_stamps = start_ns + t_enc_ns
-    samples = WheelSamples.from_ticks(enc_stamps, ticks[0], ticks[1], wheels=wheels)
+    samples = WheelAngles.from_ticks(enc_stamps, ticks[0], ticks[1], wheels=wheels)
 
     # Camera frames on the internal grid, after the start padding, minus dropped frames.
     per = round(internal_hz / step_hz)
