@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from visiodometry.app import synthetic
-from visiodometry.vision import _kernels, shifts
-from visiodometry.vision.shifts import estimate_shift
+from visiodometry.vision import _kernels
+from visiodometry.vision.shifts import _geometry, _spectra, _windows, estimate_shift
 
 
 def _frame_and_geometry(h: int = 256, w: int = 256, sigma: float = 0.07) -> tuple:
     img = synthetic.texture("gravel")[:h, :w].astype(np.float32)
-    geom = shifts._geometry(h, w, "hann", sigma)
+    geom = _geometry._geometry(h, w, "hann", sigma)
     return img, geom
 
 
@@ -23,7 +23,7 @@ def _half_plane(X: np.ndarray) -> np.ndarray:
 
 def _periodic_window(kind: str, n: int, c: float) -> np.ndarray:
     """The window of ``kind`` peaking at pixel ``c``, by its cosine series in space."""
-    a = shifts._SERIES[kind]
+    a = _windows._SERIES[kind]
     x = np.arange(n)
     return a[0] + sum(2 * a[m] * np.cos(2 * np.pi * m * (x - c) / n) for m in range(1, len(a)))
 
@@ -40,14 +40,14 @@ def test_frequency_domain_window_and_whitening_match_numpy(
     shape: tuple[int, int], kind: str, p: tuple[int, int]
 ) -> None:
     img, _ = _frame_and_geometry(*shape)
-    geom = shifts._geometry(*shape, kind, 0.07)
+    geom = _geometry._geometry(*shape, kind, 0.07)
     mean = float(img.mean())
     g = np.empty(shape, np.float32)
     _kernels.centred(np.ascontiguousarray(img), mean, g)
     assert np.allclose(g, img - mean, atol=1e-4)
     G = np.fft.fft2(g.astype(np.float64))
     G[0, 0] = 0.0
-    frame = shifts._transform(img, geom)
+    frame = _spectra._transform(img, geom)
     M, mh, th = geom.series, len(geom.rows), geom.newton.th
     kv = np.arange(-(mh // 2) - M, mh - mh // 2 + M)
     ku = np.arange(-M, th + M)
@@ -66,10 +66,10 @@ def test_frequency_domain_window_and_whitening_match_numpy(
         return 0.42 - 0.5 * np.cos(2 * np.pi * x) + 0.08 * np.cos(4 * np.pi * x)
 
     fixed = np.outer(spatial(h), spatial(w))
-    assert np.abs(shifts._window(kind, h, w) - fixed).max() < 1e-6
+    assert np.abs(_windows._window(kind, h, w) - fixed).max() < 1e-6
     a_u = 0.5 * (max(0, -p[0]) + w - max(0, p[0]) - 1)
     a_v = 0.5 * (max(0, -p[1]) + h - max(0, p[1]) - 1)
-    wa, wb = shifts._aligned_pair(geom, p)
+    wa, wb = _geometry._aligned_pair(geom, p)
     for window, (cv, cu) in (
         (geom.window, (0.5 * (h - 1), 0.5 * (w - 1))),
         (wa, (a_v, a_u)),
@@ -82,7 +82,7 @@ def test_frequency_domain_window_and_whitening_match_numpy(
         # the transform removed the exact mean (F(0, 0) = 0), then windowed
         S = np.fft.fft2((g - g.mean(dtype=np.float64)) * w2)[np.ix_(geom.rows, geom.cols)]
         ref = (S * geom.sqrt_weight / np.maximum(np.abs(S), 1e-30))[:, :th]
-        spec = shifts._spectrum(frame, geom, window)
+        spec = _spectra._spectrum(frame, geom, window)
         assert np.abs(_half_plane(spec.X) - ref).max() < 1e-4
         mirror = np.full(th, 2.0)
         mirror[0] = 1.0
@@ -93,9 +93,9 @@ def test_frequency_domain_window_and_whitening_match_numpy(
 
 def test_odd_frames_take_the_complex_transform() -> None:
     img, _ = _frame_and_geometry(173, 201)
-    geom = shifts._geometry(173, 201, "hann", 0.07)
+    geom = _geometry._geometry(173, 201, "hann", 0.07)
     assert not geom.fast_dft
-    frame = shifts._transform(img, geom)
+    frame = _spectra._transform(img, geom)
     G = np.fft.fft2(img.astype(np.float64) - img.mean(dtype=np.float64))
     G[0, 0] = 0.0
     M, mh, th = geom.series, len(geom.rows), geom.newton.th
@@ -222,7 +222,7 @@ def test_odd_bands_give_the_same_shift_accuracy(size: tuple[int, int], sigma: fl
     b = synthetic.render_frame(
         ground, centre_px=np.array([255.5, 255.5]) - s, angle_rad=0.0, size_px=size
     )
-    geom = shifts._geometry(size[1], size[0], "hann", sigma)
+    geom = _geometry._geometry(size[1], size[0], "hann", sigma)
     assert not geom.ccs_surface
     for windows in ("aligned", "fixed"):
         est = estimate_shift(a, b, weight_sigma=sigma, windows=windows)

@@ -13,7 +13,7 @@ from visiodometry.app import synthetic
 from visiodometry.app.synthetic import PairSpec, render_pair, true_shift_at
 from visiodometry.core.errors import InputError
 from visiodometry.vision import shifts
-from visiodometry.vision.shifts import ShiftTracker, estimate_shift, paper_integer_shift
+from visiodometry.vision.shifts import ShiftTracker, _spectra, estimate_shift, paper_integer_shift
 
 pytest.importorskip("skimage")
 
@@ -208,7 +208,7 @@ def test_streaming_transforms_per_frame(monkeypatch: pytest.MonkeyPatch, windows
     # prediction (zero shift) was off by more than realign_px.
     frames = list(synthetic.frame_sequence("gravel", 5, step_px=(2.5, -1.25)))
     transforms, spectra = [], []
-    real_t, real_s = shifts._transform, shifts._spectrum
+    real_t, real_s = _spectra._transform, _spectra._spectrum
 
     def count_t(img: np.ndarray, geom: object) -> object:
         transforms.append(1)
@@ -218,8 +218,8 @@ def test_streaming_transforms_per_frame(monkeypatch: pytest.MonkeyPatch, windows
         spectra.append(1)
         return real_s(frame, geom, window)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(shifts, "_transform", count_t)
-    monkeypatch.setattr(shifts, "_spectrum", count_s)
+    monkeypatch.setattr(_spectra, "_transform", count_t)
+    monkeypatch.setattr(_spectra, "_spectrum", count_s)
     tracker = ShiftTracker(windows=windows)
     assert tracker.push(frames[0]) is None
     for f in frames[1:]:

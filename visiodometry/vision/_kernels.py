@@ -255,7 +255,8 @@ def newton_sums(Q, tfu, tfv, mirror, du, dv):  # type: ignore[no-untyped-def]
 @_jit(nb.float64[::1](nb.float32[:, :, ::1], _f64_1d, _f64_1d, _f64_1d, nb.float64, nb.float64))
 def sandwich_sums(Q, tfu, tfv, mirror, du, dv):  # type: ignore[no-untyped-def]
     """``(B_uu, B_uv, B_vv)``: ``B_xy = sum mirror (2 pi fx)(2 pi fy) s^2`` over the
-    half-plane, with the residual ``s = Im Q exp(2 pi i f.d)`` (see ``shifts._sandwich``)."""
+    half-plane, with the residual ``s = Im Q exp(2 pi i f.d)`` (see
+    ``shifts._refine._sandwich``)."""
     th = tfu.shape[0]
     er, ei = _phases(du, tfu, np.ones(th))
     out = np.zeros(3)
