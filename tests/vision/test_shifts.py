@@ -405,3 +405,34 @@ def test_prediction_outside_bound_is_invalid() -> None:
     a, b = render_pair(PairSpec("gravel", (2.0, 1.0)))
     est = estimate_shift(a, b, max_shift_px=10.0, predicted_shift_px=(40.0, 0.0))
     assert not est.valid and "farther than max_shift_px" in est.reason
+
+
+def test_a_batch_holds_what_the_estimates_say_and_pickles() -> None:
+    # ShiftTracker.track gives, block by block, the estimates push gives frame by frame:
+    # valid ones with their shift, covariance and point, invalid ones with their quality
+    # and reason, and no estimate for the first frame; the blocks survive a pipe (pickle).
+    import pickle
+
+    frames = list(synthetic.frame_sequence("gravel", 5, step_px=(2.5, -1.25)))
+    frames[3] = frames[2].copy()  # a repeated frame: invalid (camera frozen)
+    one = ShiftTracker()
+    ests = [one.push(f) for f in frames]
+    blocks = list(ShiftTracker().track(enumerate(frames), block=2))
+    assert [len(b) for b in blocks] == [2, 2, 1]
+    rows = [pickle.loads(pickle.dumps(b)) for b in blocks]
+    index = np.concatenate([b.index for b in rows])
+    assert index.tolist() == list(range(len(frames)))
+    for b in rows:
+        for i, k in enumerate(b.index):
+            est = ests[int(k)]
+            if est is None:
+                assert not b.valid[i] and np.isnan(b.quality[i]) and int(k) not in b.reasons
+            elif est.valid:
+                assert b.valid[i] and b.quality[i] == est.quality
+                assert np.array_equal(b.shift_px[i], est.shift_px)
+                assert np.array_equal(b.cov_px2[i], est.cov_px2)
+                assert np.array_equal(b.point_px[i], est.point_px)
+            else:
+                assert not b.valid[i] and b.reasons[int(k)] == est.reason
+                assert np.isnan(b.shift_px[i]).all() and np.array_equal(b.cov_px2[i], np.eye(2))
+    assert sum(len(b.reasons) for b in rows) == 2  # the repeat and the step after it

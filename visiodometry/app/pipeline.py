@@ -62,7 +62,7 @@ from visiodometry.vision.motion import (
     solve_one_camera_batch,
     solve_vis_motion_batch,
 )
-from visiodometry.vision.shifts import FROZEN, WINDOWS, ShiftEstimate, ShiftTracker
+from visiodometry.vision.shifts import FROZEN, WINDOWS, ShiftBatch, ShiftBatcher, ShiftTracker
 
 if TYPE_CHECKING:  # visiodometry.fusion.fuse imports gtsam: loaded once the trackers are running
     from visiodometry.fusion.fuse import Fuser, FusionResult
@@ -296,20 +296,20 @@ class _Estimates:
     def __init__(self, n_cameras: int) -> None:
         self.n_cameras = n_cameras
         self.first = 0
-        self.reason: dict[tuple[int, int], str] = {}
+        self.reasons: dict[tuple[int, int], str] = {}  # (set, camera): why invalid
         self.filled = np.zeros(n_cameras, dtype=np.int64)  # sets done, per camera
         self._fresh(256)
 
     def _fresh(self, rows: int) -> None:
         nc = self.n_cameras
-        self.shift = np.full((rows, nc, 2), np.nan)
-        self.cov = np.tile(np.eye(2), (rows, nc, 1, 1))
+        self.shift_px = np.full((rows, nc, 2), np.nan)
+        self.cov_px2 = np.tile(np.eye(2), (rows, nc, 1, 1))
         self.valid = np.zeros((rows, nc), dtype=bool)
         self.quality = np.full((rows, nc), np.nan)
-        self.point = np.zeros((rows, nc, 2))
+        self.point_px = np.zeros((rows, nc, 2))
 
     def _arrays(self) -> tuple[npt.NDArray[Any], ...]:
-        return self.shift, self.cov, self.valid, self.quality, self.point
+        return self.shift_px, self.cov_px2, self.valid, self.quality, self.point_px
 
     def _move(self, first: int, rows: int) -> None:
         """Hold rows from set ``first`` on in arrays of ``rows`` rows."""
@@ -324,68 +324,34 @@ class _Estimates:
         """Where sets ``k0 .. k1 - 1`` are held."""
         return slice(k0 - self.first, k1 - self.first)
 
-    def put(self, c: int, batch: dict[str, Any]) -> None:
-        k = batch["index"]
+    def put(self, c: int, batch: ShiftBatch) -> None:
+        """Store camera ``c``'s estimates of ``batch`` (rows by its frame-set index)."""
+        k = batch.index
         if not len(k):
             return
         end = int(k[-1]) + 1
-        if end - self.first > self.shift.shape[0]:
+        if end - self.first > self.shift_px.shape[0]:
             self._move(self.first, 2 * (end - self.first))
         i = k - self.first
-        self.shift[i, c] = batch["shift"]
-        self.cov[i, c] = batch["cov"]
-        self.valid[i, c] = batch["valid"]
-        self.quality[i, c] = batch["quality"]
-        self.point[i, c] = batch["point"]
-        for j, r in batch["reason"].items():
-            self.reason[(j, c)] = r
+        self.shift_px[i, c] = batch.shift_px
+        self.cov_px2[i, c] = batch.cov_px2
+        self.valid[i, c] = batch.valid
+        self.quality[i, c] = batch.quality
+        self.point_px[i, c] = batch.point_px
+        for j, r in batch.reasons.items():
+            self.reasons[(j, c)] = r
         self.filled[c] = max(int(self.filled[c]), end)
 
     def drop_before(self, k: int) -> None:
         """Sets before ``k`` are no longer needed (moved out in bulk: O(1) per set)."""
-        if k - self.first >= self.shift.shape[0] // 2:
-            self._move(k, self.shift.shape[0])
-            self.reason = {key: r for key, r in self.reason.items() if key[0] >= k}
+        if k - self.first >= self.shift_px.shape[0] // 2:
+            self._move(k, self.shift_px.shape[0])
+            self.reasons = {key: r for key, r in self.reasons.items() if key[0] >= k}
 
 
 #: How many sets a camera's tracker may run ahead of the slowest one before its estimates
 #: are left in its pipe (it then waits): the bound of :class:`_Estimates`.
 _AHEAD_SETS = 1024
-
-
-class _Batch:
-    """One camera's estimates, collected to be stored or sent together."""
-
-    def __init__(self) -> None:
-        self.rows: list[tuple[int, ShiftEstimate | None]] = []
-
-    def add(self, k: int, est: ShiftEstimate | None) -> None:
-        self.rows.append((k, est))
-
-    def take(self) -> dict[str, Any]:
-        rows, self.rows = self.rows, []
-        n = len(rows)
-        out: dict[str, Any] = {
-            "index": np.array([k for k, _ in rows], dtype=np.int64),
-            "shift": np.full((n, 2), np.nan),
-            "cov": np.tile(np.eye(2), (n, 1, 1)),
-            "valid": np.zeros(n, dtype=bool),
-            "quality": np.full(n, np.nan),
-            "point": np.zeros((n, 2)),
-            "reason": {},
-        }
-        for i, (k, est) in enumerate(rows):
-            if est is None:
-                continue
-            out["quality"][i] = est.quality
-            if est.valid:
-                out["shift"][i] = est.shift_px
-                out["cov"][i] = est.cov_px2
-                out["valid"][i] = True
-                out["point"][i] = est.point_px
-            else:
-                out["reason"][k] = est.reason
-        return out
 
 
 def _camera_worker(
@@ -414,13 +380,9 @@ def _camera_worker(
         # (No cv2.setNumThreads here: in a child forked while OpenCV's thread pool is up, it
         # waits forever for the pool's threads, which the child does not have.)
         with open_recording(path, camera_topics=camera_topics) as rec:
-            t = ShiftTracker(**tracker)
-            buf = _Batch()
-            for k, _, frame in rec.set_frames(camera, plan=plan):
-                buf.add(k, t.push(frame))
-                if len(buf.rows) >= batch:
-                    conn.send(("data", buf.take()))
-            conn.send(("data", buf.take()))
+            frames = ((k, frame) for k, _, frame in rec.set_frames(camera, plan=plan))
+            for block in ShiftTracker(**tracker).track(frames, block=batch):
+                conn.send(("data", block))
             conn.send(("done", None))
     except (BrokenPipeError, ConnectionResetError):
         return  # the run has ended (or ended this tracker's pipe): nobody to tell
@@ -623,7 +585,7 @@ def _track(
             yield est
         return
     trackers = {c: ShiftTracker(**tracker) for c in local}
-    bufs = {c: _Batch() for c in local}
+    bufs = {c: ShiftBatcher() for c in local}
     if len(local) == 1:
         source: Iterator[tuple[int, list[Frame]]] = (
             (k, [f]) for k, _, f in recording.set_frames(names[local[0]], plan=plan)
@@ -633,7 +595,7 @@ def _track(
     for k, frames in source:
         for c, frame in zip(local, frames):
             bufs[c].add(k, trackers[c].push(frame))
-        if len(bufs[local[0]].rows) >= opts.block_steps:
+        if len(bufs[local[0]]) >= opts.block_steps:
             for c in local:
                 est.put(c, bufs[c].take())
             if workers:
@@ -898,7 +860,7 @@ def _solve_steps(
     """Steps ``k0 .. k1 - 1`` (step k: from set k to set k + 1), vectorised; their rows go
     to ``cols`` and ``reasons``."""
     sl = est.rows(k0 + 1, k1 + 1)  # the estimate of step k is stored with its end set k + 1
-    shift, cov, valid, point = est.shift[sl], est.cov[sl], est.valid[sl], est.point[sl]
+    shift, cov, valid, point = est.shift_px[sl], est.cov_px2[sl], est.valid[sl], est.point_px[sl]
     batch = solve_vis_motion_batch(rig, shift, cov, valid=valid, points_px=point)
     motion, mcov = robot_motion_batch(rig, batch)
     ok = batch.valid.copy()
@@ -916,9 +878,9 @@ def _solve_steps(
     why = []
     for j in range(n):
         cam_reasons = {
-            c: est.reason[(k0 + j + 1, c)]
+            c: est.reasons[(k0 + j + 1, c)]
             for c in range(len(names))
-            if (k0 + j + 1, c) in est.reason
+            if (k0 + j + 1, c) in est.reasons
         }
         for c, r in cam_reasons.items():
             frozen[j, c] = r.startswith(FROZEN)

@@ -52,12 +52,14 @@ steps 4-5), ``_tracker`` (:class:`ShiftTracker`, the frozen-camera test) and ``_
 """
 
 from visiodometry.vision.shifts._paper import paper_integer_shift
-from visiodometry.vision.shifts._result import FROZEN, ShiftEstimate
+from visiodometry.vision.shifts._result import FROZEN, ShiftBatch, ShiftBatcher, ShiftEstimate
 from visiodometry.vision.shifts._tracker import WINDOWS, ShiftTracker, estimate_shift
 
 __all__ = [
     "FROZEN",
     "WINDOWS",
+    "ShiftBatch",
+    "ShiftBatcher",
     "ShiftEstimate",
     "ShiftTracker",
     "estimate_shift",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
@@ -15,6 +16,8 @@ from visiodometry.vision.shifts._correlate import _estimate, _estimate_aligned, 
 from visiodometry.vision.shifts._geometry import _Geometry, _geometry
 from visiodometry.vision.shifts._result import (
     FROZEN,
+    ShiftBatch,
+    ShiftBatcher,
     ShiftEstimate,
     _invalid,
 )
@@ -253,6 +256,31 @@ class ShiftTracker:
             else:
                 self._last_shift, self._last_change = None, np.zeros(2)
             return est
+
+    def track(
+        self, frames: Iterable[tuple[int, npt.ArrayLike]], *, block: int
+    ) -> Iterator[ShiftBatch]:
+        """Push ``(index, frame)`` pairs in order; yield their estimates in blocks.
+
+        Parameters
+        ----------
+        frames : iterable of (int, array)
+            Each frame (as for :meth:`push`) with its index, which labels its estimate.
+        block : int
+            Frames per yielded :class:`ShiftBatch` (at least 1); the last may hold fewer,
+            and is yielded (possibly empty) when ``frames`` ends.
+
+        Raises
+        ------
+        InputError
+            As :meth:`push`.
+        """
+        rows = ShiftBatcher()
+        for k, frame in frames:
+            rows.add(k, self.push(frame))
+            if len(rows) >= block:
+                yield rows.take()
+        yield rows.take()
 
     def _frozen(self, img: npt.NDArray[Any]) -> ShiftEstimate | None:
         """The invalid estimate of a frame that repeats the previous one, else ``None``
