@@ -31,6 +31,14 @@ import numpy.typing as npt
 from visiodometry.core import se2
 from visiodometry.core.errors import InputError
 from visiodometry.core.rig import Rig
+from visiodometry.vision._rigid_fit import (
+    _gauss_newton,
+    _ground_points,
+    _procrustes,
+    _rigidity,
+    _rot,
+    _tangent_covariance,
+)
 
 Array = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -155,7 +163,47 @@ def solve_vis_motion_batch(
     if model not in MODELS:
         raise InputError(f"model: expected one of {list(MODELS)}, got {model!r}")
     cams = rig.cameras
-    nc = len(cams)
+    s, S, use, pts = _checked_inputs(rig, shifts_px, covs_px2, valid, points_px)
+    n = s.shape[0]
+    P, Qp, Sm, w = _ground_points(rig, s, S, pts, use, model)
+    n_used = use.sum(axis=1)
+    t, theta, spread = _procrustes(P, Qp, w)
+    t, theta, H = _gauss_newton(P, Qp, Sm, use, t, theta, model, iterations)
+    ok = (n_used >= 2) & (spread > _MIN_BASELINE_M)
+    cov = _tangent_covariance(H, theta, ok)
+    motion = np.stack([t[:, 0], t[:, 1], se2.wrap_angle(theta)], axis=1)
+    motion[~ok] = np.nan
+    cov[~ok] = np.nan
+
+    rig_res, rig_std = _rigidity(P, Qp, Sm, use, model)
+    reasons = []
+    for k in range(n):
+        if ok[k]:
+            reasons.append("")
+        elif n_used[k] < 2:
+            bad = [cams[i].name for i in range(len(cams)) if not use[k, i]]
+            reasons.append(
+                f"only {int(n_used[k])} usable camera(s) (no valid shift from {bad}): "
+                "the rotation is not observable"
+            )
+        else:
+            reasons.append("the cameras' points coincide: the rotation is not observable")
+    return VisMotionBatch(motion, cov, rig_res, rig_std, ok, reasons)
+
+
+def _checked_inputs(
+    rig: Rig,
+    shifts_px: npt.ArrayLike,
+    covs_px2: npt.ArrayLike | None,
+    valid: npt.ArrayLike | None,
+    points_px: npt.ArrayLike | None,
+) -> tuple[Array, Array, BoolArray, Array]:
+    """The inputs of :func:`solve_vis_motion_batch` checked, as float arrays.
+
+    Returns the shifts (n, c, 2) px and covariances (n, c, 2, 2) px^2, zero and the
+    identity where not used; which cameras are used (n, c); the points (n, c, 2) px.
+    """
+    nc = len(rig.cameras)
     try:
         s = np.asarray(shifts_px, dtype=float)
     except (TypeError, ValueError) as err:
@@ -195,88 +243,7 @@ def solve_vis_motion_batch(
         )
     s = np.where(use[..., None], s, 0.0)
     S = np.where(use[..., None, None], S, np.eye(2))
-
-    A = np.stack([c.pixel_to_ground for c in cams])  # (nc, 2, 2)
-    origins = np.stack([c.origin_m for c in cams])  # (nc, 2)
-    At = np.swapaxes(A, 1, 2)
-    # Row vectors: (A p)^T = p^T A^T.
-    c_pt = origins[None] + (pts[..., None, :] @ At)[..., 0, :]
-    m = (s[..., None, :] @ At)[..., 0, :]
-    Sm = A @ S @ At
-    if model == "midpoint":
-        P, Qp = c_pt - 0.5 * m, c_pt + 0.5 * m
-    else:
-        P, Qp = c_pt, c_pt + m
-    w = np.where(use, 2.0 / np.maximum(Sm[..., 0, 0] + Sm[..., 1, 1], 1e-300), 0.0)
-
-    n_used = use.sum(axis=1)
-    # Closed-form weighted Procrustes (2-D Umeyama): exact for noise-free points.
-    wsum = np.maximum(w.sum(axis=1), 1e-300)
-    pbar = (w[..., None] * P).sum(axis=1) / wsum[:, None]
-    qbar = (w[..., None] * Qp).sum(axis=1) / wsum[:, None]
-    pc, qc = P - pbar[:, None], Qp - qbar[:, None]
-    sin_sum = (w * (qc[..., 0] * pc[..., 1] - qc[..., 1] * pc[..., 0])).sum(axis=1)
-    cos_sum = (w * (qc[..., 0] * pc[..., 0] + qc[..., 1] * pc[..., 1])).sum(axis=1)
-    theta = np.arctan2(sin_sum, cos_sum)
-    # Spread of the used points (frame k+1): zero means the rotation is not observable.
-    spread = np.sqrt((w * (qc**2).sum(axis=2)).sum(axis=1) / wsum)
-    R = _rot(theta)
-    t = pbar - (R @ qbar[..., None])[..., 0]
-
-    J90 = np.array([[0.0, -1.0], [1.0, 0.0]])
-    eye = np.eye(2)
-    H = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-    for it in range(max(iterations, 0) + 1):
-        B = 0.5 * (eye + R) if model == "midpoint" else R
-        Bn = B[:, None]
-        Se = Bn @ Sm @ np.swapaxes(Bn, -1, -2)
-        W = _inv2(Se) * use[..., None, None]
-        Rt = np.swapaxes(R, 1, 2)[:, None]
-        e = P - (Qp[..., None, :] @ Rt)[..., 0, :] - t[:, None]
-        # Jacobian of e wrt (tx, ty, theta): [-I, -R J q].
-        RJq = (Qp[..., None, :] @ (J90.T @ Rt))[..., 0, :]  # rows (R J q)^T
-        Jx = np.zeros((n, nc, 2, 3))
-        Jx[..., 0, 0] = -1.0
-        Jx[..., 1, 1] = -1.0
-        Jx[..., :, 2] = -RJq
-        JtW = np.swapaxes(Jx, -1, -2) @ W
-        H = (JtW @ Jx).sum(axis=1)
-        if it == max(iterations, 0):
-            break
-        g = (JtW @ e[..., None])[..., 0].sum(axis=1)
-        ok = n_used >= 2
-        Hs = np.where(ok[:, None, None], H, np.eye(3))
-        delta = -np.linalg.solve(Hs, np.where(ok[:, None], g, 0.0)[..., None])[..., 0]
-        t = t + delta[:, :2]
-        theta = theta + delta[:, 2]
-        R = _rot(theta)
-
-    ok = (n_used >= 2) & (spread > _MIN_BASELINE_M)
-    Hs = np.where(ok[:, None, None], H, np.eye(3))
-    cov_param = np.linalg.inv(Hs)
-    # Parameters (tx, ty, theta) to the right-perturbation tangent: dt = R dxi_xy.
-    G = np.zeros((n, 3, 3))
-    G[:, :2, :2] = np.swapaxes(R, 1, 2)
-    G[:, 2, 2] = 1.0
-    cov = G @ cov_param @ np.swapaxes(G, 1, 2)
-    motion = np.stack([t[:, 0], t[:, 1], se2.wrap_angle(theta)], axis=1)
-    motion[~ok] = np.nan
-    cov[~ok] = np.nan
-
-    rig_res, rig_std = _rigidity(P, Qp, Sm, use, model)
-    reasons = []
-    for k in range(n):
-        if ok[k]:
-            reasons.append("")
-        elif n_used[k] < 2:
-            bad = [cams[i].name for i in range(nc) if not use[k, i]]
-            reasons.append(
-                f"only {int(n_used[k])} usable camera(s) (no valid shift from {bad}): "
-                "the rotation is not observable"
-            )
-        else:
-            reasons.append("the cameras' points coincide: the rotation is not observable")
-    return VisMotionBatch(motion, cov, rig_res, rig_std, ok, reasons)
+    return s, S, use, pts
 
 
 #: Standard deviation of the rotation of a one-camera step (:func:`solve_one_camera_batch`):
@@ -396,49 +363,6 @@ def solve_one_camera_batch(
 def _bc(ok: BoolArray, x: Array) -> BoolArray:
     """``ok`` broadcast over the trailing axes of ``x``."""
     return ok.reshape(ok.shape + (1,) * (x.ndim - 1))
-
-
-def _rot(theta: Array) -> Array:
-    c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-
-
-def _inv2(M: Array) -> Array:
-    det = M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
-    det = np.where(np.abs(det) > 0, det, 1.0)
-    out = np.empty_like(M)
-    out[..., 0, 0] = M[..., 1, 1] / det
-    out[..., 1, 1] = M[..., 0, 0] / det
-    out[..., 0, 1] = -M[..., 0, 1] / det
-    out[..., 1, 0] = -M[..., 1, 0] / det
-    return out
-
-
-def _rigidity(P: Array, Qp: Array, Sm: Array, use: BoolArray, model: str) -> tuple[Array, Array]:
-    """Distance change between camera points, frame k to k+1, and its predicted std."""
-    n, nc = use.shape
-    best_res = np.full(n, np.nan)
-    best_std = np.full(n, np.nan)
-    best_score = np.full(n, -1.0)
-    for i in range(nc):
-        for j in range(i + 1, nc):
-            dp, dq = P[:, i] - P[:, j], Qp[:, i] - Qp[:, j]
-            lp, lq = np.linalg.norm(dp, axis=1), np.linalg.norm(dq, axis=1)
-            up = dp / np.maximum(lp, 1e-300)[:, None]
-            uq = dq / np.maximum(lq, 1e-300)[:, None]
-            # d(lq - lp)/dm_i: the points move by +-m/2 (midpoint) or q by m (centre).
-            gi = 0.5 * (uq + up) if model == "midpoint" else uq
-            var = np.einsum("ni,nij,nj->n", gi, Sm[:, i], gi) + np.einsum(
-                "ni,nij,nj->n", gi, Sm[:, j], gi
-            )
-            res = lq - lp
-            std = np.sqrt(var)
-            score = np.abs(res) / np.maximum(std, 1e-300)
-            pick = use[:, i] & use[:, j] & (score > best_score)
-            best_res = np.where(pick, res, best_res)
-            best_std = np.where(pick, std, best_std)
-            best_score = np.where(pick, score, best_score)
-    return best_res, best_std
 
 
 def solve_vis_motion(
