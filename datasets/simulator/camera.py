@@ -82,20 +82,24 @@ class SensorModel:
         )
 
 
-def blur_kernel(motion_px: npt.ArrayLike) -> npt.NDArray[np.float32] | None:
-    """A point-symmetric line kernel of length ``|motion_px|``; ``None`` below 0.05 px.
+def blur_kernel(
+    motion_px: npt.ArrayLike, *, min_length_px: float = 0.05, min_points: int = 4
+) -> npt.NDArray[np.float32] | None:
+    """A point-symmetric line kernel of length ``|motion_px|``; ``None`` below
+    ``min_length_px``.
 
-    Points spread evenly along the segment ``[-b/2, b/2]`` are splatted bilinearly; their
-    symmetry about the centre makes the kernel symmetric, so it has zero phase (no shift).
+    Points spread evenly along the segment ``[-b/2, b/2]`` (four per pixel of length, at
+    least ``min_points``) are splatted bilinearly; their symmetry about the centre makes
+    the kernel symmetric, so it has zero phase (no shift).
     """
     b = np.asarray(motion_px, dtype=float)
     length = float(np.hypot(b[0], b[1]))
-    if length < 0.05:
+    if length < min_length_px:
         return None
     half = math.ceil(length / 2.0) + 1
     size = 2 * half + 1
     k = np.zeros((size, size), dtype=np.float64)
-    n = max(4, math.ceil(length * 4.0))
+    n = max(min_points, math.ceil(length * 4.0))
     t = (np.arange(n) + 0.5) / n - 0.5
     px = half + t * b[0]
     py = half + t * b[1]

@@ -5,10 +5,10 @@ Run from the repository root: ``python tests/bench/bench_shifts.py [--pairs N] [
 Pairs are rendered from the texture photographs scikit-image ships (grass, gravel, brick)
 and a plain low-texture carpet (gravel low-pass filtered to 2.5 grey levels of standard
 deviation), with shifts up to 20 px, rotations up to 1 degree, motion blur up to 5 px,
-0.5-1.5 grey levels of noise and a 3% lighting change (``visiodometry.app.synthetic``). Our
-tracker (its default aligned windows, and fixed windows), cv2.phaseCorrelate, skimage's
-phase_cross_correlation and the paper's integer method run on the same pairs. The last
-line is the summary the issue asks for.
+0.5-1.5 grey levels of noise and a 3% lighting change
+(``visiodometry.datasets.simulator.pairs``). Our tracker (its default aligned windows, and
+fixed windows), cv2.phaseCorrelate, skimage's phase_cross_correlation and the paper's
+integer method run on the same pairs. The last line is the summary the issue asks for.
 """
 
 from __future__ import annotations

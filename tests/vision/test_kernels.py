@@ -6,13 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from visiodometry.app import synthetic
+from visiodometry.datasets.simulator import pairs
 from visiodometry.vision import _kernels
 from visiodometry.vision.shifts import _geometry, _spectra, _windows, estimate_shift
 
 
 def _frame_and_geometry(h: int = 256, w: int = 256, sigma: float = 0.07) -> tuple:
-    img = synthetic.texture("gravel")[:h, :w].astype(np.float32)
+    img = pairs.texture("gravel")[:h, :w].astype(np.float32)
     geom = _geometry._geometry(h, w, "hann", sigma)
     return img, geom
 
@@ -198,7 +198,7 @@ def test_newton_and_sandwich_sums_match_the_whole_band() -> None:
     [(np.uint8, 0), (np.uint16, 0), (np.int16, -128), (np.float32, 0.0), (np.float64, 1e7)],
 )
 def test_centring_of_every_frame_type(dtype: type, offset: float) -> None:
-    img = (synthetic.texture("grass")[:64, :80] + offset).astype(dtype)
+    img = (pairs.texture("grass")[:64, :80] + offset).astype(dtype)
     mean = float(img.mean(dtype=np.float64))
     out = np.empty(img.shape, np.float32)
     ro = img.copy()
@@ -216,10 +216,10 @@ def test_odd_bands_give_the_same_shift_accuracy(size: tuple[int, int], sigma: fl
     # across in the last case; the whole odd frame at a wide weighting) go through the
     # Hermitian band instead, as accurate as an even band (0.05 px is the limit the
     # photo tests use).
-    ground = synthetic.texture("gravel")
+    ground = pairs.texture("gravel")
     s = np.array([2.4, -1.7])
-    a = synthetic.render_frame(ground, centre_px=(255.5, 255.5), angle_rad=0.0, size_px=size)
-    b = synthetic.render_frame(
+    a = pairs.render_frame(ground, centre_px=(255.5, 255.5), angle_rad=0.0, size_px=size)
+    b = pairs.render_frame(
         ground, centre_px=np.array([255.5, 255.5]) - s, angle_rad=0.0, size_px=size
     )
     geom = _geometry._geometry(size[1], size[0], "hann", sigma)

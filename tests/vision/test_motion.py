@@ -243,7 +243,7 @@ def test_end_to_end_from_rendered_frames() -> None:
     # points they refer to, give the V-frame motion. A mirrored camera sees the content
     # turn by +theta (u towards v) when V turns by +theta.
     pytest.importorskip("skimage")
-    from visiodometry.app import synthetic
+    from visiodometry.datasets.simulator import pairs
     from visiodometry.vision.shifts import estimate_shift
 
     cams = (
@@ -256,10 +256,10 @@ def test_end_to_end_from_rendered_frames() -> None:
         vm = rig.robot_to_vis_motion(robot)
         ests = []
         for cam, tex in zip(rig.cameras, ("gravel", "grass")):
-            spec = synthetic.PairSpec(
+            spec = pairs.PairSpec(
                 tex, tuple(cam.shift_for_motion(vm)), float(vm[2]), noise_dn=1.0, seed=1
             )
-            ests.append(estimate_shift(*synthetic.render_pair(spec)))
+            ests.append(estimate_shift(*pairs.render_pair(spec)))
         r = mo.solve_from_estimates(rig, ests)
         assert r.valid
         # Shift errors of about 0.02 px are 2 um; over the 0.48 m baseline that is 1e-5 rad.

@@ -9,9 +9,9 @@ import threading
 import numpy as np
 import pytest
 
-from visiodometry.app import synthetic
-from visiodometry.app.synthetic import PairSpec, render_pair, true_shift_at
 from visiodometry.core.errors import InputError
+from visiodometry.datasets.simulator import pairs
+from visiodometry.datasets.simulator.pairs import PairSpec, render_pair, true_shift_at
 from visiodometry.vision import shifts
 from visiodometry.vision.shifts import ShiftTracker, _spectra, estimate_shift, paper_integer_shift
 
@@ -39,7 +39,7 @@ def test_known_subpixel_shift_on_photos(texture: str, shift: tuple[float, float]
 def test_generator_interpolation_bias_below_5_millipixels() -> None:
     # Noise-free float frames rendered at 4x and at 8x oversampling must give the same
     # shift: the area-averaged warp no longer depends on the interpolation.
-    ground = synthetic.texture("gravel")
+    ground = pairs.texture("gravel")
     s = np.array([5.37, -2.81])
     c = np.array([255.5, 255.5])
     diffs = []
@@ -47,8 +47,8 @@ def test_generator_interpolation_bias_below_5_millipixels() -> None:
         shift = s + frac
         ests = []
         for U in (4, 8):
-            a = synthetic.render_frame(ground, centre_px=c + shift / 2, angle_rad=0.0, oversample=U)
-            b = synthetic.render_frame(ground, centre_px=c - shift / 2, angle_rad=0.0, oversample=U)
+            a = pairs.render_frame(ground, centre_px=c + shift / 2, angle_rad=0.0, oversample=U)
+            b = pairs.render_frame(ground, centre_px=c - shift / 2, angle_rad=0.0, oversample=U)
             ests.append(estimate_shift(a, b).shift_px)
         diffs.append(np.abs(ests[0] - ests[1]).max())
         # and both are close to the truth (estimator error included)
@@ -88,7 +88,7 @@ def _periodic(period: int = 16, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     tile = rng.uniform(60, 200, (period, period))
     reps = 512 // period
-    photo = synthetic.texture("gravel")
+    photo = pairs.texture("gravel")
     return np.asarray(np.tile(tile, (reps, reps)) + 0.25 * (photo - photo.mean()))
 
 
@@ -193,7 +193,7 @@ def test_covariance_is_honest_on_held_out_pairs() -> None:
     # known slight over-confidence under blur.
     nees = []
     for tex in ("grass", "brick", "carpet"):
-        for spec in synthetic.random_specs(tex, 16, seed=99):
+        for spec in pairs.random_specs(tex, 16, seed=99):
             est = estimate_shift(*render_pair(spec))
             e = est.shift_px - true_shift_at(spec, est.point_px)
             nees.append(float(e @ np.linalg.solve(est.cov_px2, e)))
@@ -206,7 +206,7 @@ def test_streaming_transforms_per_frame(monkeypatch: pytest.MonkeyPatch, windows
     # once, reused for both its pairs; aligned windows: windowed (in the frequency domain)
     # once per pair it is in, plus once more for the refinement of the first pair, whose
     # prediction (zero shift) was off by more than realign_px.
-    frames = list(synthetic.frame_sequence("gravel", 5, step_px=(2.5, -1.25)))
+    frames = list(pairs.frame_sequence("gravel", 5, step_px=(2.5, -1.25)))
     transforms, spectra = [], []
     real_t, real_s = _spectra._transform, _spectra._spectrum
 
@@ -226,9 +226,9 @@ def test_streaming_transforms_per_frame(monkeypatch: pytest.MonkeyPatch, windows
         est = tracker.push(f)
         assert est is not None and est.valid
         assert np.allclose(est.shift_px, (2.5, -1.25), atol=0.05)
-    pairs = len(frames) - 1
+    n_pairs = len(frames) - 1
     assert len(transforms) == len(frames)
-    assert len(spectra) == (len(frames) if windows == "fixed" else 2 * pairs + 2)
+    assert len(spectra) == (len(frames) if windows == "fixed" else 2 * n_pairs + 2)
     tracker.reset()
     assert tracker.push(frames[0]) is None
 
@@ -245,7 +245,7 @@ def test_aligned_windows_remove_the_pull_towards_zero() -> None:
         a, b = render_pair(spec)
         for mode in errs:
             e = estimate_shift(a, b, windows=mode, max_shift_px=40)
-            t = synthetic.true_shift_at(spec, e.point_px)
+            t = pairs.true_shift_at(spec, e.point_px)
             errs[mode].append(float(np.dot(e.shift_px - t, t) / np.linalg.norm(t)))
     assert abs(np.mean(errs["aligned"])) < 0.002, errs
     assert np.std(errs["aligned"]) < np.std(errs["fixed"])
@@ -294,8 +294,8 @@ def test_dtypes_give_the_same_shift() -> None:
 
 def test_two_trackers_in_two_threads_match_sequential() -> None:
     seqs = [
-        list(synthetic.frame_sequence("gravel", 6, step_px=(1.5, 2.0), seed=1)),
-        list(synthetic.frame_sequence("grass", 6, step_px=(-3.0, 0.5), seed=2)),
+        list(pairs.frame_sequence("gravel", 6, step_px=(1.5, 2.0), seed=1)),
+        list(pairs.frame_sequence("grass", 6, step_px=(-3.0, 0.5), seed=2)),
     ]
 
     def run(frames: list[np.ndarray], out: list[np.ndarray]) -> None:
@@ -324,11 +324,11 @@ def test_paper_integer_method_rounds() -> None:
 
 
 def test_non_square_and_odd_frames() -> None:
-    ground = synthetic.texture("gravel")
+    ground = pairs.texture("gravel")
     s = np.array([2.4, -1.7])
     for size in ((320, 240), (201, 173)):
-        a = synthetic.render_frame(ground, centre_px=(255.5, 255.5), angle_rad=0.0, size_px=size)
-        b = synthetic.render_frame(
+        a = pairs.render_frame(ground, centre_px=(255.5, 255.5), angle_rad=0.0, size_px=size)
+        b = pairs.render_frame(
             ground, centre_px=np.array([255.5, 255.5]) - s, angle_rad=0.0, size_px=size
         )
         est = estimate_shift(a, b)
@@ -413,7 +413,7 @@ def test_a_batch_holds_what_the_estimates_say_and_pickles() -> None:
     # and reason, and no estimate for the first frame; the blocks survive a pipe (pickle).
     import pickle
 
-    frames = list(synthetic.frame_sequence("gravel", 5, step_px=(2.5, -1.25)))
+    frames = list(pairs.frame_sequence("gravel", 5, step_px=(2.5, -1.25)))
     frames[3] = frames[2].copy()  # a repeated frame: invalid (camera frozen)
     one = ShiftTracker()
     ests = [one.push(f) for f in frames]

@@ -144,8 +144,8 @@ def run(args: argparse.Namespace) -> int:
 def _simulate(path: Path, name: str, seed: int, quick: bool = False) -> Path:
     from dataclasses import replace
 
-    from visiodometry.app.synthetic import have_photo_textures
     from visiodometry.datasets.simulator.ground import GROUND_KINDS
+    from visiodometry.datasets.simulator.pairs import have_photo_textures
     from visiodometry.datasets.simulator.presets import preset
     from visiodometry.datasets.simulator.run import simulate
 
@@ -238,7 +238,8 @@ def _process(res: DemoResults, path: Path, name: str, tmp: Path) -> None:
 
 
 def _shifts(res: DemoResults) -> None:
-    from visiodometry.app import shift_bench, synthetic
+    from visiodometry.app import shift_bench
+    from visiodometry.datasets.simulator import pairs as synthetic
 
     if synthetic.have_photo_textures():
         textured: tuple[str, ...] = ("grass", "gravel", "brick")

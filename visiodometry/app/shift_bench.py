@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from visiodometry.app import synthetic
+from visiodometry.datasets.simulator import pairs
 from visiodometry.vision.shifts import ShiftTracker, estimate_shift, paper_integer_shift
 
 Array = npt.NDArray[np.float64]
@@ -90,20 +90,18 @@ def evaluate(
     jobs = [(t, c) for t in textures for c in conditions]
     bar = tqdm(total=len(jobs) * n_per_condition, disable=quiet, desc="pairs", leave=False)
     for k, (tex, cond) in enumerate(jobs):
-        specs = synthetic.random_specs(
-            tex, n_per_condition, seed=seed + 1000 * k, **CONDITIONS[cond]
-        )
+        specs = pairs.random_specs(tex, n_per_condition, seed=seed + 1000 * k, **CONDITIONS[cond])
         for spec in specs:
-            a, b = synthetic.render_pair(spec)
+            a, b = pairs.render_pair(spec)
             truth_c = np.asarray(spec.shift_px, dtype=float)
             est = estimate_shift(a, b)
-            truth_p = synthetic.true_shift_at(spec, est.point_px)
+            truth_p = pairs.true_shift_at(spec, est.point_px)
             e = est.shift_px - truth_p
             res.errors["ours"].append(float(np.hypot(*e)))
             res.errors["ours@centre"].append(float(np.hypot(*(est.shift_px - truth_c))))
             res.valid.append(est.valid)
             fixed = estimate_shift(a, b, windows="fixed")
-            e_fixed = fixed.shift_px - synthetic.true_shift_at(spec, fixed.point_px)
+            e_fixed = fixed.shift_px - pairs.true_shift_at(spec, fixed.point_px)
             res.errors["ours-fixed"].append(float(np.hypot(*e_fixed)))
             if np.all(np.isfinite(est.cov_px2)) and np.all(np.isfinite(e)):
                 res.nees.append(float(e @ np.linalg.solve(est.cov_px2, e)))
@@ -185,7 +183,7 @@ def speed(texture: str, *, n_frames: int = 60, repeats: int = 20) -> tuple[float
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        frames = list(synthetic.frame_sequence(texture, n_frames))
+        frames = list(pairs.frame_sequence(texture, n_frames))
         frames32 = [f.astype(np.float32) for f in frames]
         win = cv2.createHanningWindow(frames[0].shape[::-1], cv2.CV_32F)
         best = {"aligned": math.inf, "fixed": math.inf, "cv2": math.inf}

@@ -67,7 +67,7 @@ class _Window:
 
 
 #: Calibration of the sandwich covariance, measured on pairs (seeds 11-14 of
-#: ``synthetic.random_specs``) disjoint from the benchmark's and the tests': the factor that
+#: ``pairs.random_specs``) disjoint from the benchmark's and the tests': the factor that
 #: brings the mean normalised squared error to 2. The residual phases also carry what is not
 #: noise (rotation, blur, the content entering and leaving the frame), which the sandwich
 #: counts as noise; this factor takes that back on average.

@@ -1,4 +1,4 @@
-"""Synthetic frame pairs with exactly known sub-pixel shifts, for tests, benchmark and demo.
+"""Synthetic frame pairs with exactly known sub-pixel shifts (the shift benchmark, tests).
 
 A pair is rendered from a ground texture (a real photograph that scikit-image ships, or a
 procedural one) as a camera would see it: the continuous ground (the texture under bicubic
@@ -6,8 +6,15 @@ interpolation) is warped at ``oversample`` times the output resolution with
 ``cv2.warpAffine``, optionally motion-blurred with a symmetric line kernel, and then
 area-averaged down to the output pixels, so each output pixel integrates the ground over
 its own footprint. Area averaging over many sub-samples removes the position-dependent
-interpolation bias that a direct sub-pixel warp would put into the shifts (measured in
-``tests/test_visiodometry_synthetic.py``).
+interpolation bias that a direct sub-pixel warp would put into the shifts (measured by
+``tests/vision/test_shifts.py::test_generator_interpolation_bias_below_5_millipixels``).
+The motion blur is the simulator's line kernel (:func:`.camera.blur_kernel`), applied at
+the oversampled resolution.
+
+The textures are not the simulator's ground (:mod:`.ground`): that one is metric (texels
+of a given size, the photographs upsampled twice and blurred by the pixel aperture, tiled
+without end), while a pair is cut from one texture image at its own resolution, in grey
+levels 0-255; the shift benchmark's figures are defined on these.
 
 Ground truth follows the midpoint model (``visiodometry.core.rig.Camera.shift_for_motion``): the
 ground point that lies at the image centre midway between the two frames is at
@@ -27,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 
 from visiodometry.core.errors import InputError
+from visiodometry.datasets.simulator.camera import blur_kernel
 
 Array = npt.NDArray[np.float64]
 
@@ -101,32 +109,6 @@ def texture(name: str) -> Array:
     return _texture_cached(name)
 
 
-def _blur_kernel(blur_px: Array, oversample: int) -> Array | None:
-    """Normalised line kernel of the blur vector (output pixels), symmetric about its centre."""
-    length = float(np.hypot(*blur_px)) * oversample
-    if length < 1e-6:
-        return None
-    half = math.ceil(length / 2.0) + 1
-    size = 2 * half + 1
-    k = np.zeros((size, size))
-    n = max(8, math.ceil(length * 4))
-    # Points evenly spread over the segment, splatted bilinearly: the kernel's centroid is
-    # exactly its centre, so blur moves no content.
-    ts = (np.arange(n) + 0.5) / n - 0.5
-    xs = half + ts * blur_px[0] * oversample
-    ys = half + ts * blur_px[1] * oversample
-    x0, y0 = np.floor(xs).astype(int), np.floor(ys).astype(int)
-    fx, fy = xs - x0, ys - y0
-    for dx, dy, wgt in (
-        (0, 0, (1 - fx) * (1 - fy)),
-        (1, 0, fx * (1 - fy)),
-        (0, 1, (1 - fx) * fy),
-        (1, 1, fx * fy),
-    ):
-        np.add.at(k, (y0 + dy, x0 + dx), wgt)
-    return np.asarray(k / k.sum())
-
-
 def render_frame(
     ground: Array,
     *,
@@ -162,9 +144,11 @@ def render_frame(
         flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_REFLECT,
     )
-    kernel = _blur_kernel(np.asarray(blur_px, dtype=float), U)
+    # Short blurs sampled at 8 points at least, and blurred from 1e-6 px on: the kernels
+    # the shift benchmark's figures were measured with.
+    kernel = blur_kernel(np.asarray(blur_px, dtype=float) * U, min_length_px=1e-6, min_points=8)
     if kernel is not None:
-        hi = cv2.filter2D(hi, -1, kernel.astype(np.float32), borderType=cv2.BORDER_REFLECT)
+        hi = cv2.filter2D(hi, -1, kernel, borderType=cv2.BORDER_REFLECT)
     lo = cv2.resize(hi, (w, h), interpolation=cv2.INTER_AREA)
     return np.asarray(lo, dtype=np.float64)
 
