@@ -4,7 +4,7 @@ detector, streamed step by step as an application would.
 Run from the repository root (the labelled run comes from the tests' generator,
 ``tests/fusion/synthetic.py``)::
 
-    python -m tests.bench.bench_fusion [--steps N] [--quiet]
+    python tests/bench/bench_fusion.py [--steps N] [--quiet]
 
 A labelled run is generated first (untimed). Then its encoder readings and exteroceptive
 steps are streamed into :class:`visiodometry.fusion.fuse.Fuser` (fixed-lag iSAM2 with QR, slip
@@ -25,6 +25,7 @@ straight visiodometry-grade chain (where it fails). Ends with exactly one line::
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import resource
 import sys
 import time
@@ -32,11 +33,27 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.fusion.synthetic import generate_run
 from visiodometry.core import se2
 from visiodometry.fusion.fuse import Fuser
 from visiodometry.fusion.metrics import nees, slip_scores, trajectory_metrics
 from visiodometry.fusion.smoother import Smoother, SmootherError
+
+_SYNTHETIC = Path(__file__).resolve().parents[1] / "fusion" / "synthetic.py"
+
+
+def _load_generator() -> object:
+    """The test suite's run generator (``tests/fusion/synthetic.py``), loaded by path: the
+    benchmark runs as a script (``python tests/bench/bench_fusion.py``) and imports only the
+    installed package."""
+    spec = importlib.util.spec_from_file_location("visiodometry_bench_synthetic", _SYNTHETIC)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # (its dataclasses look their module up there)
+    spec.loader.exec_module(module)
+    return module
+
+
+generate_run = _load_generator().generate_run  # type: ignore[attr-defined]
 
 
 def rss_mb() -> float:
