@@ -106,6 +106,20 @@ def test_frames_not_the_rigs_size_are_an_error(
     assert not (tmp_path / "o").exists()
 
 
+def test_a_run_whose_frame_plan_fails_does_not_warn_first(
+    clean: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # One frame of the left camera left: its stream covers almost none of the recording (a
+    # coverage warning) and no two frame sets can be made (an error). The frame plan is
+    # built and checked before the coverage is reported: the error is the only line.
+    run = variant(clean, tmp_path, "one-frame")
+    rows = (run / "cameras" / "left" / "frames.csv").read_text().splitlines(keepends=True)
+    rewrite(run / "cameras" / "left" / "frames.csv", "".join(rows[:2]))
+    argv = ["track", str(run), "-o", str(tmp_path / "o"), "-q"]
+    err = one_line_error(capsys, argv, "synchronised frame set(s)")
+    assert "warning" not in err
+
+
 def run_folder(
     capsys: pytest.CaptureFixture[str], verb: str, run: Path, out: Path, *extra: str
 ) -> tuple[dict[str, Any], str, str]:
