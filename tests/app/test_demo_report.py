@@ -10,7 +10,7 @@ import pytest
 
 from tests._plots import data_under_legends
 from visiodometry.app import demo_report
-from visiodometry.app.demo import DemoResults
+from visiodometry.app.demo_results import DemoResults
 from visiodometry.core import se2
 from visiodometry.core.rig import default_rig, perturbed
 from visiodometry.fusion.fuse import fuse_run

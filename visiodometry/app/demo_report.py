@@ -1,4 +1,5 @@
-"""The demo's report page: tables and figures of :class:`visiodometry.app.demo.DemoResults`."""
+"""The demo's report page: tables and figures of
+:class:`visiodometry.app.demo_results.DemoResults`."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from visiodometry.app.demo_results import PAPER_HEADING_PCT, targets
 from visiodometry.app.pipeline import METHODS
 from visiodometry.app.slip_report import (
     ReportSection,
@@ -204,8 +206,6 @@ def slip_timeline(res: Any, name: str = "slip") -> bytes:
 
 
 def _run_rows(res: Any) -> list[list[Any]]:
-    from visiodometry.app.demo import PAPER_HEADING_PCT
-
     rows = []
     for name in ("paper-run1", "paper-run2", "slip"):
         if name not in res.runs:
@@ -348,8 +348,6 @@ def _slip_rows(res: Any) -> list[list[Any]]:
 
 def report_html(res: Any) -> str:
     """The self-contained report page."""
-    from visiodometry.app.demo import targets
-
     t = targets(res)
     paper_runs = tuple(n for n in ("paper-run1", "paper-run2") if n in res.runs)
     target_rows = []
