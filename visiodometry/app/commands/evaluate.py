@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from visiodometry.core.options import Alignment, DeltaUnit, choices
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("estimate", metavar="EST", help="estimated trajectory (TUM or CSV)")
@@ -78,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--delta_unit",
         dest="delta_unit",
         default="m",
-        choices=["m"],
+        choices=choices(DeltaUnit),
         help="unit of --delta: metres only (accepted so that evo's flags can be given as "
         "they are; evo's own default is frames)",
     )
@@ -153,7 +155,7 @@ def _nearest(
     return np.flatnonzero(ok), j[ok].astype(np.intp)
 
 
-def alignment_from_flags(args: argparse.Namespace) -> str:
+def alignment_from_flags(args: argparse.Namespace) -> Alignment:
     """The :data:`visiodometry.fusion.metrics.ALIGNMENTS` name of evo's alignment flags."""
     from visiodometry.core.errors import InputError
 

@@ -18,6 +18,7 @@ from visiodometry.app.commands.common import (
     rig_for,
     run_inputs,
 )
+from visiodometry.core.options import ShiftWindows, choices
 
 
 def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
@@ -46,7 +47,7 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
     )
     parser.add_argument(
         "--windows",
-        choices=("aligned", "fixed"),
+        choices=choices(ShiftWindows),
         default="aligned",
         help="shift tracker windows: aligned (most accurate, the default) or fixed "
         "(1.25x faster tracking, about 3x the heading error on the paper's runs)",

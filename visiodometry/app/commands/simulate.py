@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import argparse
 
+from visiodometry.core.options import ImageFormat, StorageFormat, choices
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from visiodometry.datasets.simulator.presets import PRESETS
-    from visiodometry.datasets.writers import FORMATS
 
     parser.add_argument("output", metavar="OUT", help="recording to write (.bag for bag1)")
     parser.add_argument("--preset", default="paper-run1", choices=list(PRESETS), help="scenario")
-    parser.add_argument("--format", default="mcap", choices=list(FORMATS), help="storage")
+    parser.add_argument("--format", default="mcap", choices=choices(StorageFormat), help="storage")
     parser.add_argument("--seed", type=int, default=0, help="ground, noise and events")
     parser.add_argument(
-        "--image-format", default="raw", choices=["raw", "png", "jpeg"], help="image encoding"
+        "--image-format", default="raw", choices=choices(ImageFormat), help="image encoding"
     )
     parser.add_argument(
         "--overwrite",

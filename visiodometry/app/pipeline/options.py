@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass
 
 from visiodometry.core.errors import InputError, option_name
-from visiodometry.vision.shifts import WINDOWS
+from visiodometry.core.options import ShiftWindows, SmootherMode, check_choice
 
 
 @dataclass(frozen=True)
@@ -66,9 +66,9 @@ class PipelineOptions:
     rigidity_sigma: float = 6.0
     rigidity_rel: float = 1e-3
     fuse: bool = True
-    mode: str = "fixed_lag"
+    mode: SmootherMode = "fixed_lag"
     threads: int = 2
-    windows: str = "aligned"
+    windows: ShiftWindows = "aligned"
     block_steps: int = 128
     one_camera_steps: bool = True
     calibration_uncertainty: bool = True
@@ -84,12 +84,8 @@ class PipelineOptions:
             raise InputError(
                 f"rigidity_sigma: expected a positive number, got {self.rigidity_sigma}"
             )
-        if self.mode not in ("fixed_lag", "full"):
-            raise InputError(f"mode: expected 'fixed_lag' or 'full', got {self.mode!r}")
-        if self.windows not in WINDOWS:
-            raise InputError(
-                f"{option_name('windows')}: expected 'aligned' or 'fixed', got {self.windows!r}"
-            )
+        check_choice("mode", self.mode, SmootherMode)
+        check_choice("windows", self.windows, ShiftWindows)
         if self.threads < 1:
             raise InputError(
                 f"{option_name('threads')}: expected at least 1 process, got {self.threads}"
