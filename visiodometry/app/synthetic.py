@@ -63,7 +63,7 @@ def _procedural(seed: int, size: int = 512) -> Array:
     return np.asarray(118.0 + 38.0 * img)
 
 
-def _carpet_from(base: Array, seed: int) -> Array:
+def _carpet_from(base: Array) -> Array:
     """A plain carpet: ``base`` low-pass filtered to ``CARPET_STD_DN`` grey levels."""
     import cv2
 
@@ -84,11 +84,11 @@ def _texture_cached(name: str) -> Array:
 
         photo = getattr(skimage.data, "gravel" if name == "carpet" else name)()
         img = np.asarray(photo, dtype=np.float64)
-        out = _carpet_from(img, 0) if name == "carpet" else img
+        out = _carpet_from(img) if name == "carpet" else img
     elif name == "procedural":
         out = _procedural(1)
     elif name == "procedural-carpet":
-        out = _carpet_from(_procedural(2), 2)
+        out = _carpet_from(_procedural(2))
     else:
         raise InputError(f"unknown texture {name!r}; expected one of {list(TEXTURES)}")
     out = np.ascontiguousarray(out, dtype=np.float64)

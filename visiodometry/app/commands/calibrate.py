@@ -139,7 +139,7 @@ def _joint(args: argparse.Namespace) -> int:
     ):
         rig = load_rig_option(args.rig)
         with open_from_args(args, rig=rig) as rec:
-            rig = rig_for(rec, rig, args.rig)
+            rig = rig_for(rec, rig)
             res = calibrate_joint_recording(rec, rig, progress=not args.quiet)
         out.staging.write_text(dump_rig(res.rig), encoding="utf-8")
         ros_out.staging.write_text(dump_ros_diff_drive(res.rig.wheels), encoding="utf-8")

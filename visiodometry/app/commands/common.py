@@ -124,7 +124,7 @@ def open_from_args(args: argparse.Namespace, *, rig: Any = None) -> Any:
     )
 
 
-def rig_for(rec: Any, rig: Any, rig_path: str | None) -> Any:
+def rig_for(rec: Any, rig: Any) -> Any:
     """The rig to process with: ``--rig`` if given, else the recording's own."""
     if rig is not None:
         return rig

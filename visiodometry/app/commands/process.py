@@ -123,7 +123,7 @@ def _process(args: argparse.Namespace, verb: str, out: Any) -> int:
         progress=not args.quiet,
     )
     with open_from_args(args, rig=rig) as rec:
-        rig = rig_for(rec, rig, args.rig)
+        rig = rig_for(rec, rig)
         if verb != "track" and rec.wheels is None:
             raise ConfigError(
                 f"{rec.path}: no wheel data ({rec.summary().wheel_problem or 'no wheel topic'}); "
@@ -139,11 +139,10 @@ def _process(args: argparse.Namespace, verb: str, out: Any) -> int:
             rig_source=source,
             spool_dir=out.staging.parent,
         )
-        labels = rec.labels
     methods = ("vis",) if verb == "track" else METHODS
     report = None
     if verb == "slip":
-        report = _slip_report(result, labels, args)
+        report = _slip_report(result, args)
     # what is printed is read from the spool before it goes with the output's temporary
     outcome = _outcome(result, verb)
     path = write_run_folder(
@@ -177,7 +176,7 @@ def _absolute_factors(survey: str | None, back_home: bool) -> Any:
     return add
 
 
-def _slip_report(result: Any, labels: Any, args: argparse.Namespace) -> Any:
+def _slip_report(result: Any, args: argparse.Namespace) -> Any:
     from visiodometry.app.slip_report import SlipReport
 
     if result.fusion is None:
