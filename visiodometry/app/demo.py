@@ -89,7 +89,7 @@ class _Stages:
 
 def run(args: argparse.Namespace) -> int:
     from visiodometry.app.commands.common import run_inputs
-    from visiodometry.app.outputs import DEMO
+    from visiodometry.app.output_kinds import DEMO
     from visiodometry.core.atomic import claim_output
 
     out = Path(args.output)

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _tape(args: argparse.Namespace) -> int:
     from visiodometry.app.calibrate import calibrate_tape_source
-    from visiodometry.app.outputs import RIG_FILE
+    from visiodometry.app.output_kinds import RIG_FILE
     from visiodometry.core.atomic import claim_output
     from visiodometry.core.errors import ConfigError
     from visiodometry.core.rig import default_rig, dump_rig
@@ -121,7 +121,7 @@ def _joint(args: argparse.Namespace) -> int:
     import os
 
     from visiodometry.app.calibrate import calibrate_joint_recording
-    from visiodometry.app.outputs import DIFF_DRIVE_FILE, RIG_FILE
+    from visiodometry.app.output_kinds import DIFF_DRIVE_FILE, RIG_FILE
     from visiodometry.calibration.export import dump_ros_diff_drive
     from visiodometry.core.atomic import claim_output
     from visiodometry.core.errors import OutputError

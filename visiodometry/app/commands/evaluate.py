@@ -223,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.output:
         return _evaluate(args, None)
     from visiodometry.app.commands.common import run_inputs
-    from visiodometry.app.outputs import EVALUATION_FILE
+    from visiodometry.app.output_kinds import EVALUATION_FILE
     from visiodometry.core.atomic import claim_output
 
     with claim_output(
@@ -305,7 +305,8 @@ def _evaluate(args: argparse.Namespace, out: Any) -> int:
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
     if out is not None:
-        from visiodometry.app.outputs import EVALUATION_FORMAT, json_text
+        from visiodometry.app.output_kinds import EVALUATION_FORMAT
+        from visiodometry.app.outputs import json_text
 
         chosen: dict[str, Any] = {
             "ape": {

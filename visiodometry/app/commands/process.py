@@ -82,7 +82,7 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
 
 
 def run_process(args: argparse.Namespace, verb: str) -> int:
-    from visiodometry.app.outputs import RUN_KINDS
+    from visiodometry.app.output_kinds import RUN_KINDS
     from visiodometry.core.atomic import claim_output
     from visiodometry.core.errors import ConfigError
 
