@@ -1,27 +1,15 @@
-"""Calibration from recordings: the glue between recordings, the front end and the solvers.
-
-The solvers in :mod:`calibration` take arrays; this module makes those arrays from
-recordings:
-
-* **tape** (paper §3.1): the graduation marks of tape-measure images, found by
-  :func:`visiodometry.calibration.tape_detect.detect_marks` from the one reading noted per image
-  (the
-  recording's tape notes), or read from a marks CSV, then
-  :func:`visiodometry.calibration.tape.calibrate_tape`;
-* **joint** (kinematic-extrinsic): a drive through the visiodometry front end with the
-  tape-calibrated cameras (V-frame motion per frame step with covariance), the wheel angle
-  increments over the same steps, then :func:`visiodometry.calibration.joint.calibrate_joint`; spot
-  rotations and straight drives found in it also give the paper's §3.2 estimate of
-  ``T_robot_vis`` (:func:`visiodometry.calibration.mounting.calibrate_mounting`) as a cross-check.
-"""
+"""Joint kinematic-extrinsic calibration from a drive: the visiodometry front end with the
+tape-calibrated cameras (V-frame motion per frame step with covariance), the wheel angle
+increments over the same steps, then :func:`visiodometry.calibration.joint.calibrate_joint`;
+spot rotations and straight drives in it also give the paper's §3.2 estimate of
+``T_robot_vis`` (:func:`visiodometry.calibration.mounting.calibrate_mounting`) as a
+cross-check."""
 
 from __future__ import annotations
 
 import math
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -30,25 +18,12 @@ from visiodometry.app.pipeline import PipelineOptions, Steps, run_pipeline
 from visiodometry.calibration.export import calibrated_rig
 from visiodometry.calibration.joint import JointCalibration, calibrate_joint
 from visiodometry.calibration.mounting import MountingCalibration, calibrate_mounting
-from visiodometry.calibration.tape import TapeCalibration, calibrate_tape
-from visiodometry.calibration.tape_detect import detect_marks
 from visiodometry.core.errors import CalibrationError, CalibrationWarning, option_name
 from visiodometry.core.rig import Rig, Wheels
 from visiodometry.datasets.recording import Recording
 from visiodometry.fusion.wheels import WheelOdometry, WheelSamples
 
 Array = npt.NDArray[np.float64]
-
-
-@dataclass
-class TapeResult:
-    """The tape calibration and where its marks came from."""
-
-    calibration: TapeCalibration
-    rig: Rig
-    marks_source: str  # "detected" or the marks file
-    notes: tuple[str, ...]  # images without a tape, and other remarks
-    warnings: tuple[str, ...]
 
 
 @dataclass
@@ -61,62 +36,6 @@ class JointResult:
     steps: int
     valid_steps: int
     warnings: tuple[str, ...]
-
-
-def tape_marks_from_recording(rec: Recording, rig: Rig) -> tuple[Any, tuple[str, ...]]:
-    """Detect the graduation marks in a recording of tape images.
-
-    Each image must have a tape note (the reading of the graduation nearest the image
-    centre, as a person notes it when taking the photographs); images without a note are
-    skipped.
-    """
-    notes = {(n.camera, n.stamp_ns): n for n in rec.tape_notes}
-    if not notes:
-        raise CalibrationError(
-            f"{rec.path}: no tape notes; each tape image needs the reading of the graduation "
-            "nearest its centre (tape_notes.csv: placement,camera,stamp_ns,reading_m)"
-        )
-    images, cameras, readings, placements = [], [], [], []
-    for cam in rig.cameras:
-        if cam.name not in rec.camera_names:
-            continue
-        for stamp, frame in rec.frames(cam.name):
-            note = notes.get((cam.name, stamp))
-            if note is None:
-                continue
-            images.append(frame)
-            cameras.append(cam)
-            readings.append(note.reading_m)
-            placements.append(note.placement)
-    if not images:
-        raise CalibrationError(
-            f"{rec.path}: none of the tape notes matches an image of cameras "
-            f"{[c.name for c in rig.cameras]} (check the stamps and camera names)"
-        )
-    return detect_marks(images, cameras, readings, placements)
-
-
-def calibrate_tape_source(
-    source: str | Path, nominal: Rig, *, estimate_aspect: bool = True
-) -> TapeResult:
-    """Tape calibration from a marks CSV or a recording of tape images."""
-    from visiodometry.datasets import open_recording, read_marks
-
-    path = Path(source)
-    notes: tuple[str, ...] = ()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", CalibrationWarning)
-        if path.suffix.lower() == ".csv":
-            marks = read_marks(path)
-            origin = str(path)
-        else:
-            with open_recording(path, rig=nominal) as rec:
-                marks, notes = tape_marks_from_recording(rec, nominal)
-            origin = "detected"
-        cal = calibrate_tape(marks, nominal.cameras, estimate_aspect=estimate_aspect)
-    said = tuple(str(w.message) for w in caught) + tuple(cal.warnings)
-    rig = calibrated_rig(nominal, tape=cal)
-    return TapeResult(cal, rig, origin, tuple(notes), tuple(dict.fromkeys(said)))
 
 
 def joint_inputs(
