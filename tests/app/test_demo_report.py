@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tests._plots import data_under_legends
-from visiodometry.app import demo_report
+from visiodometry.app import demo_figures, demo_report
 from visiodometry.app.demo_results import DemoResults
 from visiodometry.core import se2
 from visiodometry.core.rig import default_rig, perturbed
@@ -75,7 +75,7 @@ def test_ground_plots_show_how_far_apart_the_paths_are(results: DemoResults) -> 
     # the error panel below (log scale) separates wheel odometry's millimetres from
     # visiodometry's tenths
     names = ("paper-run1", "paper-run2")
-    fig = demo_report.ground_figure(results, names)
+    fig = demo_figures.ground_figure(results, names)
     fig.canvas.draw()
     for j, name in enumerate(names):
         r = results.runs[name]
@@ -83,7 +83,7 @@ def test_ground_plots_show_how_far_apart_the_paths_are(results: DemoResults) -> 
         assert errors.get_yscale() == "log" and "error" in errors.get_ylabel()
         lines = {ln.get_label(): ln for ln in paths.get_lines()}
         err_lines = dict(zip(("wheels", "vis", "fused"), errors.get_lines()))
-        d = demo_report.distance_m(r.truth)
+        d = demo_figures.distance_m(r.truth)
         for m, ln in err_lines.items():
             # what is drawn is each method's position error (mm) over the distance (m)
             e_mm = np.linalg.norm(r.poses[m][:, :2] - r.truth[:, :2], axis=1) * 1e3
@@ -104,9 +104,9 @@ def test_no_legend_covers_data(results: DemoResults) -> None:
     from visiodometry.app.slip_report import SlipReport
 
     figures = {
-        "ground": demo_report.ground_figure(results, ("paper-run1", "paper-run2")),
-        "ground slip": demo_report.ground_figure(results, ("slip",)),
-        "pose errors": demo_report.pose_error_figure(results, ("paper-run1", "paper-run2")),
+        "ground": demo_figures.ground_figure(results, ("paper-run1", "paper-run2")),
+        "ground slip": demo_figures.ground_figure(results, ("slip",)),
+        "pose errors": demo_figures.pose_error_figure(results, ("paper-run1", "paper-run2")),
         "slip trajectory": SlipReport(results.runs["slip"].fusion).trajectory_figure(),
         "slip ratio": SlipReport(results.runs["slip"].fusion).slip_ratio_figure(),
     }
