@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _tape(args: argparse.Namespace) -> int:
     from visiodometry.app.calibrate import calibrate_tape_source
-    from visiodometry.app.outputs import RIG_FILE
+    from visiodometry.app.output_kinds import RIG_FILE
     from visiodometry.core.atomic import claim_output
     from visiodometry.core.errors import ConfigError
     from visiodometry.core.rig import default_rig, dump_rig
@@ -121,7 +121,7 @@ def _joint(args: argparse.Namespace) -> int:
     import os
 
     from visiodometry.app.calibrate import calibrate_joint_recording
-    from visiodometry.app.outputs import DIFF_DRIVE_FILE, RIG_FILE
+    from visiodometry.app.output_kinds import DIFF_DRIVE_FILE, RIG_FILE
     from visiodometry.calibration.export import dump_ros_diff_drive
     from visiodometry.core.atomic import claim_output
     from visiodometry.core.errors import OutputError
@@ -139,7 +139,7 @@ def _joint(args: argparse.Namespace) -> int:
     ):
         rig = load_rig_option(args.rig)
         with open_from_args(args, rig=rig) as rec:
-            rig = rig_for(rec, rig, args.rig)
+            rig = rig_for(rec, rig)
             res = calibrate_joint_recording(rec, rig, progress=not args.quiet)
         out.staging.write_text(dump_rig(res.rig), encoding="utf-8")
         ros_out.staging.write_text(dump_ros_diff_drive(res.rig.wheels), encoding="utf-8")

@@ -18,6 +18,7 @@ from visiodometry.app.commands.common import (
     rig_for,
     run_inputs,
 )
+from visiodometry.core.options import ShiftWindows, choices
 
 
 def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
@@ -46,7 +47,7 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
     )
     parser.add_argument(
         "--windows",
-        choices=("aligned", "fixed"),
+        choices=choices(ShiftWindows),
         default="aligned",
         help="shift tracker windows: aligned (most accurate, the default) or fixed "
         "(1.25x faster tracking, about 3x the heading error on the paper's runs)",
@@ -81,7 +82,7 @@ def add_process_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
 
 
 def run_process(args: argparse.Namespace, verb: str) -> int:
-    from visiodometry.app.outputs import RUN_KINDS
+    from visiodometry.app.output_kinds import RUN_KINDS
     from visiodometry.core.atomic import claim_output
     from visiodometry.core.errors import ConfigError
 
@@ -122,7 +123,7 @@ def _process(args: argparse.Namespace, verb: str, out: Any) -> int:
         progress=not args.quiet,
     )
     with open_from_args(args, rig=rig) as rec:
-        rig = rig_for(rec, rig, args.rig)
+        rig = rig_for(rec, rig)
         if verb != "track" and rec.wheels is None:
             raise ConfigError(
                 f"{rec.path}: no wheel data ({rec.summary().wheel_problem or 'no wheel topic'}); "
@@ -138,11 +139,10 @@ def _process(args: argparse.Namespace, verb: str, out: Any) -> int:
             rig_source=source,
             spool_dir=out.staging.parent,
         )
-        labels = rec.labels
     methods = ("vis",) if verb == "track" else METHODS
     report = None
     if verb == "slip":
-        report = _slip_report(result, labels, args)
+        report = _slip_report(result, args)
     # what is printed is read from the spool before it goes with the output's temporary
     outcome = _outcome(result, verb)
     path = write_run_folder(
@@ -176,7 +176,7 @@ def _absolute_factors(survey: str | None, back_home: bool) -> Any:
     return add
 
 
-def _slip_report(result: Any, labels: Any, args: argparse.Namespace) -> Any:
+def _slip_report(result: Any, args: argparse.Namespace) -> Any:
     from visiodometry.app.slip_report import SlipReport
 
     if result.fusion is None:
