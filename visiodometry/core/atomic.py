@@ -110,6 +110,21 @@ def _plain(path: str | os.PathLike[str], *, folder: bool) -> _Staging:
 
 
 @contextlib.contextmanager
+def _staged(staging: _Staging) -> Iterator[None]:
+    """Discard ``staging`` unless the block commits it; an ``OSError`` of a full disk or a
+    size limit becomes the one-line :class:`OutputError` naming the output."""
+    try:
+        yield
+    except OSError as err:
+        staging.discard()
+        if (full := full_disk_error(staging.shown, err)) is not None:
+            raise full from err
+        raise
+    finally:
+        staging.discard()
+
+
+@contextlib.contextmanager
 def atomic_file(path: str | os.PathLike[str], *, suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path for the file ``path``; on success it replaces ``path``.
 
@@ -121,7 +136,7 @@ def atomic_file(path: str | os.PathLike[str], *, suffix: str = "") -> Iterator[P
     """
     staging = _plain(path, folder=False)
     tmp = staging.path.with_name(staging.path.name + suffix)
-    try:
+    with _staged(staging):
         yield tmp
         with signals_held():
             if suffix:
@@ -129,13 +144,6 @@ def atomic_file(path: str | os.PathLike[str], *, suffix: str = "") -> Iterator[P
             if staging.target.is_dir():
                 raise OutputError(f"{staging.shown}: is a folder now; expected a file path")
             staging.commit()
-    except OSError as err:
-        staging.discard()
-        if (full := full_disk_error(staging.shown, err)) is not None:
-            raise full from err
-        raise
-    finally:
-        staging.discard()
 
 
 @contextlib.contextmanager
@@ -148,18 +156,11 @@ def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
     :func:`claim_output` instead.
     """
     staging = _plain(path, folder=True)
-    try:
+    with _staged(staging):
         staging.path.mkdir()
         yield staging.path
         with signals_held():
             staging.commit()
-    except OSError as err:
-        staging.discard()
-        if (full := full_disk_error(staging.shown, err)) is not None:
-            raise full from err
-        raise
-    finally:
-        staging.discard()
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
