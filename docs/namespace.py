@@ -5,47 +5,45 @@ The repository keeps the library layers in top-level folders (``calibration/``,
 ``.fusion`` (the package-dir mapping in ``pyproject.toml``). griffe, which reads the
 docstrings for mkdocstrings, follows folders, not that mapping (an editable install does not
 help: it finds ``visiodometry/`` without the three). So, as ``.ci/typecheck`` does for mypy,
-this lays the checkout out as the namespace in a temporary folder of symbolic links
-(``visiodometry/*`` plus the three folders inside it), points the python handler there, and
-removes the folder when mkdocs ends. Nothing is written into the checkout.
+this points the python handler at the view of ``.ci/namespace_view.py`` (a temporary folder
+of symbolic links laid out as the namespace) and removes the folder when mkdocs ends.
+Nothing is written into the checkout.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import shutil
-import tempfile
+import sys
 from pathlib import Path
 from typing import Any
 
 from mkdocs.plugins import event_priority
 
 ROOT = Path(__file__).resolve().parents[1]
-MAPPED = ("calibration", "datasets", "fusion")  # folder name = name inside visiodometry
+
+
+def _view_module() -> Any:
+    """``.ci/namespace_view.py`` (the view ``.ci/typecheck`` gives mypy), loaded by path."""
+    spec = importlib.util.spec_from_file_location(
+        "visiodometry_namespace_view", ROOT / ".ci" / "namespace_view.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+_view = _view_module()
+MAPPED: tuple[str, ...] = _view.MAPPED
 _views: list[Path] = []
 
 
 def namespace_view(root: Path = ROOT) -> Path:
-    """A temporary folder holding ``visiodometry/`` laid out as the installed namespace.
-
-    Parameters
-    ----------
-    root : Path
-        The checkout.
-
-    Returns
-    -------
-    Path
-        The folder to search for ``visiodometry`` (the caller removes it).
-    """
-    tmp = Path(tempfile.mkdtemp(prefix="visiodometry-docs."))
-    view = tmp / "visiodometry"
-    view.mkdir()
-    for entry in (root / "visiodometry").iterdir():
-        if entry.name != "__pycache__":
-            (view / entry.name).symlink_to(entry)
-    for name in MAPPED:
-        (view / name).symlink_to(root / name)
-    return tmp
+    """The view of ``.ci/namespace_view.py`` (the caller removes it)."""
+    path: Path = _view.namespace_view(root, prefix="visiodometry-docs.")
+    return path
 
 
 @event_priority(100)  # before mkdocstrings makes its handlers from this configuration
